@@ -1,0 +1,5 @@
+"""The bundled SITL stand-in (filled by later work).
+
+It is an independent implementation of the vehicle side and shares no code with
+``swarmctl``'s link and dialect layers, so that a mistake in one is caught by the other.
+"""

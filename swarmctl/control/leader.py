@@ -1,0 +1,152 @@
+"""The virtual leader and its modified trajectory (eqs. 32–35).
+
+The desired formation centre ``x^r(t)`` follows a trajectory; obstacles push only on
+the *modified* leader ``x^r*``, which is pulled back to ``x^r`` by ``k_t`` (eq. 35):
+
+    ẋ^r* = ẋ^r + F^c(x^r*) - k_t (x^r* - x^r)
+
+F^c is evaluated at ``x^r*``, not at ``x^r`` as eq. 32 says (NOTES item 8), and the
+leader's speed is capped below S_max so the agents can keep up.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from swarmctl.control.command import saturate
+from swarmctl.control.obstacles import Obstacle, obstacle_force
+from swarmctl.control.tasks import Array
+
+
+@dataclass(frozen=True)
+class ConstantVelocity:
+    """``x^r(t) = start + velocity · t`` (a velocity of zero holds the centre still)."""
+
+    start: Array
+    velocity: Array
+
+    def position(self, t: Array | float) -> Array:
+        t = np.asarray(t, dtype=float)[..., None]
+        return np.asarray(self.start, float) + np.asarray(self.velocity, float) * t
+
+    def velocity_at(self, t: Array | float) -> Array:
+        t = np.asarray(t, dtype=float)[..., None]
+        return np.broadcast_to(
+            np.asarray(self.velocity, float), t.shape[:-1] + (len(self.start),)
+        ).copy()
+
+    @property
+    def duration(self) -> float:
+        """A constant velocity never ends; a zero one is over at once."""
+        return 0.0 if not np.any(self.velocity) else float("inf")
+
+
+@dataclass(frozen=True)
+class Waypoints:
+    """Straight legs between waypoints flown at a constant speed; holds at the last one."""
+
+    points: Array
+    speed: float
+
+    def __post_init__(self) -> None:
+        pts = np.asarray(self.points, dtype=float)
+        legs = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+        object.__setattr__(self, "points", pts)
+        object.__setattr__(self, "_arrival", np.concatenate([[0.0], np.cumsum(legs)]) / self.speed)
+
+    @property
+    def duration(self) -> float:
+        return float(self._arrival[-1])
+
+    def position(self, t: Array | float) -> Array:
+        t = np.asarray(t, dtype=float)
+        return np.stack(
+            [np.interp(t, self._arrival, self.points[:, k]) for k in range(self.points.shape[1])],
+            -1,
+        )
+
+    def velocity_at(self, t: Array | float) -> Array:
+        t = np.asarray(t, dtype=float)
+        d = self.points.shape[1]
+        if len(self.points) == 1:
+            return np.zeros(t.shape + (d,))
+        legs = np.diff(self.points, axis=0)
+        lengths = np.linalg.norm(legs, axis=1, keepdims=True)
+        unit = np.divide(legs, lengths, out=np.zeros_like(legs), where=lengths > 0) * self.speed
+        k = np.clip(np.searchsorted(self._arrival, t, side="right") - 1, 0, len(legs) - 1)
+        moving = (t >= 0) & (t < self.duration)
+        return np.where(moving[..., None], unit[k], 0.0)
+
+
+Trajectory = ConstantVelocity | Waypoints
+
+
+@dataclass(frozen=True)
+class LeaderParams:
+    """Gains of the modified leader: ``k_c``, ``ρ0``, ``s0`` (eqs. 32–34), ``k_t`` (eq. 35)."""
+
+    k_c: float = 1.0
+    rho0: float = 2.0
+    s0: float = 0.5
+    k_t: float = 0.5
+    speed_cap: float = 0.09
+    #: The leader counts as deadlocked once it has been this slow (a fraction of the
+    #: nominal speed) for ``deadlock_time`` while the nominal trajectory moves.
+    deadlock_ratio: float = 0.05
+    deadlock_time: float = 10.0
+
+
+@dataclass
+class ModifiedLeader:
+    """State of ``x^r*`` for one swarm or a batch (``start_shape`` leading axes).
+
+    Each swarm has its own trajectory clock ``tau`` (the trajectory may start when its
+    formation is formed); obstacles move on the common clock ``t``.
+    """
+
+    trajectory: Trajectory
+    obstacles: list[Obstacle]
+    params: LeaderParams
+    lam: float
+    batch_shape: tuple[int, ...] = ()
+    position: Array = field(init=False)
+    velocity: Array = field(init=False)
+    deadlocked: np.ndarray = field(init=False)
+    _slow_for: Array = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.position = self.trajectory.position(np.zeros(self.batch_shape))
+        self.velocity = np.zeros_like(self.position)
+        self.deadlocked = np.zeros(self.batch_shape, dtype=bool)
+        self._slow_for = np.zeros(self.batch_shape)
+
+    def nominal(self, tau: Array | float) -> Array:
+        """``x^r`` at trajectory time ``tau``."""
+        return self.trajectory.position(tau)
+
+    def step(
+        self, tau: Array | float, t: float, dt: float, released: np.ndarray | bool = True
+    ) -> Array:
+        """Advance ``x^r*`` by ``dt`` (eq. 35) and return the ``ẋ^r*`` it moved with.
+
+        Where ``released`` is false the nominal centre waits at the trajectory's start.
+        """
+        p = self.params
+        tau = np.where(released, np.maximum(tau, 0.0), 0.0)
+        nominal_v = self.trajectory.velocity_at(tau) * np.asarray(released)[..., None]
+        f_c = obstacle_force(self.position, self.obstacles, t, p.k_c, p.rho0, p.s0, self.lam)
+        v = saturate(nominal_v + f_c - p.k_t * (self.position - self.nominal(tau)), p.speed_cap)
+        nominal_speed = np.linalg.norm(nominal_v, axis=-1)
+        slow = (nominal_speed > 0) & (np.linalg.norm(v, axis=-1) < p.deadlock_ratio * nominal_speed)
+        self._slow_for = np.where(slow, self._slow_for + dt, 0.0)
+        self.deadlocked = self.deadlocked | (self._slow_for >= p.deadlock_time)
+        self.velocity = v
+        self.position = self.position + v * dt
+        return v
+
+    def keep(self, mask: np.ndarray) -> None:
+        """Drop finished swarms from the batch."""
+        self.position, self.velocity = self.position[mask], self.velocity[mask]
+        self.deadlocked, self._slow_for = self.deadlocked[mask], self._slow_for[mask]

@@ -1,0 +1,286 @@
+"""The three formation methods behind one interface.
+
+* ``mapf``: the paper's Modified Artificial Potential Field, faithful to it as read in
+  NOTES.md (two phases, nearest-slot local wells in Phase 2).
+* ``fpf``: the baseline it improves on, modelled as Phase-2 forces plus a global
+  attraction to the nearest slot, with no Phase 1 (NOTES item 9).
+* ``mapf-assigned``: ours. The paper's Phase 1, then in Phase 2 each agent is drawn
+  to the slot an optimal assignment gives it, with gains derived from the formation's
+  geometry. Works for interior slots, many agents and 3D, where ``mapf`` does not.
+
+A controller holds the swarm's phase (and, for ``mapf-assigned``, the assignment);
+each call of :meth:`FormationController.velocity` is one control tick. All of them
+accept positions shaped ``(..., n, d)`` so a Monte Carlo batch runs in one call.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from typing import ClassVar
+
+import numpy as np
+
+from swarmctl.control.assignment import assignment_cost, optimal_assignment, squared_costs
+from swarmctl.control.command import velocity_command
+from swarmctl.control.forces import (
+    force_agent_repulsion,
+    force_assigned_slot,
+    force_centre_repulsion,
+    force_global_attraction,
+    force_nearest_slot,
+    force_phase1,
+    force_phase2,
+)
+from swarmctl.control.formations import Formation
+from swarmctl.control.neighbours import IndexPairs, agent_pairs, agent_slot_pairs
+from swarmctl.control.switch import SwitchRule
+from swarmctl.control.tasks import Array
+
+#: Above this many agents an unbatched controller sums pairwise forces over a
+#: neighbour list instead of all pairs.
+DENSE_MAX = 64
+#: exp(-r²/2) < 1e-6 beyond this distance: the local wells of eq. 12 are negligible.
+LOCAL_WELL_RANGE = 5.3
+
+
+@dataclass(frozen=True)
+class Gains:
+    """Potential-field gains (paper section 4 defaults) and the weight matrix K (eq. 6)."""
+
+    k_a1: float = 0.99
+    k_r1: float = 2.97
+    k_a2: float = 0.99
+    k_r2: float = 2.30
+    #: FPF (model) global attraction to the nearest slot.
+    k_g: float = 0.99
+    K: Array | None = None
+
+
+@dataclass(frozen=True)
+class ControlConfig:
+    """Everything a controller needs besides the formation."""
+
+    gains: Gains = field(default_factory=Gains)
+    s_max: float = 0.1
+    sigma0: float = 0.01
+    sigma_relative: bool = False
+    #: ε of the switch rule's centroid condition (the paper's tolerance).
+    switch_eps: float = 0.059
+    #: λ for the switch and the obstacle term; None means the formation's covering radius.
+    lam: float | None = None
+    #: Radius of the neighbour list for large swarms; None derives one from the formation.
+    neighbour_radius: float | None = None
+    # mapf-assigned only:
+    ring_ratio: float = 0.5
+    repulsion_range_ratio: float = 0.5
+    settle_ratio: float = 0.25
+    renew_period: float | None = None
+    renew_gain: float = 0.02
+
+
+class FormationController(ABC):
+    """One control method; ``phase`` is 1 or 2 per swarm in the batch."""
+
+    name: ClassVar[str]
+
+    def __init__(self, formation: Formation, config: ControlConfig) -> None:
+        self.formation = formation
+        self.config = config
+        self.lam = config.lam if config.lam is not None else formation.covering_radius
+        self.reset()
+
+    def reset(self, batch_shape: tuple[int, ...] = ()) -> None:
+        """Start every swarm of the batch in Phase 1."""
+        self.phase = np.ones(batch_shape, dtype=np.int8)
+
+    @abstractmethod
+    def velocity(self, x: Array, leader: Array, leader_velocity: Array, t: float) -> Array:
+        """The saturated velocity command ``v_i`` for every agent (one control tick)."""
+
+    def keep(self, mask: np.ndarray) -> None:
+        """Drop finished swarms from the batch state (the simulator compacts its batch)."""
+        self.phase = self.phase[mask]
+
+    def _pairs(self, x: Array, radius: float) -> IndexPairs | None:
+        if x.ndim == 2 and x.shape[0] > DENSE_MAX:
+            return agent_pairs(x, radius)
+        return None
+
+
+class Mapf(FormationController):
+    """The paper's method (eqs. 9–18, 25–28, 36) as read in NOTES.md."""
+
+    name = "mapf"
+
+    def __init__(self, formation: Formation, config: ControlConfig) -> None:
+        super().__init__(formation, config)
+        self.rule = SwitchRule(config.sigma0, config.switch_eps, self.lam, config.sigma_relative)
+        self.neighbour_radius = config.neighbour_radius or 3.0 * min(
+            formation.min_spacing, 2 * self.lam
+        )
+
+    def _phase1(self, x: Array, leader: Array, pairs: IndexPairs | None) -> Array:
+        g = self.config.gains
+        return force_phase1(x, leader, g.k_a1, g.k_r1, g.k_r2, g.K, pairs)
+
+    def _phase2(self, x: Array, leader: Array, pairs: IndexPairs | None) -> Array:
+        g = self.config.gains
+        slots = self.formation.slots(leader)
+        slot_pairs = None
+        if pairs is not None:
+            slot_pairs = agent_slot_pairs(x, slots, LOCAL_WELL_RANGE)
+        return force_phase2(x, slots, g.k_a2, g.k_r2, g.K, pairs, slot_pairs)
+
+    def _by_phase(self, x: Array, leader: Array, pairs: IndexPairs | None) -> Array:
+        in2 = self.phase == 2
+        if in2.all():
+            return self._phase2(x, leader, pairs)
+        if not in2.any():
+            return self._phase1(x, leader, pairs)
+        return np.where(
+            in2[..., None, None], self._phase2(x, leader, pairs), self._phase1(x, leader, pairs)
+        )
+
+    def velocity(self, x: Array, leader: Array, leader_velocity: Array, t: float) -> Array:
+        pairs = self._pairs(x, self.neighbour_radius)
+        v = velocity_command(self._by_phase(x, leader, pairs), leader_velocity, self.config.s_max)
+        # As in the pseudo-code, the switch is tested after the command: it acts next tick.
+        self.phase = np.where((self.phase == 1) & self.rule.ready(x, leader), 2, self.phase).astype(
+            np.int8
+        )
+        return v
+
+
+class Fpf(Mapf):
+    """FPF (model): Phase-2 forces plus a global pull to the nearest slot, no Phase 1."""
+
+    name = "fpf"
+
+    def reset(self, batch_shape: tuple[int, ...] = ()) -> None:
+        self.phase = np.full(batch_shape, 2, dtype=np.int8)
+
+    def velocity(self, x: Array, leader: Array, leader_velocity: Array, t: float) -> Array:
+        pairs = self._pairs(x, self.neighbour_radius)
+        slots = self.formation.slots(leader)
+        force = self._phase2(x, leader, pairs) + force_nearest_slot(x, slots, self.config.gains.k_g)
+        return velocity_command(force, leader_velocity, self.config.s_max)
+
+
+def synchronised_saturation(v: Array, s_max: float) -> Array:
+    """Scale all of a swarm's vectors by one factor so the longest has norm ``≤ s_max``.
+
+    Per-agent saturation lets agents with short trips arrive first and park on other
+    agents' paths; a common factor keeps everyone on the straight line to its slot
+    and arriving together, which is what makes the optimal assignment collision-free.
+    """
+    norm = np.sqrt(np.einsum("...i,...i->...", v, v)).max(axis=-1)
+    scale = np.minimum(1.0, s_max / np.maximum(norm, 1e-300))
+    return v * scale[..., None, None]
+
+
+class MapfAssigned(FormationController):
+    """Ours: Phase 1 of the paper, then attraction to an optimally assigned slot.
+
+    Gains come from the formation's geometry: the Phase-1 ring radius is
+    ``ring_ratio · λ`` (so ``k_r1 = k_a1 (ring_ratio λ)⁴``, NOTES item 4, no hand
+    scaling), and the inter-agent repulsion is the truncated eq. 8 with a range of
+    ``repulsion_range_ratio`` times the smallest slot spacing and a gain at which it
+    matches S_max at half that range. The repulsion is therefore exactly zero in the
+    formed formation (no equilibrium offset) and is a safety net, not a shaping force.
+    """
+
+    name = "mapf-assigned"
+
+    def __init__(self, formation: Formation, config: ControlConfig) -> None:
+        super().__init__(formation, config)
+        g = config.gains
+        self.ring_radius = config.ring_ratio * self.lam
+        self.k_r1 = g.k_a1 * self.ring_radius**4
+        spacing = formation.min_spacing if formation.n > 1 else 2 * self.lam
+        self.repulsion_range = config.repulsion_range_ratio * spacing
+        # At r = range/2 the truncated force is k (8 - 1/2) / range³; make it S_max.
+        self.k_rep = config.s_max * self.repulsion_range**3 / 7.5 if formation.n > 1 else 0.0
+        self.q_cut = self.repulsion_range**2
+        self.renew_period = config.renew_period or 0.1 * self.lam / config.s_max
+
+    def reset(self, batch_shape: tuple[int, ...] = ()) -> None:
+        super().reset(batch_shape)
+        self.assigned = np.zeros(batch_shape + (self.formation.n,), dtype=np.intp)
+        self.next_renewal = np.zeros(batch_shape)
+
+    def keep(self, mask: np.ndarray) -> None:
+        super().keep(mask)
+        self.assigned = self.assigned[mask]
+        self.next_renewal = self.next_renewal[mask]
+
+    def _repulsion(self, x: Array) -> Array:
+        pairs = self._pairs(x, self.repulsion_range)
+        return force_agent_repulsion(x, self.k_rep, self.config.gains.K, pairs, self.q_cut)
+
+    def _phase1(self, x: Array, leader: Array, repulsion: Array) -> Array:
+        g = self.config.gains
+        return (
+            force_global_attraction(x, leader, g.k_a1, g.K)
+            + force_centre_repulsion(x, leader, self.k_r1, g.K)
+            + repulsion
+        )
+
+    def _renew(self, x: Array, slots: Array, t: float, switching: np.ndarray) -> None:
+        """Assign at the switch; later adopt a better assignment when it would help."""
+        due = switching | ((self.phase == 2) & (t >= self.next_renewal))
+        if not due.any():
+            return
+        slots = np.broadcast_to(slots, x.shape[:-2] + slots.shape[-2:])[due]
+        best = optimal_assignment(x[due], slots)
+        costs = squared_costs(x[due], slots)
+        better = assignment_cost(costs, best) < (1 - self.config.renew_gain) * assignment_cost(
+            costs, self.assigned[due]
+        )
+        take = better | switching[due]
+        chosen = np.where(take[..., None], best, self.assigned[due])
+        self.assigned[due] = chosen
+        self.next_renewal[due] = t + self.renew_period
+
+    def velocity(self, x: Array, leader: Array, leader_velocity: Array, t: float) -> Array:
+        cfg = self.config
+        slots = self.formation.slots(leader)
+        repulsion = self._repulsion(x)
+        f1 = self._phase1(x, leader, repulsion)
+        switching = (self.phase == 1) & self._ready(x, leader, f1)
+        self._renew(x, slots, t, switching)
+        self.phase = np.where(switching, 2, self.phase).astype(np.int8)
+
+        targets = np.take_along_axis(
+            np.broadcast_to(slots, x.shape[:-2] + slots.shape[-2:]),
+            self.assigned[..., None],
+            axis=-2,
+        )
+        attraction = synchronised_saturation(
+            force_assigned_slot(x, targets, cfg.gains.k_a2), cfg.s_max
+        )
+        f2 = attraction + repulsion
+        force = np.where((self.phase == 2)[..., None, None], f2, f1)
+        return velocity_command(force, leader_velocity, cfg.s_max)
+
+    def _ready(self, x: Array, leader: Array, f1: Array) -> np.ndarray:
+        """Gathered (every agent within λ of the leader) and settled (Phase-1 forces small)."""
+        dist = np.linalg.norm(x - leader[..., None, :], axis=-1).max(axis=-1)
+        settled = (
+            np.linalg.norm(f1, axis=-1).max(axis=-1) < self.config.settle_ratio * self.config.s_max
+        )
+        return (dist < self.lam) & settled
+
+
+METHODS: dict[str, type[FormationController]] = {cls.name: cls for cls in (Mapf, Fpf, MapfAssigned)}
+
+
+def make_controller(
+    method: str, formation: Formation, config: ControlConfig
+) -> FormationController:
+    """The controller called ``method`` (one of :data:`METHODS`)."""
+    try:
+        cls = METHODS[method]
+    except KeyError:
+        raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}") from None
+    return cls(formation, config)

@@ -1,0 +1,212 @@
+"""Obstacles and their nearest boundary points.
+
+Eqs. 21–23 and 29–34 integrate a Dirac delta along each obstacle's edge; the integral
+picks out the boundary point ``s`` nearest to the evaluated position (NOTES item 8),
+so each shape only has to give that point and the outward normal there. Any shape may
+move with a constant velocity: its geometry is evaluated at time ``t``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from swarmctl.control.tasks import Array
+
+
+@dataclass(frozen=True)
+class Obstacle:
+    """Base class: a shape translated by ``velocity · t``."""
+
+    velocity: Array | None = field(default=None, kw_only=True)
+
+    def offset(self, t: float, d: int) -> Array:
+        if self.velocity is None:
+            return np.zeros(d)
+        return np.asarray(self.velocity, dtype=float)[:d] * t
+
+    def signed_distance(self, p: Array, t: float = 0.0) -> Array:
+        """Distance to the boundary, negative inside; shape ``p.shape[:-1]``."""
+        s, _ = self.nearest_boundary_point(p, t)
+        dist = np.linalg.norm(p - s, axis=-1)
+        return np.where(self.contains(p, t), -dist, dist)
+
+    def nearest_boundary_point(self, p: Array, t: float = 0.0) -> tuple[Array, Array]:
+        """``(s, n)``: the boundary point nearest to ``p`` and the outward unit normal there."""
+        raise NotImplementedError
+
+    def contains(self, p: Array, t: float = 0.0) -> Array:
+        raise NotImplementedError
+
+
+def _unit(v: Array, fallback: Array) -> Array:
+    norm = np.linalg.norm(v, axis=-1, keepdims=True)
+    return np.where(norm > 1e-12, v / np.maximum(norm, 1e-12), fallback)
+
+
+@dataclass(frozen=True)
+class Ball(Obstacle):
+    """A circle in 2D, a sphere in 3D."""
+
+    center: Array
+    radius: float
+
+    def _center(self, t: float, d: int) -> Array:
+        return np.asarray(self.center, dtype=float)[:d] + self.offset(t, d)
+
+    def nearest_boundary_point(self, p: Array, t: float = 0.0) -> tuple[Array, Array]:
+        c = self._center(t, p.shape[-1])
+        fallback = np.zeros(p.shape[-1])
+        fallback[0] = 1.0
+        n = _unit(p - c, fallback)
+        return c + self.radius * n, n
+
+    def contains(self, p: Array, t: float = 0.0) -> Array:
+        c = self._center(t, p.shape[-1])
+        return np.linalg.norm(p - c, axis=-1) < self.radius
+
+
+@dataclass(frozen=True)
+class Box(Obstacle):
+    """An axis-aligned box (a rectangle in 2D)."""
+
+    lower: Array
+    upper: Array
+
+    def _bounds(self, t: float, d: int) -> tuple[Array, Array]:
+        off = self.offset(t, d)
+        return np.asarray(self.lower, float)[:d] + off, np.asarray(self.upper, float)[:d] + off
+
+    def contains(self, p: Array, t: float = 0.0) -> Array:
+        lo, hi = self._bounds(t, p.shape[-1])
+        return np.all((p > lo) & (p < hi), axis=-1)
+
+    def nearest_boundary_point(self, p: Array, t: float = 0.0) -> tuple[Array, Array]:
+        lo, hi = self._bounds(t, p.shape[-1])
+        outside = np.clip(p, lo, hi)
+        # Inside, the nearest boundary point lies on the nearest face.
+        to_lo, to_hi = p - lo, hi - p
+        face_dist = np.concatenate([to_lo, to_hi], axis=-1)
+        face = face_dist.argmin(axis=-1)
+        d = p.shape[-1]
+        axis = face % d
+        inside_pt = p.copy()
+        face_value = np.where(face < d, lo[axis], hi[axis])
+        np.put_along_axis(inside_pt, axis[..., None], face_value[..., None], axis=-1)
+        inside_n = np.zeros_like(p)
+        np.put_along_axis(inside_n, axis[..., None], np.where(face < d, -1.0, 1.0)[..., None], -1)
+        inside = self.contains(p, t)[..., None]
+        s = np.where(inside, inside_pt, outside)
+        n = np.where(inside, inside_n, _unit(p - outside, inside_n))
+        return s, n
+
+
+@dataclass(frozen=True)
+class Polygon(Obstacle):
+    """A convex polygon in the horizontal plane; in 3D a vertical prism from ``z_min`` to ``z_max``.
+
+    Vertices are in either winding order. Positions are ``(x, y)`` or ``(x, y, z)``
+    with z up; the product's local frame puts altitude on the third axis.
+    """
+
+    vertices: Array
+    z_min: float = -np.inf
+    z_max: float = np.inf
+
+    def __post_init__(self) -> None:
+        v = np.asarray(self.vertices, dtype=float)
+        area2 = np.sum(v[:, 0] * np.roll(v[:, 1], -1) - np.roll(v[:, 0], -1) * v[:, 1])
+        if area2 < 0:  # make the winding counter-clockwise so outward normals point right
+            v = v[::-1]
+        object.__setattr__(self, "vertices", v)
+
+    def _edges(self, t: float) -> tuple[Array, Array, Array]:
+        a = self.vertices + self.offset(t, 2)
+        b = np.roll(a, -1, axis=0)
+        edge = b - a
+        normal = np.stack([edge[:, 1], -edge[:, 0]], axis=-1)
+        normal /= np.linalg.norm(normal, axis=-1, keepdims=True)
+        return a, edge, normal
+
+    def _planar(self, p: Array, t: float) -> tuple[Array, Array, Array, Array]:
+        """Nearest point on the outline, its normal, signed distance to the outline, inside."""
+        a, edge, normal = self._edges(t)
+        xy = p[..., None, :2]
+        u = np.clip(np.einsum("...ki,ki->...k", xy - a, edge) / np.sum(edge * edge, axis=-1), 0, 1)
+        pts = a + u[..., None] * edge
+        dist = np.linalg.norm(xy - pts, axis=-1)
+        k = dist.argmin(axis=-1)
+        s = np.take_along_axis(pts, k[..., None, None], axis=-2)[..., 0, :]
+        side = np.einsum("...ki,ki->...k", xy - a, normal)
+        inside = np.all(side < 0, axis=-1)
+        n_out = _unit(p[..., :2] - s, normal[k])
+        n = np.where(inside[..., None], normal[k], n_out)
+        dmin = np.take_along_axis(dist, k[..., None], axis=-1)[..., 0]
+        return s, n, dmin, inside
+
+    def contains(self, p: Array, t: float = 0.0) -> Array:
+        _, _, _, inside = self._planar(p, t)
+        if p.shape[-1] == 3:
+            inside = inside & (p[..., 2] > self.z_min) & (p[..., 2] < self.z_max)
+        return inside
+
+    def nearest_boundary_point(self, p: Array, t: float = 0.0) -> tuple[Array, Array]:
+        s2, n2, _, inside2 = self._planar(p, t)
+        if p.shape[-1] == 2:
+            return s2, n2
+        # The prism's surface is its wall (outline × [z_min, z_max]) and two caps; the
+        # nearest surface point is the nearest of the three faces' nearest points.
+        z = p[..., 2]
+        xy_in_cap = np.where(inside2[..., None], p[..., :2], s2)
+        candidates = [np.concatenate([s2, np.clip(z, self.z_min, self.z_max)[..., None]], -1)]
+        normals = [np.concatenate([n2, np.zeros_like(z)[..., None]], -1)]
+        for cap_z, sign in ((self.z_max, 1.0), (self.z_min, -1.0)):
+            if np.isfinite(cap_z):
+                candidates.append(
+                    np.concatenate([xy_in_cap, np.full_like(z, cap_z)[..., None]], -1)
+                )
+                cap_n = np.zeros_like(p)
+                cap_n[..., 2] = sign
+                normals.append(cap_n)
+        pts = np.stack(candidates, axis=-2)
+        dist = np.linalg.norm(p[..., None, :] - pts, axis=-1)
+        k = dist.argmin(axis=-1)[..., None, None]
+        s = np.take_along_axis(pts, k, axis=-2)[..., 0, :]
+        face_n = np.take_along_axis(np.stack(normals, axis=-2), k, axis=-2)[..., 0, :]
+        n = np.where(self.contains(p, t)[..., None], face_n, _unit(p - s, face_n))
+        return s, n
+
+
+def obstacle_force(
+    p: Array,
+    obstacles: list[Obstacle],
+    t: float,
+    k_c: float,
+    rho0: float,
+    s0: float,
+    lam: float,
+    psi_floor: float = 1e-3,
+) -> Array:
+    """F^c, eqs. 32–34, evaluated at the modified leader (NOTES item 8).
+
+    ``k_c (1/Ψ² - 1/ρ0²) n`` for ``Ψ = |p - s| - s0 - λ < ρ0``, summed over obstacles:
+    the clearance left once the formation's radius λ and the safety margin s0 are
+    taken off. The ``-1/ρ0²`` term makes the force vanish continuously at ρ0.
+    """
+    total = np.zeros_like(p, dtype=float)
+    for obs in obstacles:
+        sd = obs.signed_distance(p, t)
+        _, n = obs.nearest_boundary_point(p, t)
+        psi = np.maximum(sd - s0 - lam, psi_floor)
+        mag = np.where(psi < rho0, k_c * (1.0 / psi**2 - 1.0 / rho0**2), 0.0)
+        total = total + mag[..., None] * n
+    return total
+
+
+def inside_any(p: Array, obstacles: list[Obstacle], t: float) -> Array:
+    """Whether each position lies inside any obstacle; shape ``p.shape[:-1]``."""
+    hit = np.zeros(p.shape[:-1], dtype=bool)
+    for obs in obstacles:
+        hit |= obs.contains(p, t)
+    return hit

@@ -1,0 +1,52 @@
+"""The switch from Phase 1 to Phase 2 (eqs. 15–17, NOTES item 6).
+
+Eq. 15 and the pseudo-code disagree and neither literal reading works (one never
+switches, the other switches at t = 0). The reading we use: switch once
+
+* σ, the standard deviation of the nearest-neighbour distances (eqs. 16–17), is
+  below σ0 (or σ/d̄ below σ0 in the scale-free form),
+* the agents' centroid is within ε·λ of the modified leader, and
+* the mean distance to the modified leader, d̄_r, is below λ;
+
+and latch: a swarm in Phase 2 never returns to Phase 1.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from swarmctl.control.neighbours import nearest_neighbour_distance
+from swarmctl.control.tasks import Array
+
+
+def nearest_neighbour_spread(x: Array) -> tuple[Array, Array]:
+    """``(σ, d̄)``, eqs. 16–17: spread and mean of the nearest-neighbour distances."""
+    d = nearest_neighbour_distance(x)
+    dbar = d.mean(axis=-1)
+    sigma = np.sqrt(((d - dbar[..., None]) ** 2).mean(axis=-1))
+    return sigma, dbar
+
+
+def mean_leader_distance(x: Array, leader: Array) -> Array:
+    """d̄_r: mean distance from the agents to the (modified) leader."""
+    return np.linalg.norm(x - leader[..., None, :], axis=-1).mean(axis=-1)
+
+
+@dataclass(frozen=True)
+class SwitchRule:
+    """Thresholds of the switch. ``relative`` compares σ/d̄ with σ0 (scale-free)."""
+
+    sigma0: float
+    eps: float
+    lam: float
+    relative: bool = False
+
+    def ready(self, x: Array, leader: Array) -> Array:
+        """Whether each swarm (batch entry) may enter Phase 2 now."""
+        sigma, dbar = nearest_neighbour_spread(x)
+        spread = sigma / np.maximum(dbar, 1e-12) if self.relative else sigma
+        centred = np.linalg.norm(x.mean(axis=-2) - leader, axis=-1) < self.eps * self.lam
+        gathered = mean_leader_distance(x, leader) < self.lam
+        return (spread < self.sigma0) & centred & gathered

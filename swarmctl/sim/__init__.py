@@ -1,0 +1,1 @@
+"""The offline simulator: the paper's LTI plant integrated with a fixed step."""

@@ -1,0 +1,233 @@
+"""Fixed-step integration of a batch of swarms.
+
+One call integrates ``B`` independent swarms (Monte Carlo trials) with the same
+scenario: every array carries the batch as its first axis, swarms that are done are
+dropped from the batch as the run goes, and a single swarm can record its full history
+for plots and CSV.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from swarmctl.control.command import lti_control
+from swarmctl.control.leader import ModifiedLeader
+from swarmctl.control.methods import make_controller
+from swarmctl.control.metrics import (
+    formation_reached,
+    formation_status,
+    min_separation,
+    slots_uniquely_held,
+)
+from swarmctl.control.obstacles import inside_any
+from swarmctl.control.tasks import Array
+from swarmctl.sim.scenario import Scenario
+
+#: How often (in steps) finished swarms are dropped from the batch.
+COMPACT_EVERY = 50
+
+STALL_GAIN = 0.01
+
+FAILURE_MODES = ("obstacle entry", "leader deadlock", "never switched", "shared slot", "stalled")
+
+
+@dataclass
+class History:
+    """Per-step record of one swarm (row k is time ``t[k]``)."""
+
+    t: list[float] = field(default_factory=list)
+    x: list[Array] = field(default_factory=list)
+    v: list[Array] = field(default_factory=list)
+    leader: list[Array] = field(default_factory=list)
+    nominal: list[Array] = field(default_factory=list)
+    phase: list[int] = field(default_factory=list)
+    errors: list[Array] = field(default_factory=list)
+
+    def arrays(self) -> dict[str, Array]:
+        return {k: np.asarray(v) for k, v in self.__dict__.items()}
+
+
+@dataclass
+class Outcome:
+    """What happened to each swarm of a batch (arrays over the batch)."""
+
+    method: str
+    converged: np.ndarray
+    converge_time: Array
+    switch_time: Array
+    end_time: Array
+    final_errors: Array
+    min_separation: Array
+    obstacle_entry: np.ndarray
+    deadlocked: np.ndarray
+    failure: list[str]
+    final_positions: Array
+    history: History | None = None
+
+    @property
+    def success(self) -> np.ndarray:
+        """Converged to the formation without ever entering an obstacle."""
+        return self.converged & ~self.obstacle_entry
+
+
+def run(
+    scenario: Scenario,
+    starts: Array,
+    method: str | None = None,
+    record: bool = False,
+    on_step: Callable[[int, int], None] | None = None,
+    stop_stalled: bool = True,
+) -> Outcome:
+    """Integrate every swarm in ``starts`` (``(B, n, d)``) until done or the horizon.
+
+    A swarm is done once it has reached the formation and its leader has finished its
+    trajectory (at once for a still leader), or once it has stalled (see the stall rule
+    below; ``stop_stalled=False`` runs every failure to the horizon instead).
+    ``on_step(done, total)`` reports progress.
+    """
+    method = method or scenario.method
+    sc = scenario
+    B, n, d = starts.shape
+    formation = sc.formation
+    ctrl = make_controller(method, formation, sc.control)
+    ctrl.reset((B,))
+    leader = ModifiedLeader(sc.trajectory, sc.obstacles, sc.leader, ctrl.lam, (B,))
+    F, G, F_hat, G_pinv = sc.plant.F, sc.plant.G, sc.plant.F_hat, sc.plant.G_pinv
+    eps = sc.tolerance
+    finish = sc.trajectory.duration
+
+    idx = np.arange(B)  # batch index of each active swarm
+    x = starts.astype(float).copy()
+    release = np.zeros(B) if sc.leader_start == "start" else np.full(B, np.inf)
+    converge_time = np.full(B, np.nan)
+    switch_time = np.full(B, np.nan)
+    end_time = np.full(B, np.nan)
+    final_errors = np.full((B, n), np.nan)
+    final_positions = np.full((B, n, d), np.nan)
+    final_leader = np.full((B, d), np.nan)
+    min_sep = min_separation(x) if n > 1 else np.full(B, np.inf)
+    entered = inside_any(x, sc.obstacles, 0.0).any(axis=-1)
+    deadlocked = np.zeros(B, dtype=bool)
+    final_phase = np.ones(B, dtype=np.int8)
+    history = History() if record else None
+    # Stall rule: a Phase-2 swarm whose formation error fell by less than STALL_GAIN
+    # over a formation-crossing time λ/S_max is stuck at (or creeping towards) an
+    # equilibrium that is not the formation; it is ended early as a failure.
+    stall_window = max(1, round(ctrl.lam / sc.control.s_max / sc.dt))
+    checkpoint_error = np.full(B, np.inf)
+    stalled = np.zeros(B, dtype=bool)
+
+    steps = round(sc.horizon / sc.dt)
+    done_count = 0
+    for k in range(steps):
+        t = k * sc.dt
+        released = release[idx] <= t
+        tau = t - release[idx]
+        xr = leader.position.copy()
+        vr = leader.step(tau, t, sc.dt, released)
+        v = ctrl.velocity(x, xr, vr, t)
+        u = lti_control(v, F_hat, G_pinv)
+        x = x + (F + u @ G.T) * sc.dt
+        t1 = t + sc.dt
+
+        slots = formation.slots(leader.position)
+        errors, reached = formation_status(x, slots, eps)
+        newly = reached & np.isnan(converge_time[idx])
+        converge_time[idx[newly]] = t1
+        release[idx[newly & (release[idx] == np.inf)]] = t1
+        switched = (ctrl.phase == 2) & np.isnan(switch_time[idx])
+        switch_time[idx[switched]] = t if method != "fpf" else 0.0
+        if n > 1:
+            min_sep[idx] = np.minimum(min_sep[idx], min_separation(x))
+        if sc.obstacles:
+            entered[idx] |= inside_any(x, sc.obstacles, t1).any(axis=-1)
+        if history is not None:
+            history.t.append(t1)
+            history.x.append(x[0].copy())
+            history.v.append(v[0].copy())
+            history.leader.append(leader.position[0].copy())
+            history.nominal.append(leader.nominal(np.maximum(t1 - release[0], 0.0)))
+            history.phase.append(int(ctrl.phase[0]))
+            history.errors.append(errors[0].copy())
+
+        trajectory_over = (t1 - release[idx] >= finish) & (
+            np.linalg.norm(leader.velocity, axis=-1) < 1e-3 * sc.control.s_max
+        )
+        done = reached & ~np.isnan(converge_time[idx]) & trajectory_over
+        if stop_stalled and k % stall_window == stall_window - 1:
+            err = np.where(ctrl.phase == 2, errors.sum(axis=-1), np.inf)
+            stalled[idx] = ~reached & (err > (1 - STALL_GAIN) * checkpoint_error[idx])
+            checkpoint_error[idx] = err
+        done |= stalled[idx]
+        last = k == steps - 1
+        if (k % COMPACT_EVERY == 0 and done.any()) or last:
+            out = done | last
+            ids = idx[out]
+            end_time[ids] = t1
+            final_errors[ids] = errors[out]
+            final_positions[ids] = x[out]
+            final_leader[ids] = leader.position[out]
+            deadlocked[ids] = leader.deadlocked[out]
+            final_phase[ids] = ctrl.phase[out]
+            keep = ~out
+            idx, x = idx[keep], x[keep]
+            ctrl.keep(keep)
+            leader.keep(keep)
+            done_count += int(out.sum())
+            if on_step is not None:
+                on_step(done_count, B)
+            if idx.size == 0:
+                break
+
+    converged = ~np.isnan(converge_time)
+    # A swarm that reached the formation but lost it again has not converged.
+    final_slots = formation.slots(final_leader)
+    converged &= formation_reached(final_positions, final_slots, eps)
+    failure = _classify(
+        converged, entered, deadlocked, final_phase, final_positions, final_slots, method
+    )
+    return Outcome(
+        method=method,
+        converged=converged,
+        converge_time=np.where(converged, converge_time, np.nan),
+        switch_time=switch_time,
+        end_time=end_time,
+        final_errors=final_errors,
+        min_separation=min_sep,
+        obstacle_entry=entered,
+        deadlocked=deadlocked,
+        failure=failure,
+        final_positions=final_positions,
+        history=history,
+    )
+
+
+def _classify(
+    converged: np.ndarray,
+    entered: np.ndarray,
+    deadlocked: np.ndarray,
+    final_phase: np.ndarray,
+    final_positions: Array,
+    final_slots: Array,
+    method: str,
+) -> list[str]:
+    """Name why each swarm failed (``""`` for a success)."""
+    unique = slots_uniquely_held(final_positions, final_slots)
+    out = []
+    for b in range(converged.size):
+        if entered[b]:
+            out.append("obstacle entry")
+        elif converged[b]:
+            out.append("")
+        elif deadlocked[b]:
+            out.append("leader deadlock")
+        elif method != "fpf" and final_phase[b] == 1:
+            out.append("never switched")
+        elif not unique[b]:
+            out.append("shared slot")
+        else:
+            out.append("stalled")
+    return out
