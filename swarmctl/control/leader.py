@@ -92,8 +92,8 @@ class LeaderParams:
     s0: float = 0.5
     k_t: float = 0.5
     speed_cap: float = 0.09
-    #: The leader counts as deadlocked once it has been this slow (a fraction of the
-    #: nominal speed) for ``deadlock_time`` while the nominal trajectory moves.
+    #: The leader counts as deadlocked once it has been this slow (a fraction of its
+    #: speed cap) for ``deadlock_time`` while more than λ from the nominal centre.
     deadlock_ratio: float = 0.05
     deadlock_time: float = 10.0
 
@@ -138,9 +138,10 @@ class ModifiedLeader:
         nominal_v = self.trajectory.velocity_at(tau) * np.asarray(released)[..., None]
         f_c = obstacle_force(self.position, self.obstacles, t, p.k_c, p.rho0, p.s0, self.lam)
         v = saturate(nominal_v + f_c - p.k_t * (self.position - self.nominal(tau)), p.speed_cap)
-        nominal_speed = np.linalg.norm(nominal_v, axis=-1)
-        slow = (nominal_speed > 0) & (np.linalg.norm(v, axis=-1) < p.deadlock_ratio * nominal_speed)
-        self._slow_for = np.where(slow, self._slow_for + dt, 0.0)
+        # Deadlock: the leader has (nearly) stopped while far from where it should be.
+        lagging = np.linalg.norm(self.position - self.nominal(tau), axis=-1) > self.lam
+        slow = np.linalg.norm(v, axis=-1) < p.deadlock_ratio * p.speed_cap
+        self._slow_for = np.where(slow & lagging, self._slow_for + dt, 0.0)
         self.deadlocked = self.deadlocked | (self._slow_for >= p.deadlock_time)
         self.velocity = v
         self.position = self.position + v * dt

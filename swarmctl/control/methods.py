@@ -74,7 +74,9 @@ class ControlConfig:
     # mapf-assigned only:
     ring_ratio: float = 0.5
     repulsion_range_ratio: float = 0.5
-    settle_ratio: float = 0.25
+    #: Also wait for the Phase-1 forces to fall below this fraction of S_max before the
+    #: switch; None switches as soon as the swarm is gathered (faster, measured).
+    settle_ratio: float | None = None
     renew_period: float | None = None
     renew_gain: float = 0.02
 
@@ -264,12 +266,16 @@ class MapfAssigned(FormationController):
         return velocity_command(force, leader_velocity, cfg.s_max)
 
     def _ready(self, x: Array, leader: Array, f1: Array) -> np.ndarray:
-        """Gathered (every agent within λ of the leader) and settled (Phase-1 forces small)."""
-        dist = np.linalg.norm(x - leader[..., None, :], axis=-1).max(axis=-1)
-        settled = (
-            np.linalg.norm(f1, axis=-1).max(axis=-1) < self.config.settle_ratio * self.config.s_max
-        )
-        return (dist < self.lam) & settled
+        """Gathered: every agent within λ of the leader (and settled, if configured).
+
+        The paper's σ test asks for an even spread so that nearest-slot descent works;
+        with an assignment the spread does not matter, only that the agents arrived.
+        """
+        gathered = np.linalg.norm(x - leader[..., None, :], axis=-1).max(axis=-1) < self.lam
+        ratio = self.config.settle_ratio
+        if ratio is None:
+            return gathered
+        return gathered & (np.linalg.norm(f1, axis=-1).max(axis=-1) < ratio * self.config.s_max)
 
 
 METHODS: dict[str, type[FormationController]] = {cls.name: cls for cls in (Mapf, Fpf, MapfAssigned)}

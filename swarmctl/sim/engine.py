@@ -69,8 +69,8 @@ class Outcome:
 
     @property
     def success(self) -> np.ndarray:
-        """Converged to the formation without ever entering an obstacle."""
-        return self.converged & ~self.obstacle_entry
+        """Converged to the formation, leader not deadlocked, no obstacle ever entered."""
+        return self.converged & ~self.obstacle_entry & ~self.deadlocked
 
 
 def run(
@@ -80,13 +80,15 @@ def run(
     record: bool = False,
     on_step: Callable[[int, int], None] | None = None,
     stop_stalled: bool = True,
+    settle: float = 0.0,
 ) -> Outcome:
     """Integrate every swarm in ``starts`` (``(B, n, d)``) until done or the horizon.
 
     A swarm is done once it has reached the formation and its leader has finished its
     trajectory (at once for a still leader), or once it has stalled (see the stall rule
     below; ``stop_stalled=False`` runs every failure to the horizon instead).
-    ``on_step(done, total)`` reports progress.
+    ``settle`` keeps a finished swarm flying that much longer, so that the record shows
+    it holding the formation. ``on_step(done, total)`` reports progress.
     """
     method = method or scenario.method
     sc = scenario
@@ -119,6 +121,7 @@ def run(
     stall_window = max(1, round(ctrl.lam / sc.control.s_max / sc.dt))
     checkpoint_error = np.full(B, np.inf)
     stalled = np.zeros(B, dtype=bool)
+    finished_at = np.full(B, np.nan)
 
     steps = round(sc.horizon / sc.dt)
     done_count = 0
@@ -139,7 +142,7 @@ def run(
         converge_time[idx[newly]] = t1
         release[idx[newly & (release[idx] == np.inf)]] = t1
         switched = (ctrl.phase == 2) & np.isnan(switch_time[idx])
-        switch_time[idx[switched]] = t if method != "fpf" else 0.0
+        switch_time[idx[switched]] = t
         if n > 1:
             min_sep[idx] = np.minimum(min_sep[idx], min_separation(x))
         if sc.obstacles:
@@ -156,12 +159,14 @@ def run(
         trajectory_over = (t1 - release[idx] >= finish) & (
             np.linalg.norm(leader.velocity, axis=-1) < 1e-3 * sc.control.s_max
         )
-        done = reached & ~np.isnan(converge_time[idx]) & trajectory_over
+        finished = reached & ~np.isnan(converge_time[idx]) & trajectory_over
+        finished_at[idx[finished & np.isnan(finished_at[idx])]] = t1
+        done = t1 >= finished_at[idx] + settle
         if stop_stalled and k % stall_window == stall_window - 1:
             err = np.where(ctrl.phase == 2, errors.sum(axis=-1), np.inf)
             stalled[idx] = ~reached & (err > (1 - STALL_GAIN) * checkpoint_error[idx])
             checkpoint_error[idx] = err
-        done |= stalled[idx]
+        done |= stalled[idx] | leader.deadlocked
         last = k == steps - 1
         if (k % COMPACT_EVERY == 0 and done.any()) or last:
             out = done | last
@@ -220,10 +225,10 @@ def _classify(
     for b in range(converged.size):
         if entered[b]:
             out.append("obstacle entry")
-        elif converged[b]:
-            out.append("")
         elif deadlocked[b]:
             out.append("leader deadlock")
+        elif converged[b]:
+            out.append("")
         elif method != "fpf" and final_phase[b] == 1:
             out.append("never switched")
         elif not unique[b]:

@@ -1,0 +1,32 @@
+# The paper's section-4 setup, verbatim (abstract units), read as in NOTES.md:
+# four LTI agents (eq. 37) form a 4 × 4 square from random starts.
+name: paper-rect4
+description: MAPF formation generation, Ma'arif et al. section 4 (rectangle of four)
+units: paper
+formation:
+  offsets: [[-2, -2], [-2, 2], [2, -2], [2, 2]]
+method: mapf
+gains:
+  k_a1: 0.99        # (3)
+  k_r1: 2.97        # (4) 6 λ² k_a1 with the paper's λ = √2/2
+  k_a2: 0.99        # (5)
+  k_r2: 2.30        # (6) k_a2 / 0.43
+  k_g: 0.99         # FPF (model) global attraction (NOTES item 9)
+switch:
+  sigma0: 0.01      # not given by the paper; NOTES item 6
+  # lambda: defaults to max |Δ_j| = 2√2 (NOTES item 5)
+limits:
+  s_max: 0.1        # (7)
+tolerance: 0.059    # (8)
+plant:              # (1), eq. 37
+  F: [2, 4]
+  G: [[2, 0], [0, 2]]
+leader:
+  start: [0, 0]     # the paper's formation centre stays still
+start:
+  box: {lower: [-10, -10], upper: [10, 10]}
+  min_separation: 1.0
+sim:
+  dt: 0.05
+  horizon: 400
+  seed: 7

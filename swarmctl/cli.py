@@ -1,0 +1,205 @@
+"""The ``swarmctl`` command line."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from swarmctl.control.methods import METHODS
+from swarmctl.mission import MissionError, load_mission
+from swarmctl.mission.schema import Mission
+
+EXIT_FAILED = 1
+EXIT_BAD_INPUT = 2
+
+
+def _load(path: str) -> Mission:
+    return load_mission(path)
+
+
+def _out_dir(arg: str | None, mission: Mission) -> Path:
+    return Path(arg) if arg else Path("runs") / mission.name
+
+
+def cmd_validate(args: argparse.Namespace) -> int:
+    status = 0
+    for path in args.missions:
+        try:
+            m = _load(path)
+        except MissionError as exc:
+            print(exc, file=sys.stderr)
+            status = EXIT_BAD_INPUT
+            continue
+        f = m.formation.build()
+        print(f"{path}: ok ({m.name}: {f.n} agents, {f.dim}D, method {m.method})")
+    return status
+
+
+def _fmt(value: float | None, digits: int = 2) -> str:
+    return "—" if value is None or not np.isfinite(value) else f"{value:.{digits}f}"
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    from swarmctl.sim.engine import run
+    from swarmctl.sim.records import write_csv
+    from swarmctl.sim.scenario import scenario_from_mission
+    from swarmctl.sim.starts import random_starts
+
+    mission = _load(args.mission)
+    sc = scenario_from_mission(mission, args.method)
+    seed = mission.sim.seed if args.seed is None else args.seed
+    if sc.start_positions is not None:
+        starts = sc.start_positions[None]
+        start_text = "positions from the mission"
+    else:
+        starts = random_starts(sc.start_box, 1, sc.formation.n, np.random.default_rng(seed))
+        start_text = f"random in the start box, seed {seed}"
+    # Fly on for half a formation-crossing time after converging, to show the hold.
+    settle = 0.5 * sc.formation.covering_radius / sc.control.s_max
+    out = run(sc, starts, record=True, settle=settle)
+    unit = "s" if mission.units == "si" else "time units"
+    ok = bool(out.success[0])
+    print(f"mission         {mission.name} ({sc.method}, {sc.formation.n} agents, {sc.dim}D)")
+    print(f"start           {start_text}")
+    switch = "— (no Phase 1)" if sc.method == "fpf" else f"{_fmt(out.switch_time[0])} {unit}"
+    print(f"switch time     {switch}")
+    if ok:
+        print(f"converged       {_fmt(out.converge_time[0])} {unit} (tolerance {sc.tolerance})")
+        print(f"run ended       {_fmt(out.end_time[0])} {unit} (leader trajectory flown)")
+    else:
+        print(f"NOT converged   {out.failure[0]} (run ended at {_fmt(out.end_time[0])} {unit})")
+    print("final errors    " + " ".join(_fmt(e, 4) for e in out.final_errors[0]))
+    print(f"min separation  {_fmt(out.min_separation[0], 3)}")
+    if sc.obstacles:
+        print(f"obstacle entry  {'YES' if out.obstacle_entry[0] else 'none'}")
+
+    outdir = _out_dir(args.out, mission)
+    written = [write_csv(out.history, outdir / "run.csv")]
+    if not args.no_plots:
+        written += _plots(out, sc, outdir, args.gif)
+    print("wrote           " + ", ".join(str(p) for p in written))
+    return 0 if ok else EXIT_FAILED
+
+
+def _plots(out, sc, outdir: Path, gif: bool) -> list[Path]:
+    try:
+        from swarmctl import plots
+    except ImportError as exc:  # matplotlib is an optional extra
+        print(f"plots skipped: {exc} (pip install 'swarmctl[plots]')", file=sys.stderr)
+        return []
+    hist = out.history.arrays()
+    switch = out.switch_time[0] if np.isfinite(out.switch_time[0]) else None
+    title = f"{sc.method}"
+    paths = [
+        plots.plot_trajectories(
+            hist, sc.formation, sc.obstacles, switch, outdir / "trajectories.png", title
+        ),
+        plots.plot_errors(hist, switch, sc.tolerance, outdir / "errors.png", title),
+    ]
+    if gif:
+        paths.append(plots.animate(hist, sc.formation, sc.obstacles, outdir / "run.gif"))
+    return paths
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from swarmctl.sim.scenario import scenario_from_mission
+    from swarmctl.sim.study import compare
+
+    mission = _load(args.mission)
+    sc = scenario_from_mission(mission)
+    seed = mission.sim.seed if args.seed is None else args.seed
+    methods = args.methods or list(METHODS)
+    with Progress(
+        TextColumn("{task.description:>14}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        transient=False,
+        disable=args.quiet,
+    ) as bar:
+        tasks = {m: bar.add_task(m, total=args.trials) for m in methods}
+        report = compare(
+            sc,
+            args.trials,
+            seed,
+            methods,
+            on_progress=lambda m, done, total: bar.update(tasks[m], completed=done),
+        )
+    report["mission"] = str(args.mission)
+    report["command"] = " ".join(["swarmctl", *sys.argv[1:]]) if sys.argv else ""
+    unit = "s" if mission.units == "si" else "t.u."
+    print(
+        f"{args.trials} trials, seed {seed}, horizon {sc.horizon} {unit}, tolerance {sc.tolerance}"
+    )
+    print(f"{'method':<15}{'success':>9}{'median':>9}{'p95':>9}{'min sep':>9}  failure modes")
+    for m, r in report["methods"].items():
+        modes = ", ".join(f"{k} {v}" for k, v in r["failure_modes"].items()) or "—"
+        print(
+            f"{m:<15}{100 * r['success_rate']:>8.1f}%{_fmt(r['converge_time_median'], 1):>9}"
+            f"{_fmt(r['converge_time_p95'], 1):>9}{_fmt(r['min_separation_min'], 3):>9}  {modes}"
+        )
+    outdir = _out_dir(args.out, mission)
+    outdir.mkdir(parents=True, exist_ok=True)
+    json_path = outdir / "compare.json"
+    json_path.write_text(json.dumps(report, indent=1))
+    written = [json_path]
+    if not args.no_plots:
+        try:
+            from swarmctl import plots
+
+            written.append(
+                plots.plot_compare(report["methods"], outdir / "compare.png", mission.name)
+            )
+        except ImportError as exc:
+            print(f"plot skipped: {exc}", file=sys.stderr)
+    print("wrote " + ", ".join(str(p) for p in written))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="swarmctl", description="MAPF swarm formation control")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    v = sub.add_parser("validate", help="check mission files and report every problem")
+    v.add_argument("missions", nargs="+", metavar="MISSION")
+    v.set_defaults(func=cmd_validate)
+
+    s = sub.add_parser("simulate", help="simulate one run offline and plot it")
+    s.add_argument("--mission", required=True)
+    s.add_argument("--method", choices=list(METHODS))
+    s.add_argument("--seed", type=int, help="seed for a random start (default: the mission's)")
+    s.add_argument("--out", help="output folder (default: runs/<mission name>)")
+    s.add_argument("--gif", action="store_true", help="also write an animated GIF")
+    s.add_argument("--no-plots", action="store_true")
+    s.set_defaults(func=cmd_simulate)
+
+    c = sub.add_parser("compare", help="Monte Carlo of all methods on the same random starts")
+    c.add_argument("--mission", required=True)
+    c.add_argument("--trials", type=int, default=1000)
+    c.add_argument("--seed", type=int)
+    c.add_argument("--methods", nargs="+", choices=list(METHODS))
+    c.add_argument("--out")
+    c.add_argument("--no-plots", action="store_true")
+    c.add_argument("--quiet", action="store_true", help="no progress bar")
+    c.set_defaults(func=cmd_compare)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except MissionError as exc:
+        print(exc, file=sys.stderr)
+        return EXIT_BAD_INPUT
+
+
+if __name__ == "__main__":
+    sys.exit(main())
