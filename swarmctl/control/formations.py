@@ -96,16 +96,22 @@ def cube(per_side: int, spacing: float) -> Formation:
 
 
 def sphere(n: int, radius: float) -> Formation:
-    """``n`` nearly even points on a sphere (Fibonacci lattice)."""
+    """``n`` nearly even points on a sphere (Fibonacci lattice).
+
+    The raw lattice's mean is not zero, and re-centring (eq. 2) would pull the points
+    off the sphere; alternately re-centring and projecting back converges to points
+    that are both centred and on the sphere.
+    """
     k = np.arange(n) + 0.5
     polar = np.arccos(1 - 2 * k / n)
     azimuth = np.pi * (1 + 5**0.5) * k
-    return Formation(
-        radius
-        * np.column_stack(
-            [np.cos(azimuth) * np.sin(polar), np.sin(azimuth) * np.sin(polar), np.cos(polar)]
-        )
+    p = np.column_stack(
+        [np.cos(azimuth) * np.sin(polar), np.sin(azimuth) * np.sin(polar), np.cos(polar)]
     )
+    for _ in range(200):
+        p -= p.mean(axis=0)
+        p /= np.linalg.norm(p, axis=1, keepdims=True)
+    return Formation(radius * p)
 
 
 SHAPES = {

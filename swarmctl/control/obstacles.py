@@ -114,6 +114,11 @@ class Polygon(Obstacle):
     z_min: float = -np.inf
     z_max: float = np.inf
 
+    def _z_range(self, t: float) -> tuple[float, float]:
+        """The prism's height range at time t (it moves with the velocity's z part)."""
+        dz = self.offset(t, 3)[2] if self.velocity is not None and len(self.velocity) > 2 else 0.0
+        return self.z_min + dz, self.z_max + dz
+
     def __post_init__(self) -> None:
         v = np.asarray(self.vertices, dtype=float)
         area2 = np.sum(v[:, 0] * np.roll(v[:, 1], -1) - np.roll(v[:, 0], -1) * v[:, 1])
@@ -148,7 +153,8 @@ class Polygon(Obstacle):
     def contains(self, p: Array, t: float = 0.0) -> Array:
         _, _, _, inside = self._planar(p, t)
         if p.shape[-1] == 3:
-            inside = inside & (p[..., 2] > self.z_min) & (p[..., 2] < self.z_max)
+            z_min, z_max = self._z_range(t)
+            inside = inside & (p[..., 2] > z_min) & (p[..., 2] < z_max)
         return inside
 
     def nearest_boundary_point(self, p: Array, t: float = 0.0) -> tuple[Array, Array]:
@@ -158,10 +164,11 @@ class Polygon(Obstacle):
         # The prism's surface is its wall (outline × [z_min, z_max]) and two caps; the
         # nearest surface point is the nearest of the three faces' nearest points.
         z = p[..., 2]
+        z_min, z_max = self._z_range(t)
         xy_in_cap = np.where(inside2[..., None], p[..., :2], s2)
-        candidates = [np.concatenate([s2, np.clip(z, self.z_min, self.z_max)[..., None]], -1)]
+        candidates = [np.concatenate([s2, np.clip(z, z_min, z_max)[..., None]], -1)]
         normals = [np.concatenate([n2, np.zeros_like(z)[..., None]], -1)]
-        for cap_z, sign in ((self.z_max, 1.0), (self.z_min, -1.0)):
+        for cap_z, sign in ((z_max, 1.0), (z_min, -1.0)):
             if np.isfinite(cap_z):
                 candidates.append(
                     np.concatenate([xy_in_cap, np.full_like(z, cap_z)[..., None]], -1)
