@@ -163,6 +163,15 @@ def cmd_compare(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_sitl(args: argparse.Namespace) -> int:
+    import asyncio
+
+    from sitl.cli import config_from_args, serve
+
+    asyncio.run(serve(config_from_args(args), args.loss, args.latency, args.jitter))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="swarmctl", description="MAPF swarm formation control")
     sub = p.add_subparsers(dest="command", required=True)
@@ -189,6 +198,12 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--no-plots", action="store_true")
     c.add_argument("--quiet", action="store_true", help="no progress bar")
     c.set_defaults(func=cmd_compare)
+
+    from sitl.cli import add_arguments
+
+    t = sub.add_parser("sitl", help="run the bundled SITL stand-in (simulated PX4/ArduPilot swarm)")
+    add_arguments(t)
+    t.set_defaults(func=cmd_sitl)
     return p
 
 

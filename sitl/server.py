@@ -1,0 +1,416 @@
+"""The SITL stand-in: N vehicles in one asyncio process over real UDP MAVLink 2.
+
+One ticker per job serves every vehicle (physics, autopilot logic, telemetry), which
+costs about a third of the CPU of one task per vehicle.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import random
+from collections.abc import Iterable
+
+import numpy as np
+import pymap3d
+from pymavlink.dialects.v20 import common as mavlink
+
+from sitl import telemetry as tm
+from sitl.autopilots import ACCEPTED, AUTOPILOTS, UNSUPPORTED, ArduCopter
+from sitl.config import SitlConfig
+from sitl.fleet import Fleet
+from sitl.link import Address, Link
+from sitl.vehicle import Vehicle
+
+M = mavlink
+#: Wall-clock period of the tickers at most this often (substeps catch up at speedups).
+MIN_WALL_PERIOD = 0.005
+
+
+def grid_homes(cfg: SitlConfig, rng: np.random.Generator) -> np.ndarray:
+    """Homes on a square grid ``spacing`` apart around the geodetic home, as ArduPilot's swarm launcher."""
+    side = math.ceil(math.sqrt(cfg.count))
+    k = np.arange(cfg.count)
+    north = (k // side) * cfg.spacing
+    east = (k % side) * cfg.spacing
+    north = north + rng.normal(0, cfg.home_noise, cfg.count) if cfg.home_noise else north
+    east = east + rng.normal(0, cfg.home_noise, cfg.count) if cfg.home_noise else east
+    lat, lon, alt = pymap3d.ned2geodetic(north, east, np.zeros(cfg.count), *cfg.home)
+    return np.column_stack([lat, lon, alt])
+
+
+class Sitl:
+    """Start with ``async with Sitl(cfg) as sitl:`` (or ``await start()`` / ``await stop()``)."""
+
+    def __init__(self, config: SitlConfig) -> None:
+        self.cfg = config
+        self.autopilot = AUTOPILOTS[config.autopilot]()
+        self.fleet = Fleet(config.count, config.dynamics)
+        rng = np.random.default_rng(config.seed)
+        self.rng = random.Random(config.seed)
+        self.homes = grid_homes(config, rng)
+        defaults = self._default_intervals()
+        self.vehicles = [
+            Vehicle(
+                i,
+                config.sysid(i),
+                self.autopilot,
+                self.fleet,
+                self.homes[i],
+                config.ready_after,
+                defaults,
+            )
+            for i in range(config.count)
+        ]
+        self.by_sysid = {v.sysid: v for v in self.vehicles}
+        if len(self.by_sysid) != config.count:
+            raise ValueError("system ids must be unique")
+        self.links: list[Link] = []
+        self.links_of: dict[int, list[Link]] = {v.sysid: [] for v in self.vehicles}
+        self.geo = tm.Geodetic(self.homes)
+        self.sim_time = 0.0
+        self.next_due = np.zeros((config.count, len(tm.STREAMED)))
+        self._tasks: list[asyncio.Task] = []
+        self._wall0 = 0.0
+        self._next_logic = 0.0
+        self.steps = 0
+
+    def _default_intervals(self) -> dict[int, float]:
+        """Streams a fresh link gets: PX4 streams by itself; ArduCopter waits to be asked."""
+        off = math.inf
+        rate = 1.0 / self.cfg.position_rate
+        if isinstance(self.autopilot, ArduCopter):
+            intervals = {m: off for m in tm.STREAMED}
+            intervals[M.MAVLINK_MSG_ID_HEARTBEAT] = 1.0
+            return intervals
+        return {
+            M.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
+            M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: rate,
+            M.MAVLINK_MSG_ID_LOCAL_POSITION_NED: rate,
+            M.MAVLINK_MSG_ID_ATTITUDE: rate,
+            M.MAVLINK_MSG_ID_SYS_STATUS: 1.0,
+            M.MAVLINK_MSG_ID_GPS_RAW_INT: 1.0,
+            M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 1.0,
+            M.MAVLINK_MSG_ID_HOME_POSITION: 2.0,
+            M.MAVLINK_MSG_ID_BATTERY_STATUS: 2.0,
+        }
+
+    # --- lifecycle ---------------------------------------------------------------------
+    async def __aenter__(self) -> Sitl:
+        await self.start()
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.stop()
+
+    async def start(self) -> None:
+        loop = asyncio.get_running_loop()
+        await self._open_links(loop)
+        self._wall0 = loop.time()
+        self._tasks = [
+            asyncio.create_task(self._physics_ticker(), name="sitl-physics"),
+            asyncio.create_task(self._telemetry_ticker(), name="sitl-telemetry"),
+        ]
+
+    async def stop(self) -> None:
+        for task in self._tasks:
+            task.cancel()
+        for task in self._tasks:
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+        for link in self.links:
+            if link.transport is not None:
+                link.transport.close()
+        self._tasks = []
+
+    async def _open(
+        self,
+        loop: asyncio.AbstractEventLoop,
+        name: str,
+        bind: int,
+        remote: Address | None,
+        sysids: Iterable[int],
+    ) -> Link:
+        link = Link(name, (self.cfg.host, bind), remote, self._on_message, self.cfg.signing_key)
+        await loop.create_datagram_endpoint(lambda: link, local_addr=(self.cfg.host, bind))
+        link.bind = link.transport.get_extra_info("sockname")[:2]
+        self.links.append(link)
+        for s in sysids:
+            self.links_of[s].append(link)
+        return link
+
+    async def _open_links(self, loop: asyncio.AbstractEventLoop) -> None:
+        cfg, host = self.cfg, self.cfg.host
+        if cfg.layout == "shared":
+            await self._open(
+                loop, "shared", cfg.shared_bind, (host, cfg.shared_port), self.by_sysid
+            )
+            return
+        for i, v in enumerate(self.vehicles):
+            if cfg.autopilot == "px4":
+                api_bind = cfg.api_bind + i if cfg.api_bind else 0
+                gcs_bind = cfg.gcs_bind + i if cfg.gcs_bind else 0
+                await self._open(loop, f"api{i}", api_bind, (host, cfg.api_port + i), [v.sysid])
+                if cfg.gcs_port:
+                    await self._open(loop, f"gcs{i}", gcs_bind, (host, cfg.gcs_port), [v.sysid])
+            else:
+                port = cfg.ardupilot_port + cfg.ardupilot_step * i
+                await self._open(loop, f"serial0-{i}", 0, (host, port), [v.sysid])
+
+    # --- time ---------------------------------------------------------------------------
+    def _wall_period(self, rate: float) -> float:
+        return max(MIN_WALL_PERIOD, 1.0 / (rate * self.cfg.speedup))
+
+    def _target_time(self, loop: asyncio.AbstractEventLoop) -> float:
+        return (loop.time() - self._wall0) * self.cfg.speedup
+
+    async def _physics_ticker(self) -> None:
+        loop = asyncio.get_running_loop()
+        dt = 1.0 / self.cfg.physics_rate
+        period = self._wall_period(self.cfg.physics_rate)
+        logic_dt = 1.0 / self.cfg.logic_rate
+        while True:
+            target = self._target_time(loop)
+            while self.sim_time + dt <= target:
+                self.step(dt)
+                if self.sim_time >= self._next_logic:
+                    self._next_logic = self.sim_time + logic_dt
+                    for v in self.vehicles:
+                        v.periodic(self.sim_time)
+            await asyncio.sleep(period)
+
+    def step(self, dt: float) -> None:
+        """One physics step of the whole fleet (public so tests can run it without I/O)."""
+        f = self.fleet
+        v_sp = f.setpoints(self.sim_time, self.autopilot.velocity_target_timeout)
+        for v in self.vehicles:
+            if v.faults.failure == "falls" and not f.falling[v.index] and f.in_air[v.index]:
+                f.falling[v.index] = True
+        touched = f.step(v_sp, dt)
+        self.sim_time += dt
+        self.steps += 1
+        for i in touched:
+            self.vehicles[i].on_touchdown(self.sim_time)
+
+    # --- telemetry ------------------------------------------------------------------------
+    async def _telemetry_ticker(self) -> None:
+        period = self._wall_period(2 * self.cfg.position_rate)
+        while True:
+            self.send_due_telemetry()
+            await asyncio.sleep(period)
+
+    def send_due_telemetry(self) -> None:
+        t = self.sim_time
+        intervals = np.array([[v.intervals[m] for m in tm.STREAMED] for v in self.vehicles])
+        due = (self.next_due <= t) & np.isfinite(intervals)
+        for v in self.vehicles:
+            if v.pending:
+                out, v.pending = v.pending, []
+                for m in out:
+                    self.send(v, m)
+        if not due.any():
+            return
+        self.next_due = np.where(due, np.maximum(self.next_due + intervals, t), self.next_due)
+        noise = self._gps_noise()
+        lla = self.geo.update(self.fleet, t, noise)
+        for i, k in zip(*np.nonzero(due), strict=True):
+            v = self.vehicles[i]
+            msg = self._build(v, tm.STREAMED[k], t, lla)
+            if msg is not None:
+                self.send(v, msg)
+
+    def _gps_noise(self) -> np.ndarray:
+        sig = np.array([v.faults.gps_noise for v in self.vehicles])
+        if not sig.any():
+            return np.zeros((self.fleet.n, 3))
+        return np.random.default_rng(self.steps).normal(size=(self.fleet.n, 3)) * sig[:, None]
+
+    def _build(
+        self, v: Vehicle, msg_id: int, t: float, lla: np.ndarray
+    ) -> mavlink.MAVLink_message | None:
+        ms = int(t * 1000)
+        i, f = v.index, self.fleet
+        fix = v.gps_fix(t)
+        if msg_id == M.MAVLINK_MSG_ID_HEARTBEAT:
+            return v.heartbeat()
+        if msg_id == M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
+            return tm.global_position(i, f, lla, ms, fix, float(self.homes[i, 2]))
+        if msg_id == M.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
+            return tm.local_position(i, f, ms) if fix else None
+        if msg_id == M.MAVLINK_MSG_ID_ATTITUDE:
+            return tm.attitude(i, f, ms)
+        if msg_id == M.MAVLINK_MSG_ID_SYS_STATUS:
+            return tm.sys_status(fix, v.ready(t), float(f.battery[i]))
+        if msg_id == M.MAVLINK_MSG_ID_GPS_RAW_INT:
+            return tm.gps_raw(lla, i, f, int(t * 1e6), fix)
+        if msg_id == M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
+            return tm.extended_sys_state(v.landed_state())
+        if msg_id == M.MAVLINK_MSG_ID_HOME_POSITION:
+            return tm.home_position(self.homes[i]) if v.ready(t) else None
+        if msg_id == M.MAVLINK_MSG_ID_BATTERY_STATUS:
+            return tm.battery_status(float(f.battery[i]))
+        if msg_id == M.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
+            return tm.autopilot_version(v.sysid, self.autopilot.name)
+        return None
+
+    def send(self, v: Vehicle, msg: mavlink.MAVLink_message) -> None:
+        """Send one message of vehicle ``v`` on each of its links, through its faults."""
+        fa = v.faults
+        t = self.sim_time
+        if fa.link_down(t):
+            return
+        for link in self.links_of[v.sysid]:
+            if fa.drops(self.rng):
+                link.counters.dropped_by_faults += 1
+                continue
+            buf = link.pack(v.sysid, msg)
+            copies = fa.copies(self.rng)
+            delay = fa.delay(self.rng) / self.cfg.speedup if fa.active else 0.0
+            for _ in range(copies):
+                if delay > 0:
+                    asyncio.get_running_loop().call_later(delay, link.send_bytes, buf)
+                else:
+                    link.send_bytes(buf)
+
+    # --- receiving -------------------------------------------------------------------------
+    def _on_message(self, link: Link, m: mavlink.MAVLink_message, addr: Address) -> None:
+        target = getattr(m, "target_system", 0)
+        served = [s for s in self.by_sysid if link in self.links_of[s]]
+        if target == 0:
+            recipients = [self.by_sysid[s] for s in served]
+        elif target in served:
+            recipients = [self.by_sysid[target]]
+        else:
+            link.counters.not_for_us += 1
+            return
+        for v in recipients:
+            fa = v.faults
+            if fa.link_down(self.sim_time) or fa.drops(self.rng):
+                link.counters.dropped_by_faults += 1
+                continue
+            if fa.latency or fa.jitter:
+                delay = fa.delay(self.rng) / self.cfg.speedup
+                asyncio.get_running_loop().call_later(delay, self.handle, v, m)
+            else:
+                self.handle(v, m)
+
+    def handle(self, v: Vehicle, m: mavlink.MAVLink_message) -> None:
+        """Act on one message addressed to vehicle ``v``."""
+        t = self.sim_time
+        kind = m.get_type()
+        if kind == "HEARTBEAT":
+            if m.type == M.MAV_TYPE_GCS or m.get_srcComponent() == M.MAV_COMP_ID_MISSIONPLANNER:
+                v.last_gcs_heartbeat = t
+                v.gcs_failsafe_fired = False
+        elif kind == "SET_POSITION_TARGET_LOCAL_NED":
+            v.on_local_target(m, t)
+        elif kind == "SET_POSITION_TARGET_GLOBAL_INT":
+            v.on_global_target(m, t)
+        elif kind in ("COMMAND_LONG", "COMMAND_INT"):
+            self._command(v, m, t)
+        elif kind == "PARAM_REQUEST_LIST":
+            for k, name in enumerate(v.param_names()):
+                self.send(v, v.param_value(name, k))
+        elif kind == "PARAM_REQUEST_READ":
+            name = m.param_id if m.param_index < 0 else _nth(v.param_names(), m.param_index)
+            if name in v.params:
+                self.send(v, v.param_value(name, v.param_names().index(name)))
+        elif kind == "PARAM_SET":
+            name = m.param_id
+            if name in v.params:
+                v.params[name] = float(m.param_value)
+                self.send(v, v.param_value(name, v.param_names().index(name)))
+        elif kind == "REQUEST_DATA_STREAM":
+            for msg_id in tm.DATA_STREAMS.get(m.req_stream_id, []):
+                on = m.start_stop and m.req_message_rate > 0
+                v.intervals[msg_id] = 1.0 / m.req_message_rate if on else math.inf
+                self.next_due[v.index, tm.COLUMN[msg_id]] = t
+        elif kind == "MISSION_REQUEST_LIST":
+            self.send(
+                v,
+                M.MAVLink_mission_count_message(
+                    m.get_srcSystem(), m.get_srcComponent(), 0, getattr(m, "mission_type", 0)
+                ),
+            )
+        elif kind == "TIMESYNC":
+            if m.tc1 == 0:
+                self.send(v, M.MAVLink_timesync_message(int(t * 1e9), m.ts1))
+        elif kind == "PING" and m.target_system == 0:
+            self.send(
+                v,
+                M.MAVLink_ping_message(
+                    int(t * 1e6), m.seq, m.get_srcSystem(), m.get_srcComponent()
+                ),
+            )
+
+    def _command(self, v: Vehicle, m: mavlink.MAVLink_message, t: float) -> None:
+        v.counters["commands"] += 1
+        cmd = m.command
+        p = [m.param1, m.param2, m.param3, m.param4]
+        _p5, _p6, p7 = (
+            (m.param5, m.param6, m.param7) if m.get_type() == "COMMAND_LONG" else (m.x, m.y, m.z)
+        )
+        after: mavlink.MAVLink_message | None = None
+        if cmd == M.MAV_CMD_COMPONENT_ARM_DISARM:
+            result = v._cmd_arm(p[0], p[1], t)
+        elif cmd == M.MAV_CMD_DO_SET_MODE:
+            result = v._cmd_set_mode(p[0], p[1], p[2], t)
+        elif cmd == M.MAV_CMD_NAV_TAKEOFF:
+            result = v._cmd_takeoff(p7, t)
+        elif cmd == M.MAV_CMD_NAV_LAND:
+            result = v._cmd_land(t)
+        elif cmd == M.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+            result = v._cmd_rtl(t)
+        elif cmd == M.MAV_CMD_SET_MESSAGE_INTERVAL:
+            result = self._set_interval(v, int(p[0]), p[1], t)
+        elif cmd == M.MAV_CMD_REQUEST_MESSAGE:
+            after = self._build(v, int(p[0]), t, self.geo.update(self.fleet, t, self._gps_noise()))
+            result = ACCEPTED if after is not None else UNSUPPORTED
+        elif cmd == M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+            after = self._build(v, M.MAVLINK_MSG_ID_AUTOPILOT_VERSION, t, self.geo.lla)
+            result = ACCEPTED
+        else:
+            result = UNSUPPORTED
+        self.send(
+            v,
+            M.MAVLink_command_ack_message(
+                cmd, result, 0, 0, m.get_srcSystem(), m.get_srcComponent()
+            ),
+        )
+        if after is not None:
+            self.send(v, after)
+
+    def _set_interval(self, v: Vehicle, msg_id: int, interval_us: float, t: float) -> int:
+        if msg_id not in tm.COLUMN:
+            return UNSUPPORTED
+        if interval_us < 0:
+            v.intervals[msg_id] = math.inf
+        elif interval_us == 0:
+            v.intervals[msg_id] = v.default_intervals[msg_id]
+        else:
+            v.intervals[msg_id] = interval_us / 1e6
+        self.next_due[v.index, tm.COLUMN[msg_id]] = t
+        return ACCEPTED
+
+    # --- introspection (tests, benchmarks) -----------------------------------------------
+    def counters(self) -> dict[str, int]:
+        total: dict[str, int] = {}
+        for link in self.links:
+            for k, val in link.counters.__dict__.items():
+                total[k] = total.get(k, 0) + val
+        return total
+
+    def ports(self) -> list[dict]:
+        """Where each vehicle listens and sends: ``[{sysid, links: [(bind, remote)]}]``."""
+        return [
+            {
+                "sysid": v.sysid,
+                "links": [(link.bind, link.remote) for link in self.links_of[v.sysid]],
+            }
+            for v in self.vehicles
+        ]
+
+
+def _nth(names: list[str], k: int) -> str | None:
+    return names[k] if 0 <= k < len(names) else None
