@@ -1,0 +1,127 @@
+"""``swarmctl sitl`` and ``python -m sitl`` as a user starts them: a real process on real UDP."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from pymavlink.dialects.v20 import common as mavlink
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _free_udp_ports(n: int) -> int:
+    """A base port with ``n`` consecutive free UDP ports on 127.0.0.1."""
+    for _ in range(50):
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.bind(("127.0.0.1", 0))
+            base = s.getsockname()[1]
+        if base + n >= 65535:
+            continue
+        socks = []
+        try:
+            for k in range(n):
+                t = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(t)
+                t.bind(("127.0.0.1", base + k))
+            return base
+        except OSError:
+            continue
+        finally:
+            for t in socks:
+                t.close()
+    raise RuntimeError("no free port range")
+
+
+def _heartbeats(sock: socket.socket, seconds: float) -> dict[int, mavlink.MAVLink_message]:
+    parser = mavlink.MAVLink(None)
+    parser.robust_parsing = True
+    seen: dict[int, mavlink.MAVLink_message] = {}
+    end = time.monotonic() + seconds
+    sock.settimeout(0.2)
+    while time.monotonic() < end:
+        try:
+            data, _ = sock.recvfrom(4096)
+        except TimeoutError:
+            continue
+        for m in parser.parse_buffer(data) or []:
+            if m.get_type() == "HEARTBEAT":
+                seen[m.get_srcSystem()] = m
+    return seen
+
+
+def _run(args: list[str], shared_port: int) -> tuple[dict, str, int]:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.bind(("127.0.0.1", shared_port))
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        proc = subprocess.Popen(
+            [sys.executable, *args],
+            cwd=ROOT,
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        try:
+            seen = _heartbeats(sock, 8.0)
+        finally:
+            proc.send_signal(signal.SIGTERM)
+            out, err = proc.communicate(timeout=20)
+    return seen, out + err, proc.returncode
+
+
+def test_swarmctl_sitl_shared_link_px4() -> None:
+    port = _free_udp_ports(1)
+    seen, out, rc = _run(
+        [
+            "-m",
+            "swarmctl",
+            "sitl",
+            "--count",
+            "3",
+            "--layout",
+            "shared",
+            "--shared-port",
+            str(port),
+            "--speedup",
+            "4",
+        ],
+        port,
+    )
+    assert rc == 0, out
+    assert sorted(seen) == [1, 2, 3], out
+    assert all(m.autopilot == mavlink.MAV_AUTOPILOT_PX4 for m in seen.values())
+    assert "SITL: 3 px4 vehicles" in out and "stopping" in out
+
+
+def test_python_m_sitl_ardupilot_ports() -> None:
+    port = _free_udp_ports(1)
+    # ArduPilot convention: vehicle i sends to base + 10 i; vehicle 1 (i = 0) hits our port.
+    seen, out, rc = _run(
+        [
+            "-m",
+            "sitl",
+            "--count",
+            "2",
+            "--autopilot",
+            "ardupilot",
+            "--ardupilot-port",
+            str(port),
+            "--sysid-base",
+            "7",
+            "--speedup",
+            "4",
+        ],
+        port,
+    )
+    assert rc == 0, out
+    assert list(seen) == [7], out
+    hb = seen[7]
+    assert hb.autopilot == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
+    assert hb.base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+    assert f"-> 127.0.0.1:{port + 10}" in out  # the second vehicle's port
