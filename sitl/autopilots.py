@@ -8,6 +8,7 @@ lives in :mod:`sitl.vehicle`.
 from __future__ import annotations
 
 import math
+import struct
 from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import common as mavlink
@@ -31,6 +32,14 @@ FORCE_MAGIC = 21196
 
 REAL32 = mavlink.MAV_PARAM_TYPE_REAL32
 INT32 = mavlink.MAV_PARAM_TYPE_INT32
+_INT_TYPES = {
+    mavlink.MAV_PARAM_TYPE_UINT8: "B",
+    mavlink.MAV_PARAM_TYPE_INT8: "b",
+    mavlink.MAV_PARAM_TYPE_UINT16: "H",
+    mavlink.MAV_PARAM_TYPE_INT16: "h",
+    mavlink.MAV_PARAM_TYPE_UINT32: "I",
+    mavlink.MAV_PARAM_TYPE_INT32: "i",
+}
 
 
 @dataclass(frozen=True)
@@ -67,13 +76,45 @@ class Autopilot:
         raise NotImplementedError
 
     def disarm_delay(self, params: dict[str, float]) -> float:
+        """Seconds armed on the ground without taking off before auto-disarm (inf: never)."""
         raise NotImplementedError
+
+    def land_disarm_delay(self, params: dict[str, float]) -> float:
+        """Seconds on the ground after a landing before auto-disarm (inf: never)."""
+        raise NotImplementedError
+
+    #: COMMAND_ACK result of an arm, disarm or mode request the firmware turns down.
+    refused: int = FAILED
+
+    # --- parameters on the wire -----------------------------------------------------
+    #: PX4 sends integer parameters bytewise (the int's bytes in the float field);
+    #: ArduPilot casts them to float.
+    bytewise_params: bool = False
+
+    def encode_param(self, value: float, param_type: int) -> float:
+        """The PARAM_VALUE/PARAM_SET float that carries ``value`` of ``param_type``."""
+        fmt = _INT_TYPES.get(param_type)
+        if not self.bytewise_params or fmt is None:
+            return float(value)
+        packed = struct.pack("<" + fmt, int(value)).ljust(4, b"\0")
+        return struct.unpack("<f", packed)[0]
+
+    def decode_param(self, wire: float, param_type: int) -> float:
+        """The value a PARAM_SET's float carries for ``param_type``."""
+        fmt = _INT_TYPES.get(param_type)
+        if not self.bytewise_params or fmt is None:
+            return float(wire)
+        raw = struct.pack("<f", wire)[: struct.calcsize(fmt)]
+        return float(struct.unpack("<" + fmt, raw)[0])
 
 
 class Px4(Autopilot):
     name = "px4"
     mav_autopilot = mavlink.MAV_AUTOPILOT_PX4
     external_mode = Mode.OFFBOARD
+    #: Commander answers a denied arm, disarm or mode change with TEMPORARILY_REJECTED.
+    refused = TEMPORARILY_REJECTED
+    bytewise_params = True
     defaults = {
         "MAV_SYS_ID": Param(1, INT32),
         "MIS_TAKEOFF_ALT": Param(2.5),
@@ -113,7 +154,12 @@ class Px4(Autopilot):
         return alt if alt > 0 else None
 
     def disarm_delay(self, params: dict[str, float]) -> float:
-        return params["COM_DISARM_PRFLT"]
+        delay = params["COM_DISARM_PRFLT"]  # <= 0 disables the pre-takeoff disarm
+        return delay if delay > 0 else math.inf
+
+    def land_disarm_delay(self, params: dict[str, float]) -> float:
+        delay = params["COM_DISARM_LAND"]  # after any landing, whatever the mode
+        return delay if delay > 0 else math.inf
 
     def offboard_loss_mode(self, params: dict[str, float]) -> Mode | None:
         """COM_OBL_RC_ACT: what PX4 does when offboard setpoints stop (None: disarm)."""
@@ -139,6 +185,7 @@ class ArduCopter(Autopilot):
         "SYSID_THISMAV": Param(1, INT32),
         "MAV_SYSID": Param(1, INT32),
         "FS_GCS_ENABLE": Param(0, INT32),
+        "SYSID_MYGCS": Param(255, INT32),
         "FS_GCS_TIMEOUT": Param(5.0),
         "DISARM_DELAY": Param(10, INT32),
         "RTL_ALT": Param(1500, INT32),  # centimetres, as ArduCopter has it
@@ -153,6 +200,11 @@ class ArduCopter(Autopilot):
     def mode_from_command(self, p1: float, p2: float, p3: float) -> Mode | None:
         return ARDUCOPTER_MODES.get(int(p2))
 
+    @staticmethod
+    def custom_mode_flag(p1: float) -> bool:
+        """ArduPilot honours DO_SET_MODE only with MAV_MODE_FLAG_CUSTOM_MODE_ENABLED in p1."""
+        return bool(int(p1) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED)
+
     def sysid_param(self) -> str:
         return "SYSID_THISMAV"
 
@@ -162,14 +214,20 @@ class ArduCopter(Autopilot):
         return p7 if p7 > 0 and not math.isnan(p7) else None
 
     def disarm_delay(self, params: dict[str, float]) -> float:
-        return params["DISARM_DELAY"]
+        delay = params["DISARM_DELAY"]  # 0 disables auto-disarm
+        return delay if delay > 0 else math.inf
+
+    def land_disarm_delay(self, params: dict[str, float]) -> float:
+        return 1.0  # LAND/RTL disarm once the land detector (about 1 s) says landed
 
     def gcs_failsafe_mode(self, params: dict[str, float]) -> Mode | None:
-        """FS_GCS_ENABLE: 0 off; 1–3 RTL; 4–5 LAND (ArduCopter 4.x numbering)."""
+        """FS_GCS_ENABLE (ArduCopter 4.x): 0 off, 1 RTL, 2 RTL (continue in AUTO),
+        3 SmartRTL or RTL, 4 SmartRTL or LAND, 5 LAND, 6 DO_LAND_START or RTL,
+        7 BRAKE or LAND. SmartRTL and DO_LAND_START are flown as RTL here."""
         action = int(params["FS_GCS_ENABLE"])
         if action == 0:
             return None
-        return Mode.LAND if action >= 4 else Mode.RTL
+        return {5: Mode.LAND, 7: Mode.BRAKE}.get(action, Mode.RTL)
 
 
 AUTOPILOTS: dict[str, type[Autopilot]] = {"px4": Px4, "ardupilot": ArduCopter}

@@ -5,11 +5,14 @@ Positions are metres in each vehicle's own local NED frame, whose origin is its 
 (eq. 37), ẋ = F + G u, flown by its own inner velocity loop u = G⁺(v_sp − F̂); with
 F̂ = F it realises the setpoint exactly, a mismatch or wind shows up as drift.
 Vertically it follows its climb-rate setpoint. The optional multicopter model adds a
-first-order velocity response with acceleration and speed limits.
+first-order velocity response with acceleration and speed limits. Heading is a state of
+its own (body-frame setpoints are turned by it): it holds, turns to a yaw setpoint or at
+a yaw rate, or (ArduCopter's default WP_YAW_BEHAVIOR) faces the direction of travel.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -37,6 +40,8 @@ class Dynamics:
     multicopter: bool = False
     time_constant: float = 0.3
     max_accel: float = 5.0
+    #: Fastest turn towards a yaw setpoint (rad/s; PX4 MPC_YAWRAUTO_MAX is 45 °/s).
+    max_yaw_rate: float = math.radians(60.0)
 
     def __post_init__(self) -> None:
         self.F = np.asarray(self.F, dtype=float)
@@ -69,6 +74,10 @@ class Fleet:
         self.falling = np.zeros(n, dtype=bool)
         self.battery = np.ones(n)
         self.commanded = np.zeros((n, 3))  # velocity setpoint of the last step
+        self.yaw = np.zeros(n)  # heading (rad, NED: 0 north, π/2 east); homes face north
+        self.yaw_target = np.full(n, np.nan)  # NaN: no yaw setpoint
+        self.yaw_rate = np.zeros(n)  # commanded yaw rate when there is no yaw setpoint
+        self.yaw_to_course = np.zeros(n, dtype=bool)  # face the direction of travel
 
     # --- guidance -------------------------------------------------------------------
     def _position_control(self, target: np.ndarray) -> np.ndarray:
@@ -153,6 +162,7 @@ class Fleet:
             rate[self.falling, 2] = self.vel[self.falling, 2] + GRAVITY * dt
         self.vel = rate
         self.pos = self.pos + rate * dt
+        self._turn(dt)
         self.in_air |= self.pos[:, 2] < -0.05
         touched = self.in_air & (self.pos[:, 2] >= 0.0)
         if touched.any():
@@ -162,3 +172,23 @@ class Fleet:
             self.falling[touched] = False
         self.battery = np.maximum(0.0, self.battery - self.armed * dt / 1800.0)
         return np.flatnonzero(touched)
+
+    def _turn(self, dt: float) -> None:
+        """Yaw of the vehicles in the air: to the yaw setpoint, at the yaw rate, or to the course."""
+        flying = self.in_air & self.armed
+        if not flying.any():
+            return
+        goal = self.yaw_target.copy()
+        speed = np.hypot(self.vel[:, 0], self.vel[:, 1])
+        follow = np.isnan(goal) & self.yaw_to_course & (self.yaw_rate == 0) & (speed > 0.5)
+        if follow.any():
+            goal[follow] = np.arctan2(self.vel[follow, 1], self.vel[follow, 0])
+        limit = self.dyn.max_yaw_rate * dt
+        err = (goal - self.yaw + math.pi) % (2 * math.pi) - math.pi
+        turn = np.where(
+            np.isfinite(goal),
+            np.clip(np.nan_to_num(err), -limit, limit),
+            self.yaw_rate * dt,
+        )
+        yaw = np.where(flying, self.yaw + turn, self.yaw)
+        self.yaw = (yaw + math.pi) % (2 * math.pi) - math.pi

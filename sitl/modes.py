@@ -24,6 +24,7 @@ class Mode(IntEnum):
     ALTCTL = 8
     READY = 9  # PX4 AUTO.READY
     MISSION = 10
+    BRAKE = 11  # ArduCopter BRAKE: stop and hold
 
 
 def px4_custom_mode(main: int, sub: int = 0) -> int:
@@ -67,8 +68,8 @@ ARDUCOPTER_MODES: dict[int, Mode] = {
     5: Mode.HOLD,  # LOITER
     6: Mode.RTL,
     9: Mode.LAND,
-    16: Mode.HOLD,  # POSHOLD
-    17: Mode.HOLD,  # BRAKE
+    16: Mode.POSCTL,  # POSHOLD
+    17: Mode.BRAKE,
 }
 ARDUCOPTER_ENCODE: dict[Mode, int] = {
     Mode.MANUAL: 0,
@@ -78,5 +79,6 @@ ARDUCOPTER_ENCODE: dict[Mode, int] = {
     Mode.HOLD: 5,
     Mode.RTL: 6,
     Mode.LAND: 9,
-    Mode.POSCTL: 16,
+    Mode.POSCTL: 16,  # POSHOLD
+    Mode.BRAKE: 17,
 }

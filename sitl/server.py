@@ -1,7 +1,10 @@
 """The SITL stand-in: N vehicles in one asyncio process over real UDP MAVLink 2.
 
-One ticker per job serves every vehicle (physics, autopilot logic, telemetry), which
-costs about a third of the CPU of one task per vehicle.
+One ticker serves every vehicle: each physics step (simulated time) is followed by the
+telemetry that is due then and, at the logic rate, the autopilot rules, which costs
+about a third of the CPU of one task per vehicle. At a speedup the ticker takes as
+many steps per wake-up as simulated time has advanced, so every message still
+carries its exact simulated time.
 """
 
 from __future__ import annotations
@@ -71,6 +74,9 @@ class Sitl:
         self.geo = tm.Geodetic(self.homes)
         self.sim_time = 0.0
         self.next_due = np.zeros((config.count, len(tm.STREAMED)))
+        self.interval_table = np.array(
+            [[v.intervals[m] for m in tm.STREAMED] for v in self.vehicles]
+        )
         self._tasks: list[asyncio.Task] = []
         self._wall0 = 0.0
         self._next_logic = 0.0
@@ -110,7 +116,6 @@ class Sitl:
         self._wall0 = loop.time()
         self._tasks = [
             asyncio.create_task(self._physics_ticker(), name="sitl-physics"),
-            asyncio.create_task(self._telemetry_ticker(), name="sitl-telemetry"),
         ]
 
     async def stop(self) -> None:
@@ -174,6 +179,7 @@ class Sitl:
             target = self._target_time(loop)
             while self.sim_time + dt <= target:
                 self.step(dt)
+                self.send_due_telemetry()
                 if self.sim_time >= self._next_logic:
                     self._next_logic = self.sim_time + logic_dt
                     for v in self.vehicles:
@@ -194,16 +200,11 @@ class Sitl:
             self.vehicles[i].on_touchdown(self.sim_time)
 
     # --- telemetry ------------------------------------------------------------------------
-    async def _telemetry_ticker(self) -> None:
-        period = self._wall_period(2 * self.cfg.position_rate)
-        while True:
-            self.send_due_telemetry()
-            await asyncio.sleep(period)
-
     def send_due_telemetry(self) -> None:
+        """Send every stream that is due at the current simulated time (and queued one-shots)."""
         t = self.sim_time
-        intervals = np.array([[v.intervals[m] for m in tm.STREAMED] for v in self.vehicles])
-        due = (self.next_due <= t) & np.isfinite(intervals)
+        intervals = self.interval_table
+        due = (self.next_due <= t + 1e-9) & np.isfinite(intervals)
         for v in self.vehicles:
             if v.pending:
                 out, v.pending = v.pending, []
@@ -235,6 +236,8 @@ class Sitl:
         if msg_id == M.MAVLINK_MSG_ID_HEARTBEAT:
             return v.heartbeat()
         if msg_id == M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
+            if not fix and not isinstance(self.autopilot, ArduCopter):
+                return None  # PX4 sends no position before its fix; ArduCopter sends zeros
             return tm.global_position(i, f, lla, ms, fix, float(self.homes[i, 2]))
         if msg_id == M.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
             return tm.local_position(i, f, ms) if fix else None
@@ -300,7 +303,7 @@ class Sitl:
         t = self.sim_time
         kind = m.get_type()
         if kind == "HEARTBEAT":
-            if m.type == M.MAV_TYPE_GCS or m.get_srcComponent() == M.MAV_COMP_ID_MISSIONPLANNER:
+            if self._is_gcs(v, m):
                 v.last_gcs_heartbeat = t
                 v.gcs_failsafe_fired = False
         elif kind == "SET_POSITION_TARGET_LOCAL_NED":
@@ -324,8 +327,7 @@ class Sitl:
         elif kind == "REQUEST_DATA_STREAM":
             for msg_id in tm.DATA_STREAMS.get(m.req_stream_id, []):
                 on = m.start_stop and m.req_message_rate > 0
-                v.intervals[msg_id] = 1.0 / m.req_message_rate if on else math.inf
-                self.next_due[v.index, tm.COLUMN[msg_id]] = t
+                self.set_stream(v, msg_id, 1.0 / m.req_message_rate if on else math.inf)
         elif kind == "MISSION_REQUEST_LIST":
             self.send(
                 v,
@@ -335,7 +337,7 @@ class Sitl:
             )
         elif kind == "TIMESYNC":
             if m.tc1 == 0:
-                self.send(v, M.MAVLink_timesync_message(int(t * 1e9), m.ts1))
+                self.send(v, M.MAVLink_timesync_message(max(1, int(t * 1e9)), m.ts1))
         elif kind == "PING" and m.target_system == 0:
             self.send(
                 v,
@@ -343,6 +345,12 @@ class Sitl:
                     int(t * 1e6), m.seq, m.get_srcSystem(), m.get_srcComponent()
                 ),
             )
+
+    def _is_gcs(self, v: Vehicle, m: mavlink.MAVLink_message) -> bool:
+        """ArduCopter counts only its SYSID_MYGCS as the GCS; PX4 any GCS-type heartbeat."""
+        if isinstance(self.autopilot, ArduCopter):
+            return m.get_srcSystem() == int(v.param("SYSID_MYGCS"))
+        return m.type == M.MAV_TYPE_GCS
 
     def _command(self, v: Vehicle, m: mavlink.MAVLink_message, t: float) -> None:
         v.counters["commands"] += 1
@@ -385,13 +393,20 @@ class Sitl:
         if msg_id not in tm.COLUMN:
             return UNSUPPORTED
         if interval_us < 0:
-            v.intervals[msg_id] = math.inf
+            seconds = math.inf
         elif interval_us == 0:
-            v.intervals[msg_id] = v.default_intervals[msg_id]
+            seconds = v.default_intervals[msg_id]
         else:
-            v.intervals[msg_id] = interval_us / 1e6
-        self.next_due[v.index, tm.COLUMN[msg_id]] = t
+            seconds = interval_us / 1e6
+        self.set_stream(v, msg_id, seconds)
         return ACCEPTED
+
+    def set_stream(self, v: Vehicle, msg_id: int, seconds: float) -> None:
+        """Set one stream's interval (inf: off); the first message goes out at once."""
+        k = tm.COLUMN[msg_id]
+        v.intervals[msg_id] = seconds
+        self.interval_table[v.index, k] = seconds
+        self.next_due[v.index, k] = self.sim_time
 
     # --- introspection (tests, benchmarks) -----------------------------------------------
     def counters(self) -> dict[str, int]:

@@ -86,7 +86,7 @@ def global_position(i: int, fleet: Fleet, lla: np.ndarray, ms: int, fix: bool, h
         return M.MAVLink_global_position_int_message(ms, 0, 0, 0, 0, 0, 0, 0, 0)
     lat, lon, alt = lla[i]
     v = fleet.vel[i]
-    hdg = int(math.degrees(math.atan2(v[1], v[0])) % 360 * 100) if np.hypot(v[0], v[1]) > 0.2 else 0
+    hdg = int(math.degrees(float(fleet.yaw[i])) % 360 * 100)
     return M.MAVLink_global_position_int_message(
         ms,
         int(round(lat * 1e7)),
@@ -107,10 +107,20 @@ def local_position(i: int, fleet: Fleet, ms: int) -> M.MAVLink_message:
 
 def attitude(i: int, fleet: Fleet, ms: int) -> M.MAVLink_message:
     v = fleet.vel[i]
-    yaw = math.atan2(v[1], v[0]) if math.hypot(v[0], v[1]) > 0.2 else 0.0
-    # Small tilt in the direction of travel, as a multicopter flies.
-    pitch, roll = -0.02 * float(v[0]), 0.02 * float(v[1])
-    return M.MAVLink_attitude_message(ms, roll, pitch, yaw, 0.0, 0.0, 0.0)
+    yaw = float(fleet.yaw[i])
+    # Small tilt into the direction of travel (body frame), as a multicopter flies.
+    forward = math.cos(yaw) * v[0] + math.sin(yaw) * v[1]
+    right = -math.sin(yaw) * v[0] + math.cos(yaw) * v[1]
+    pitch, roll = -0.02 * float(forward), 0.02 * float(right)
+    return M.MAVLink_attitude_message(
+        ms,
+        roll,
+        pitch,
+        (yaw + math.pi) % (2 * math.pi) - math.pi,
+        0.0,
+        0.0,
+        float(fleet.yaw_rate[i]),
+    )
 
 
 def sys_status(healthy_gps: bool, ready: bool, battery: float) -> M.MAVLink_message:

@@ -36,6 +36,8 @@ Reply = Callable[[mavlink.MAVLink_message], None]
 # SET_POSITION_TARGET type_mask bits.
 IGNORE_POS = 0b111
 IGNORE_VEL = 0b111 << 3
+IGNORE_YAW = M.POSITION_TARGET_TYPEMASK_YAW_IGNORE
+IGNORE_YAW_RATE = M.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
 
 LANDED = {
     "ground": M.MAV_LANDED_STATE_ON_GROUND,
@@ -64,11 +66,15 @@ class Vehicle:
         self.fleet = fleet
         self.home = home  # lat, lon, alt AMSL
         self.ready_after = ready_after
-        self.params: dict[str, float] = {k: p.value for k, p in autopilot.defaults.items()}
         self.param_types = {k: p.type for k, p in autopilot.defaults.items()}
+        #: Parameter values as PARAM_VALUE and PARAM_SET carry them: PX4 puts integers
+        #: bytewise into the float, ArduPilot casts. Read with param(), write with set_param().
+        self.params: dict[str, float] = {
+            k: autopilot.encode_param(p.value, p.type) for k, p in autopilot.defaults.items()
+        }
         for key in ("MAV_SYS_ID", "SYSID_THISMAV", "MAV_SYSID"):
             if key in self.params:
-                self.params[key] = sysid
+                self.set_param(key, sysid)
         self.faults = Faults()
         self.setpoint_times: deque[float] = deque(maxlen=8)
         self.last_gcs_heartbeat = -math.inf
@@ -79,7 +85,9 @@ class Vehicle:
         self.intervals = dict(default_intervals)  # message id → seconds (inf: off)
         self.pending: list[mavlink.MAVLink_message] = []  # one-shot messages to send
         self.counters = {"commands": 0, "setpoints": 0}
-        self.pending_target: tuple[int, np.ndarray | None, np.ndarray, float] | None = None
+        #: PX4: the last setpoint received outside OFFBOARD, flown when OFFBOARD starts.
+        self.pending_target: tuple | None = None
+        self.fleet.yaw_to_course[index] = isinstance(autopilot, ArduCopter)
 
     # --- state ----------------------------------------------------------------------
     @property
@@ -93,6 +101,8 @@ class Vehicle:
             return
         f.takeoff_alt[i] = 0.0
         f.hold_pos[i] = f.pos[i]
+        f.yaw_target[i] = np.nan  # hold the heading (ArduCopter: face the course)
+        f.yaw_rate[i] = 0.0
         if mode == self.ap.external_mode:
             f.target_kind[i] = TARGET_POSITION
             f.target_pos[i] = f.pos[i]
@@ -115,7 +125,8 @@ class Vehicle:
     def landed_state(self) -> int:
         f, i = self.fleet, self.index
         if not f.in_air[i]:
-            return LANDED["ground"] if f.takeoff_alt[i] == 0 else LANDED["takeoff"]
+            taking_off = self.armed and f.takeoff_alt[i] > 0
+            return LANDED["takeoff"] if taking_off else LANDED["ground"]
         if f.takeoff_alt[i] > 0:
             return LANDED["takeoff"]
         if self.mode == Mode.LAND:
@@ -153,52 +164,58 @@ class Vehicle:
         self.statustext("Disarmed")
 
     def _cmd_arm(self, p1: float, p2: float, t: float) -> int:
-        force = int(p2) == FORCE_MAGIC
-        if p1 >= 0.5:
+        # PX4 answers any refusal with TEMPORARILY_REJECTED, ArduPilot with FAILED.
+        if not math.isfinite(p1) or round(p1) not in (0, 1):
+            return DENIED  # param 1 must say arm (1) or disarm (0)
+        force = math.isfinite(p2) and round(p2) == FORCE_MAGIC
+        refused = self.ap.refused
+        if round(p1) == 1:
             if self.armed:
                 return ACCEPTED
             if not force and not self.ready(t):
                 self.statustext("PreArm: Need Position Estimate", M.MAV_SEVERITY_CRITICAL)
-                return FAILED if isinstance(self.ap, ArduCopter) else TEMPORARILY_REJECTED
+                return refused
             if not force and self.mode in (Mode.LAND, Mode.RTL):
-                return DENIED if isinstance(self.ap, Px4) else FAILED
+                return refused
             if not force and isinstance(self.ap, Px4) and self.mode == Mode.OFFBOARD:
                 # Real PX4 SIH refused arming straight into OFFBOARD on the ground.
                 self.statustext("Arming denied: offboard on the ground", M.MAV_SEVERITY_CRITICAL)
-                return DENIED
+                return refused
             self.arm(t)
             return ACCEPTED
         if not self.armed:
             return ACCEPTED
         if self.fleet.in_air[self.index] and not force:
-            return DENIED
+            self.statustext("Disarming denied: not landed", M.MAV_SEVERITY_CRITICAL)
+            return refused
         self.disarm(t)
         return ACCEPTED
 
     # --- take-off, land, return -------------------------------------------------------
     def _cmd_takeoff(self, p7: float, t: float) -> int:
         f, i = self.fleet, self.index
-        if not self.armed:
-            return DENIED if isinstance(self.ap, Px4) else FAILED
-        if isinstance(self.ap, ArduCopter) and self.mode != Mode.GUIDED:
-            return FAILED  # ArduCopter takes off only in GUIDED
-        if f.in_air[i] and isinstance(self.ap, ArduCopter):
-            return FAILED
-        alt = self.ap.takeoff_altitude(p7, float(self.home[2]), self.params)
+        if isinstance(self.ap, Px4):
+            # PX4 switches to AUTO.TAKEOFF armed or not (it climbs once armed), but
+            # not without a position estimate.
+            if not self.ready(t):
+                return TEMPORARILY_REJECTED
+        elif not self.armed or self.mode != Mode.GUIDED or f.in_air[i]:
+            return FAILED  # ArduCopter takes off only armed, in GUIDED, from the ground
+        alt = self.ap.takeoff_altitude(p7, float(self.home[2]), self.param_values())
         if alt is None:
             return DENIED
-        f.hold_pos[i] = f.pos[i]
-        f.takeoff_alt[i] = alt
         if isinstance(self.ap, Px4):
-            f.mode[i] = int(Mode.TAKEOFF)
+            self.set_mode(Mode.TAKEOFF)
         else:
             f.target_kind[i] = TARGET_POSITION
             f.target_pos[i] = [f.pos[i, 0], f.pos[i, 1], -alt]
+        f.hold_pos[i] = f.pos[i]
+        f.takeoff_alt[i] = alt
         return ACCEPTED
 
     def _cmd_land(self, t: float) -> int:
-        if not self.armed:
-            return DENIED
+        if not self.armed and isinstance(self.ap, Px4):
+            return self.ap.refused  # (ArduCopter switches to LAND on the ground too)
         self.set_mode(Mode.LAND)
         return ACCEPTED
 
@@ -210,13 +227,17 @@ class Vehicle:
 
     def _start_rtl(self) -> None:
         if isinstance(self.ap, Px4):
-            alt = self.params["RTL_RETURN_ALT"]
+            alt = self.param("RTL_RETURN_ALT")
         else:
-            alt = self.params["RTL_ALT"] / 100.0
-        self.fleet.rtl_alt[self.index] = alt
+            alt = self.param("RTL_ALT") / 100.0
+        # Both climb to the return altitude if lower, and return at their altitude if higher.
+        f, i = self.fleet, self.index
+        f.rtl_alt[i] = max(alt, float(-f.pos[i, 2]))
         self.set_mode(Mode.RTL)
 
     def _cmd_set_mode(self, p1: float, p2: float, p3: float, t: float) -> int:
+        if isinstance(self.ap, ArduCopter) and not self.ap.custom_mode_flag(p1):
+            return DENIED  # ArduPilot takes custom modes only
         mode = self.ap.mode_from_command(p1, p2, p3)
         if mode is None:
             return UNSUPPORTED if isinstance(self.ap, Px4) else FAILED
@@ -234,18 +255,22 @@ class Vehicle:
             return self._cmd_takeoff(math.nan, t)
         if mode == Mode.RTL:
             if not self.armed:
-                return DENIED if isinstance(self.ap, Px4) else FAILED
+                return self.ap.refused
             self._start_rtl()
             return ACCEPTED
-        if mode == Mode.LAND and not self.armed:
-            return DENIED if isinstance(self.ap, Px4) else ACCEPTED
+        if mode == Mode.LAND and not self.armed and isinstance(self.ap, Px4):
+            return self.ap.refused  # (ArduCopter switches to LAND on the ground too)
         self.set_mode(mode)
         return ACCEPTED
 
     def setpoints_streaming(self, t: float) -> bool:
-        """At least two setpoints in the last second, the newest under half a second old."""
-        recent = [s for s in self.setpoint_times if t - s <= 1.0]
-        return len(recent) >= 2 and t - recent[-1] <= 0.5
+        """A setpoint newer than half a second: what a stream of more than 2 Hz guarantees.
+
+        Real PX4 (offboardCheck) asks only for a setpoint fresher than COM_OF_LOSS_T; the
+        stricter 0.5 s keeps the documented "> 2 Hz" rule while still accepting MAVSDK's
+        usual ``set_velocity_ned()`` then ``start()`` with one setpoint in between.
+        """
+        return bool(self.setpoint_times) and t - self.setpoint_times[-1] <= 0.5
 
     # --- setpoints ----------------------------------------------------------------------
     def on_local_target(self, m: mavlink.MAVLink_message, t: float) -> None:
@@ -257,7 +282,7 @@ class Vehicle:
         vel = np.array([m.vx, m.vy, m.vz], dtype=float)
         pos = np.array([m.x, m.y, m.z], dtype=float)
         if frame in (M.MAV_FRAME_BODY_NED, M.MAV_FRAME_BODY_OFFSET_NED, M.MAV_FRAME_BODY_FRD):
-            yaw = math.atan2(f.vel[i, 1], f.vel[i, 0]) if np.hypot(*f.vel[i, :2]) > 0.2 else 0.0
+            yaw = float(f.yaw[i])  # body axes turn with the vehicle's heading
             c, s = math.cos(yaw), math.sin(yaw)
             rot = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
             vel = rot @ vel
@@ -268,7 +293,7 @@ class Vehicle:
             pos = f.pos[i] + pos
         elif frame not in (M.MAV_FRAME_LOCAL_NED,):
             return
-        self._take_target(mask, pos, vel, t)
+        self._take_target(mask, pos, vel, t, *_yaw_setpoint(m))
 
     def on_global_target(self, m: mavlink.MAVLink_message, t: float) -> None:
         import pymap3d
@@ -286,16 +311,33 @@ class Vehicle:
                 alt = m.alt + float(self.home[2])
             n, e, d = pymap3d.geodetic2ned(m.lat_int / 1e7, m.lon_int / 1e7, alt, *self.home)
             pos = np.array([n, e, d], dtype=float)
-        self._take_target(m.type_mask, pos, vel, t)
+        self._take_target(m.type_mask, pos, vel, t, *_yaw_setpoint(m))
 
-    def _take_target(self, mask: int, pos: np.ndarray | None, vel: np.ndarray, t: float) -> None:
+    def _take_target(
+        self,
+        mask: int,
+        pos: np.ndarray | None,
+        vel: np.ndarray,
+        t: float,
+        yaw: float = math.nan,
+        yaw_rate: float = math.nan,
+    ) -> None:
+        target = (mask, pos, vel, t, yaw, yaw_rate)
         if self.mode != self.ap.external_mode:
             if isinstance(self.ap, Px4):
-                self.pending_target = (mask, pos, vel, t)  # proves the stream; flown on switch
+                self.pending_target = target  # proves the stream; flown on switch
             return  # ArduCopter ignores targets outside GUIDED
-        self._apply_target(mask, pos, vel, t)
+        self._apply_target(*target)
 
-    def _apply_target(self, mask: int, pos: np.ndarray | None, vel: np.ndarray, t: float) -> None:
+    def _apply_target(
+        self,
+        mask: int,
+        pos: np.ndarray | None,
+        vel: np.ndarray,
+        t: float,
+        yaw: float = math.nan,
+        yaw_rate: float = math.nan,
+    ) -> None:
         f, i = self.fleet, self.index
         if not mask & IGNORE_VEL and mask & IGNORE_POS:
             f.target_kind[i] = TARGET_VELOCITY
@@ -308,6 +350,9 @@ class Vehicle:
         f.target_time[i] = t
         if not self.armed or f.in_air[i]:
             f.takeoff_alt[i] = 0.0
+        # Yaw: a setpoint, else a rate, else hold (ArduCopter: face the direction of travel).
+        f.yaw_target[i] = yaw
+        f.yaw_rate[i] = 0.0 if math.isfinite(yaw) or not math.isfinite(yaw_rate) else yaw_rate
 
     # --- periodic rules (run at the logic rate) ----------------------------------------
     def periodic(self, t: float) -> None:
@@ -324,18 +369,22 @@ class Vehicle:
                 f.target_pos[i] = f.pos[i]
         if not f.in_air[i] and f.takeoff_alt[i] == 0:
             on_ground_for = t - max(self.landed_at, self.armed_at)
-            if self.mode in (Mode.LAND, Mode.RTL) and self.landed_at > self.armed_at:
-                if on_ground_for > self._land_disarm_delay():
-                    self.disarm(t)  # landed: auto-disarm
+            flown = self.landed_at > self.armed_at
+            if flown and (isinstance(self.ap, Px4) or self.mode in (Mode.LAND, Mode.RTL)):
+                # PX4: COM_DISARM_LAND after any landing; ArduCopter: LAND and RTL
+                # disarm on touchdown, other modes after DISARM_DELAY (below).
+                if on_ground_for > self.ap.land_disarm_delay(self.param_values()):
+                    self.statustext("Landing detected: disarming")
+                    self.disarm(t)
                     return
-            elif on_ground_for > self.ap.disarm_delay(self.params):
+            elif on_ground_for > self.ap.disarm_delay(self.param_values()):
                 self.statustext("Disarming: not flown after arming")
                 self.disarm(t)
                 return
         if isinstance(self.ap, Px4) and self.mode == Mode.OFFBOARD:
             last = self.setpoint_times[-1] if self.setpoint_times else -math.inf
-            if t - last > self.params["COM_OF_LOSS_T"]:
-                loss_mode = self.ap.offboard_loss_mode(self.params)
+            if t - last > self.param("COM_OF_LOSS_T"):
+                loss_mode = self.ap.offboard_loss_mode(self.param_values())
                 self.statustext("Failsafe: offboard signal lost", M.MAV_SEVERITY_WARNING)
                 if loss_mode is None:
                     self.disarm(t)
@@ -343,23 +392,42 @@ class Vehicle:
                     self._start_rtl()
                 else:
                     self.set_mode(loss_mode)
-        if isinstance(self.ap, ArduCopter) and f.in_air[i] and not self.gcs_failsafe_fired:
-            fs = self.ap.gcs_failsafe_mode(self.params)
-            if fs is not None and t - self.last_gcs_heartbeat > self.params["FS_GCS_TIMEOUT"]:
+        # ArduCopter's GCS failsafe: only once a GCS has been heard (it never fires for a
+        # vehicle no GCS ever talked to); on the ground it disarms.
+        seen_gcs = self.last_gcs_heartbeat > -math.inf
+        if isinstance(self.ap, ArduCopter) and seen_gcs and not self.gcs_failsafe_fired:
+            fs = self.ap.gcs_failsafe_mode(self.param_values())
+            if fs is not None and t - self.last_gcs_heartbeat > self.param("FS_GCS_TIMEOUT"):
                 self.gcs_failsafe_fired = True
+                if not f.in_air[i]:
+                    self.statustext("GCS Failsafe - Disarming", M.MAV_SEVERITY_WARNING)
+                    self.disarm(t)
+                    return
                 self.statustext("GCS Failsafe", M.MAV_SEVERITY_WARNING)
                 if fs == Mode.RTL:
                     self._start_rtl()
                 else:
-                    self.set_mode(Mode.LAND)
-
-    def _land_disarm_delay(self) -> float:
-        return self.params.get("COM_DISARM_LAND", 1.0)
+                    self.set_mode(fs)
 
     def on_touchdown(self, t: float) -> None:
         self.landed_at = t
+        if self.faults.failure == "falls" and self.armed:
+            # Its motors failed: the impact is a crash, after which the autopilot disarms
+            # (rather than climbing back to its setpoint on motors it does not have).
+            self.statustext("Crash detected: disarming", M.MAV_SEVERITY_CRITICAL)
+            self.disarm(t)
 
     # --- parameters ---------------------------------------------------------------------
+    def param(self, name: str) -> float:
+        """The value of a parameter (decoded from its wire form)."""
+        return self.ap.decode_param(self.params[name], self.param_types[name])
+
+    def set_param(self, name: str, value: float) -> None:
+        self.params[name] = self.ap.encode_param(value, self.param_types[name])
+
+    def param_values(self) -> dict[str, float]:
+        return {name: self.param(name) for name in self.params}
+
     def param_value(self, name: str, index: int) -> mavlink.MAVLink_message:
         return M.MAVLink_param_value_message(
             name.encode(), float(self.params[name]), self.param_types[name], len(self.params), index
@@ -367,3 +435,11 @@ class Vehicle:
 
     def param_names(self) -> list[str]:
         return list(self.params)
+
+
+def _yaw_setpoint(m: mavlink.MAVLink_message) -> tuple[float, float]:
+    """(yaw, yaw rate) of a SET_POSITION_TARGET_*, NaN where the type mask ignores it."""
+    mask = m.type_mask
+    yaw = float(m.yaw) if not mask & IGNORE_YAW else math.nan
+    rate = float(m.yaw_rate) if not mask & IGNORE_YAW_RATE else math.nan
+    return yaw, rate

@@ -103,6 +103,6 @@ def test_shapes_and_3d_missions_build() -> None:
     data["obstacles"] = [{"type": "prism", "vertices": [[0, 0], [2, 0], [2, 2]], "z_min": 0, "z_max": 5}]
     sc = scenario_from_mission(parse_mission(data))
     assert sc.formation.n == 8 and sc.dim == 3
-    with pytest.raises(MissionError, match="plant.F: has 2 components"):
+    with pytest.raises(MissionError, match=r"plant\.F: has 2 components"):
         parse_mission(_edit(formation={"shape": "cube", "per_side": 2, "spacing": 4.0},
                             start={"box": {"lower": [-1, -1, -1], "upper": [1, 1, 1]}}))
