@@ -14,13 +14,18 @@ from __future__ import annotations
 
 import numpy as np
 
-from swarmctl.control.neighbours import IndexPairs, scatter_sum
+from swarmctl.control.neighbours import (
+    TREE_MIN,
+    IndexPairs,
+    SymmetricPairs,
+    nearest_slot_index,
+    scatter_antisymmetric,
+    set_diagonal,
+)
 from swarmctl.control.tasks import (
     Array,
     grad_f_ga,
-    grad_f_la,
     grad_f_lr,
-    grad_f_lr_truncated,
     pair_quadratic_form,
     pair_sum,
     slope_la,
@@ -56,7 +61,8 @@ def force_local_attraction(
         w = slope_la(pair_quadratic_form(x, slots, K))
         return -k_a2 * pair_sum(x, slots, w, K)
     i, j = pairs
-    return -k_a2 * scatter_sum(i, grad_f_la(x[i], slots[j], K), x.shape[0])
+    Ke, q = _sparse_terms(x, slots, i, j, K)
+    return -k_a2 * _scatter(i, slope_la(q) * Ke, x.shape[0])
 
 
 def force_agent_repulsion(
@@ -76,12 +82,37 @@ def force_agent_repulsion(
     if pairs is None:
         q = pair_quadratic_form(x, x, K)
         w = slope_lr(q) if q_cut is None else slope_lr_truncated(q, q_cut)
-        n = x.shape[-2]
-        w[..., np.arange(n), np.arange(n)] = 0.0
+        set_diagonal(w, 0.0)
         return -k_r2 * pair_sum(x, x, w, K)
-    i, j = pairs
-    g = grad_f_lr(x[i], x[j], K) if q_cut is None else grad_f_lr_truncated(x[i], x[j], q_cut, K)
-    return -k_r2 * scatter_sum(i, g, x.shape[0])
+    if isinstance(pairs, SymmetricPairs):
+        i, j = pairs.i, pairs.j
+    else:
+        i, j = pairs
+    Ke, q = _sparse_terms(x, x, i, j, K)
+    w = slope_lr(q) if q_cut is None else slope_lr_truncated(q, q_cut)
+    if isinstance(pairs, SymmetricPairs):
+        return -k_r2 * scatter_antisymmetric(i, j, w * Ke, x.shape[0])
+    return -k_r2 * _scatter(i, w * Ke, x.shape[0])
+
+
+def _sparse_terms(
+    x: Array, sources: Array, i: np.ndarray, j: np.ndarray, K: Array | None
+) -> tuple[Array, Array]:
+    """``(K e, eᵀ K e)`` for ``e = x[i] - sources[j]``, as ``(d, m)`` rows and ``(m,)``."""
+    xt = np.ascontiguousarray(x.T, dtype=np.float64)
+    st = xt if sources is x else np.ascontiguousarray(sources.T, dtype=np.float64)
+    e = np.take(xt, i, axis=1)
+    e -= np.take(st, j, axis=1)
+    Ke = e if K is None else K @ e
+    return Ke, np.einsum("km,km->m", e, Ke)
+
+
+def _scatter(i: np.ndarray, g: Array, n: int) -> Array:
+    """``out[a] = Σ_{i=a} g`` for ``g`` ``(d, m)``; ``(n, d)``."""
+    out = np.empty((n, g.shape[0]))
+    for k, row in enumerate(g):
+        out[:, k] = np.bincount(i, weights=row, minlength=n)
+    return out
 
 
 def force_phase1(
@@ -123,9 +154,11 @@ def force_nearest_slot(x: Array, slots: Array, k_g: float) -> Array:
     Non-smooth on the Voronoi boundaries between slots, which is the discontinuity the
     paper's Figure 1 blames for FPF's abrupt accelerations.
     """
+    if x.ndim == 2 and slots.ndim == 2 and slots.shape[0] > TREE_MIN:
+        # One large swarm: a k-d tree over the slots instead of all (agent, slot) pairs.
+        return -k_g * (x - slots[nearest_slot_index(x, slots)])
     slots = np.broadcast_to(slots, x.shape[:-2] + slots.shape[-2:])
-    diff = x[..., :, None, :] - slots[..., None, :, :]
-    nearest = np.einsum("...i,...i->...", diff, diff).argmin(axis=-1)
+    nearest = pair_quadratic_form(x, slots).argmin(axis=-1)
     target = np.take_along_axis(slots, nearest[..., None], axis=-2)
     return -k_g * (x - target)
 
