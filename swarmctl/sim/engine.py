@@ -161,7 +161,9 @@ def run(
         )
         finished = reached & ~np.isnan(converge_time[idx]) & trajectory_over
         finished_at[idx[finished & np.isnan(finished_at[idx])]] = t1
-        done = t1 >= finished_at[idx] + settle
+        # Leave the batch only while in formation: an agent may drift briefly out of ε on
+        # its way to the equilibrium after the first arrival.
+        done = reached & (t1 >= finished_at[idx] + settle)
         if stop_stalled and k % stall_window == stall_window - 1:
             err = np.where(ctrl.phase == 2, errors.sum(axis=-1), np.inf)
             stalled[idx] = ~reached & (err > (1 - STALL_GAIN) * checkpoint_error[idx])
