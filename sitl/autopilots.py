@@ -133,6 +133,8 @@ class Px4(Autopilot):
         return px4_custom_mode(*PX4_ENCODE[mode])
 
     def mode_from_command(self, p1: float, p2: float, p3: float) -> Mode | None:
+        if not all(math.isfinite(x) for x in (p1, p2, p3)):
+            return None
         if not int(p1) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
             return None
         main, sub = int(p2), int(p3)
@@ -198,6 +200,8 @@ class ArduCopter(Autopilot):
         return ARDUCOPTER_ENCODE[mode]
 
     def mode_from_command(self, p1: float, p2: float, p3: float) -> Mode | None:
+        if not math.isfinite(p2):
+            return None
         return ARDUCOPTER_MODES.get(int(p2))
 
     @staticmethod

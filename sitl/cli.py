@@ -12,6 +12,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from sitl.config import SitlConfig
+from sitl.faults import apply_schedule
 from sitl.fleet import Dynamics
 from sitl.server import Sitl
 
@@ -74,6 +75,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--loss", type=float, default=0.0, help="packet loss on every link (%%)")
     p.add_argument("--latency", type=float, default=0.0, help="one-way latency (ms)")
     p.add_argument("--jitter", type=float, default=0.0, help="latency jitter (ms)")
+    p.add_argument(
+        "--coalesce", action="store_true", help="pack each turn's frames into one datagram"
+    )
+    p.add_argument(
+        "--faults", metavar="FILE", help="JSON or YAML fault schedule (see docs/sitl.md)"
+    )
 
 
 def config_from_args(a: argparse.Namespace) -> SitlConfig:
@@ -107,11 +114,16 @@ def config_from_args(a: argparse.Namespace) -> SitlConfig:
         ready_after=a.ready_after,
         signing_key=key,
         dynamics=dyn,
+        coalesce=a.coalesce,
     )
 
 
 async def serve(
-    cfg: SitlConfig, loss: float = 0.0, latency: float = 0.0, jitter: float = 0.0
+    cfg: SitlConfig,
+    loss: float = 0.0,
+    latency: float = 0.0,
+    jitter: float = 0.0,
+    faults_file: str | None = None,
 ) -> None:
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
@@ -120,11 +132,11 @@ async def serve(
             loop.add_signal_handler(sig, stop.set)
     async with Sitl(cfg) as sitl:
         for v in sitl.vehicles:
-            v.faults.loss, v.faults.latency, v.faults.jitter = (
-                loss / 100,
-                latency / 1000,
-                jitter / 1000,
-            )
+            v.faults.loss = loss / 100
+            v.faults.latency = latency / 1000
+            v.faults.jitter = jitter / 1000
+        if faults_file:
+            apply_schedule(sitl.vehicles, _read_schedule(faults_file))
         print(f"SITL: {cfg.count} {cfg.autopilot} vehicles, speedup {cfg.speedup}", flush=True)
         for entry in sitl.ports():
             links = ", ".join(f"{b[0]}:{b[1]} -> {r[0]}:{r[1]}" for b, r in entry["links"])
@@ -133,11 +145,21 @@ async def serve(
         print("SITL: stopping", flush=True)
 
 
+def _read_schedule(path: str) -> list:
+    import yaml  # YAML is a superset of JSON
+
+    with open(path, encoding="utf-8") as f:
+        data = yaml.safe_load(f)
+    if not isinstance(data, list):
+        raise SystemExit(f"{path}: a fault schedule is a list of {{t, vehicle, ...changes}}")
+    return data
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m sitl", description="Simulated PX4/ArduPilot swarm")
     add_arguments(p)
     a = p.parse_args(argv)
-    asyncio.run(serve(config_from_args(a), a.loss, a.latency, a.jitter))
+    asyncio.run(serve(config_from_args(a), a.loss, a.latency, a.jitter, a.faults))
     return 0
 
 

@@ -39,6 +39,8 @@ class SitlConfig:
     #: Simulated seconds from start until GPS fix (half of it) and armable.
     ready_after: float = 2.0
     signing_key: bytes | None = None
+    #: Send the frames of one event-loop turn as one datagram (as PX4 does); fewer syscalls.
+    coalesce: bool = False
     seed: int = 0
     dynamics: Dynamics = field(default_factory=Dynamics)
 

@@ -1,35 +1,80 @@
-"""Fault injection on one vehicle's link and sensors, settable at run time."""
+"""Fault injection on one vehicle's link and sensors, settable at run time.
+
+Set fields of ``sitl.vehicles[i].faults`` directly (they act from the next message or
+physics step), or script them over simulated time::
+
+    sitl.vehicles[2].faults.at(10.0, loss=0.3).at(20.0, failure="silent").at(25.0, reset=True)
+    apply_schedule(sitl.vehicles, [{"t": 5, "vehicle": "all", "latency": 0.2}])
+    task = asyncio.create_task(drive(sitl))  # optional: apply them on the dot
+
+A scheduled change is applied by :meth:`Faults.advance`, which :meth:`Faults.link_down`
+calls, and the server calls ``link_down`` before every message it sends or receives, so
+link faults (loss, latency, cuts, ``silent`` ...) switch exactly at their time even
+without :func:`drive`. Sensor and physics faults (``gps_*``, ``falls``) are read by the
+server without a time; they switch at the vehicle's next message (telemetry streams at
+10 Hz by default), or on the dot with :func:`drive` running.
+"""
 
 from __future__ import annotations
 
+import asyncio
+import bisect
+import math
 import random
-from dataclasses import dataclass, field
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+#: Values of :attr:`Faults.failure`.
+FAILURES = ("", "silent", "falls")
 
 
 @dataclass
 class Faults:
     """Faults of one vehicle. Times are simulated seconds; rates are fractions (0–1).
 
-    ``loss``, ``cut`` and ``latency`` act on both directions of the link;
-    ``duplicate`` and ``reorder`` on what the vehicle sends.
+    ``loss``, ``cut`` and ``latency`` / ``jitter`` act on both directions of the link
+    (each direction draws its own loss and delay); ``duplicate`` and ``reorder`` on what
+    the vehicle sends. Delays are simulated seconds (wall time: divided by the speedup).
     """
 
     loss: float = 0.0
     latency: float = 0.0
+    #: Each datagram's delay is ``latency`` ± uniform(``jitter``), never below zero.
     jitter: float = 0.0
     duplicate: float = 0.0
+    #: Fraction of sent datagrams held back by ``reorder_delay`` so later ones overtake.
     reorder: float = 0.0
+    #: Extra hold-back of a reordered datagram (0: twice the latency, at least 20 ms).
+    reorder_delay: float = 0.0
     #: Windows ``(start, end)`` of simulated time during which the link is cut.
     cuts: list[tuple[float, float]] = field(default_factory=list)
+    #: Standard deviation (m) of white noise on each GPS axis (north, east, down).
     gps_noise: float = 0.0
+    #: No fix: GLOBAL_POSITION_INT all zeros, GPS health bit clear, arming refused.
     gps_lost: bool = False
     #: "" (healthy), "silent" (stops sending and listening) or "falls" (motors stop).
     failure: str = ""
+    #: Pending changes ``(time, {field: value})`` in time order; see :meth:`at`.
+    schedule: list[tuple[float, dict[str, Any]]] = field(default_factory=list)
 
+    def __setattr__(self, name: str, value: Any) -> None:
+        if name == "failure" and value not in FAILURES:
+            raise ValueError(f"failure must be one of {FAILURES}, not {value!r}")
+        if name in _RATES and not 0.0 <= float(value) <= 1.0:
+            raise ValueError(f"{name} is a fraction in [0, 1], not {value!r}")
+        if name in _NON_NEGATIVE and (float(value) < 0 or not math.isfinite(value)):
+            raise ValueError(f"{name} is a non-negative number of seconds, not {value!r}")
+        object.__setattr__(self, name, value)
+
+    # --- the link ---------------------------------------------------------------------
     def link_down(self, t: float) -> bool:
-        return (self.failure != "" and self.failure != "falls") or any(
-            a <= t < b for a, b in self.cuts
-        )
+        """Nothing passes at simulated time ``t`` (applies the schedule up to ``t`` first)."""
+        if self.schedule and self.schedule[0][0] <= t:
+            self.advance(t)
+        if self.failure == "silent":
+            return True
+        return bool(self.cuts) and any(a <= t < b for a, b in self.cuts)
 
     def drops(self, rng: random.Random) -> bool:
         return self.loss > 0 and rng.random() < self.loss
@@ -38,7 +83,7 @@ class Faults:
         """Simulated seconds this datagram is held back."""
         d = self.latency + (rng.uniform(-self.jitter, self.jitter) if self.jitter else 0.0)
         if self.reorder and rng.random() < self.reorder:
-            d += max(self.latency, 0.02) * 2  # overtaken by the next ones
+            d += self.reorder_delay or max(self.latency, 0.02) * 2  # overtaken by later ones
         return max(0.0, d)
 
     def copies(self, rng: random.Random) -> int:
@@ -46,6 +91,7 @@ class Faults:
 
     @property
     def active(self) -> bool:
+        """Any link fault set (the server then draws delays)."""
         return bool(
             self.loss
             or self.latency
@@ -55,3 +101,97 @@ class Faults:
             or self.cuts
             or self.failure
         )
+
+    # --- scripting over simulated time ------------------------------------------------
+    def at(self, t: float, *, reset: bool = False, **changes: Any) -> Faults:
+        """Schedule ``changes`` (field=value) at simulated time ``t``; chainable.
+
+        ``reset=True`` first restores every fault to healthy (the schedule is kept).
+        Changes at the same time apply in the order they were scheduled.
+        """
+        bad = set(changes) - _SETTABLE
+        if bad:
+            raise ValueError(f"not a fault: {', '.join(sorted(bad))}")
+        probe = Faults()  # validate the values now rather than when they apply
+        for k, v in changes.items():
+            setattr(probe, k, v)
+        entry = dict(_HEALTHY) if reset else {}
+        entry.update(changes)
+        if "cuts" in entry:
+            entry["cuts"] = [tuple(c) for c in entry["cuts"]]
+        times = [s[0] for s in self.schedule]
+        self.schedule.insert(bisect.bisect_right(times, t), (float(t), entry))
+        return self
+
+    def cut(self, start: float, end: float) -> Faults:
+        """Cut the link during ``[start, end)`` of simulated time; chainable."""
+        if end <= start:
+            raise ValueError("a cut ends after it starts")
+        self.cuts.append((float(start), float(end)))
+        return self
+
+    def advance(self, t: float) -> int:
+        """Apply the scheduled changes due by simulated time ``t``; returns how many."""
+        n = 0
+        while self.schedule and self.schedule[0][0] <= t:
+            _, changes = self.schedule.pop(0)
+            for k, v in changes.items():
+                setattr(self, k, list(v) if k == "cuts" else v)
+            n += 1
+        return n
+
+    def clear(self) -> None:
+        """Healthy again now, and nothing scheduled."""
+        for k, v in _HEALTHY.items():
+            setattr(self, k, list(v) if k == "cuts" else v)
+        self.schedule.clear()
+
+
+_RATES = {"loss", "duplicate", "reorder"}
+_NON_NEGATIVE = {"latency", "jitter", "reorder_delay", "gps_noise"}
+_SETTABLE = {f.name for f in fields(Faults)} - {"schedule"}
+_HEALTHY: dict[str, Any] = {
+    f.name: ([] if f.name == "cuts" else f.default) for f in fields(Faults) if f.name in _SETTABLE
+}
+
+
+def apply_schedule(vehicles: Sequence[Any], events: Iterable[Mapping[str, Any]]) -> None:
+    """Schedule events given as data (e.g. from JSON or YAML) on ``vehicles``.
+
+    Each event is ``{"t": sim seconds, "vehicle": index | [indices] | "all", field: value,
+    ...}``, optionally with ``"reset": true``; e.g. ``{"t": 30, "vehicle": [0, 3],
+    "failure": "falls"}``. ``vehicle`` is the index into ``sitl.vehicles``, not the sysid.
+    """
+    for ev in events:
+        ev = dict(ev)
+        try:
+            t = float(ev.pop("t"))
+        except KeyError:
+            raise ValueError(f"fault event without a time 't': {ev}") from None
+        who = ev.pop("vehicle", "all")
+        reset = bool(ev.pop("reset", False))
+        if who == "all":
+            targets = list(vehicles)
+        elif isinstance(who, int):
+            targets = [vehicles[who]]
+        else:
+            targets = [vehicles[int(k)] for k in who]
+        for v in targets:
+            v.faults.at(t, reset=reset, **ev)
+
+
+async def drive(sitl: Any, period: float | None = None) -> None:
+    """Apply every vehicle's scheduled faults on time (run as a task; cancel to stop).
+
+    ``period`` (wall seconds) defaults to one physics step, so changes land within a
+    step of their time. Without this task they still apply, at the next message.
+    """
+    cfg = sitl.cfg
+    if period is None:
+        period = max(0.002, 1.0 / (cfg.physics_rate * cfg.speedup))
+    while True:
+        t = sitl.sim_time
+        for v in sitl.vehicles:
+            if v.faults.schedule:
+                v.faults.advance(t)
+        await asyncio.sleep(period)

@@ -4,30 +4,170 @@ A link is one UDP socket. In the default layout each vehicle has its own links (
 PX4's multi-vehicle SITL or one ArduPilot SITL process per vehicle); with a shared
 link every vehicle talks through one socket, as over a swarm radio, and incoming
 messages are told apart by their target system.
+
+Receiving does not use pymavlink's stream parser: a UDP datagram is split into frames
+here, resynchronising one byte after anything that is not a valid frame (pymavlink's
+robust parser skips a whole claimed frame length and so loses a valid frame that
+follows garbage in the same datagram), and signatures are checked here too, because
+pymavlink's ``check_signature`` records a stream's timestamp *before* it verifies the
+signature: one forged packet with a far-future timestamp would lock out every genuine
+packet of that stream. pymavlink still decodes each frame (CRC, payload).
+
+Signing follows the MAVLink 2 rules: a frame is accepted if its signature is valid and
+its timestamp is newer than the last accepted one of its stream (link id, system,
+component); a new stream must be at most one minute older than the vehicle's clock.
+Replay state is shared by all links of one vehicle (as ArduPilot does), so a command
+captured on one port cannot be replayed on the vehicle's other port either.
+
+Sending packs frames here too (byte for byte what ``msg.pack(mavlink.MAVLink(...))``
+gives, at about a third of the cost), and keeps the signing clock at least wall time,
+so a client that connects late does not take the vehicle for a stale stream.
 """
 
 from __future__ import annotations
 
 import asyncio
+import hashlib
+import hmac
+import re
+import struct
+import time
+import weakref
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from operator import attrgetter
+from typing import ClassVar
 
 from pymavlink.dialects.v20 import common as mavlink
 
+try:
+    from fastcrc.crc16 import mcrf4xx as _crc16
+except ImportError:  # pragma: no cover - fastcrc is a dependency
+    _crc16 = None
+
 Address = tuple[str, int]
 
-#: Initial ``expected_length`` of a fresh pymavlink parser (a v1 header plus CRC).
-_FRESH_EXPECTED = mavlink.HEADER_LEN_V1 + 2
+STX_V1 = mavlink.PROTOCOL_MARKER_V1  # 0xFE
+STX_V2 = mavlink.PROTOCOL_MARKER_V2  # 0xFD
+SIGNED = mavlink.MAVLINK_IFLAG_SIGNED
+SIGNATURE_LEN = mavlink.MAVLINK_SIGNATURE_BLOCK_LEN  # 13: link id, 6-byte time, 6-byte sig
+#: Unix time of the MAVLink signing epoch (2015-01-01) and the clock unit (10 µs).
+SIGNING_EPOCH = 1420070400
+#: A new stream may be this much older than our clock (MAVLink: one minute, 10 µs units).
+NEW_STREAM_WINDOW = 6_000_000
+
+_HEADER_V2 = struct.Struct("<BBBBBBBHB")
+#: Coalesced datagrams stay under a typical MTU (PX4 batches up to about this much).
+MAX_DATAGRAM = 1400
+_SIGN_PREFIX = struct.Struct("<BQ")
+
+
+def signing_timestamp(now: float | None = None) -> int:
+    """MAVLink signing time: 10 µs units since 2015-01-01."""
+    return int(((time.time() if now is None else now) - SIGNING_EPOCH) * 100_000)
+
+
+_signing_timestamp = signing_timestamp  # old name
 
 
 @dataclass
 class LinkCounters:
     received: int = 0
     sent: int = 0
-    garbage: int = 0  # datagrams or bytes that were not a valid frame
+    #: Stretches of bytes that were not a valid frame (junk, truncated, bad CRC, bad
+    #: header, unknown message id); one per contiguous stretch within a datagram.
+    garbage: int = 0
+    #: Well-formed frames refused by signing: unsigned, wrong key, replayed or stale.
     rejected_signature: int = 0
+    #: Of those, correctly signed but not newer than the stream's last (a replay), or a
+    #: new stream more than a minute older than the vehicle's clock.
+    replayed: int = 0
     not_for_us: int = 0
     dropped_by_faults: int = 0
+    #: Accepted messages whose handler raised (reported to the loop's exception handler;
+    #: the link stays open).
+    handler_errors: int = 0
+
+
+@dataclass
+class SigningState:
+    """Replay protection of one vehicle: last accepted timestamp of each stream."""
+
+    streams: dict[tuple[int, int, int], int] = field(default_factory=dict)
+    #: The newest accepted timestamp (the vehicle's clock is the max of this and wall time).
+    timestamp: int = 0
+
+
+#: Links of one owner (the ``on_message`` target, i.e. one Sitl) and one vehicle group
+#: share a SigningState; see :func:`_shared_signing_state`.
+_SIGNING_STATES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+_GROUP = re.compile(r"(\d+)$")
+
+
+def _shared_signing_state(owner: object, name: str) -> SigningState:
+    """One state per vehicle: links named ``api3``, ``gcs3`` and ``serial0-3`` share one."""
+    m = _GROUP.search(name)
+    group = m.group(1) if m else name
+    try:
+        states = _SIGNING_STATES.setdefault(owner, {})
+    except TypeError:  # not weak-referenceable: a state of this link alone
+        return SigningState()
+    return states.setdefault(group, SigningState())
+
+
+@dataclass
+class _Spec:
+    """How one message class is packed (cached per class)."""
+
+    msg_id: int
+    crc_extra: bytes
+    packer: struct.Struct
+    values: Callable[[mavlink.MAVLink_message], tuple]
+
+
+_SPECS: dict[type, _Spec] = {}
+
+
+def _spec(cls: type) -> _Spec:
+    spec = _SPECS.get(cls)
+    if spec is None:
+        names = list(cls.ordered_fieldnames)
+        lengths = list(cls.array_lengths)
+        # Char arrays are one "Ns" struct item, packed from the raw bytes pymavlink keeps
+        # as ``_<name>_raw`` (the public attribute is a decoded str); numeric arrays are
+        # flattened.
+        chars = {n for n, t in zip(cls.fieldnames, cls.fieldtypes, strict=True) if t == "char"}
+        if chars or any(lengths):
+            items = [
+                (n, 0 if n in chars else L, n in chars) for n, L in zip(names, lengths, strict=True)
+            ]
+
+            def values(msg: mavlink.MAVLink_message, items=items) -> tuple:
+                out: list = []
+                for n, L, char in items:
+                    if char:
+                        v = getattr(msg, f"_{n}_raw", None)
+                        if v is None:
+                            v = getattr(msg, n)
+                        out.append(v.encode() if isinstance(v, str) else v)
+                    elif L:
+                        out.extend(getattr(msg, n)[:L])
+                    else:
+                        out.append(getattr(msg, n))
+                return tuple(out)
+
+        elif len(names) == 1:
+            getter = attrgetter(names[0])
+
+            def values(msg: mavlink.MAVLink_message, getter=getter) -> tuple:
+                return (getter(msg),)
+
+        else:
+            values = attrgetter(*names)
+        fmt = cls.unpacker.format
+        spec = _Spec(cls.id, bytes([cls.crc_extra]), struct.Struct(fmt), values)
+        _SPECS[cls] = spec
+    return spec
 
 
 @dataclass
@@ -42,14 +182,29 @@ class Link(asyncio.DatagramProtocol):
     counters: LinkCounters = field(default_factory=LinkCounters)
     peers: list[Address] = field(default_factory=list)
     transport: asyncio.DatagramTransport | None = None
+    #: Replay state; by default shared by the links of one vehicle of one Sitl.
+    signing_state: SigningState | None = None
+    #: MAVLink 2 signing link id of what this link sends.
+    link_id: int = 1
     _encoders: dict[int, mavlink.MAVLink] = field(default_factory=dict)
+    _queue: list[bytes] = field(default_factory=list, repr=False)
+    #: Send the frames queued during one event-loop iteration as few datagrams (up to
+    #: MAX_DATAGRAM bytes each), as PX4's MAVLink UDP does, instead of one datagram per
+    #: frame. Fewer system calls (the costliest part of sending); receivers must parse
+    #: several frames per datagram (pymavlink, MAVSDK, QGroundControl, MAVProxy do).
+    #: Off by default; set on the class or on one link.
+    coalesce: ClassVar[bool] = False
 
     def __post_init__(self) -> None:
-        self.parser = mavlink.MAVLink(None, 0, 0)
-        self.parser.robust_parsing = True
         if self.signing_key is not None:
-            self.parser.signing.secret_key = self.signing_key
-            self.parser.signing.allow_unsigned_callback = lambda _mav, _msg_id: False
+            self.signing_key = bytes(self.signing_key)
+            if len(self.signing_key) != 32:
+                raise ValueError("a MAVLink 2 signing key is 32 bytes")
+            if self.signing_state is None:
+                owner = getattr(self.on_message, "__self__", self.on_message)
+                self.signing_state = _shared_signing_state(owner, self.name)
+        # Decodes frames (CRC, payload); signatures are checked in _verify, not by it.
+        self.parser = mavlink.MAVLink(None, 0, 0)
         if self.remote is not None:
             self.peers.append(self.remote)
 
@@ -65,65 +220,198 @@ class Link(asyncio.DatagramProtocol):
 
     # --- receiving --------------------------------------------------------------------
     def on_datagram(self, data: bytes, addr: Address) -> None:
-        """Parse one datagram; anything that is not a valid (signed) frame is counted and dropped."""
-        p = self.parser
-        before = p.signing.reject_count + p.signing.badsig_count
-        try:
-            messages = p.parse_buffer(data) or []
-        except Exception:  # pymavlink raises MAVError and struct errors on corrupt frames
-            messages = []
-            self.counters.garbage += 1
-        if p.buf_len() > 0:  # a truncated frame: do not let it swallow the next datagram
-            self.counters.garbage += 1
-            self._reset_parser()
-        rejected = p.signing.reject_count + p.signing.badsig_count - before
-        self.counters.rejected_signature += rejected
-        for m in messages:
-            if m.get_type() == "BAD_DATA":
-                if rejected == 0:
-                    self.counters.garbage += 1
-                continue
-            self.counters.received += 1
-            if addr not in self.peers and len(self.peers) < 8:
-                self.peers.append(addr)
-            self.on_message(self, m, addr)
+        """Handle every valid (and, with a key, authentic and fresh) frame of one datagram.
 
-    def _reset_parser(self) -> None:
-        p = self.parser
-        p.buf = bytearray()
-        p.buf_index = 0
-        p.expected_length = _FRESH_EXPECTED
-        p.have_prefix_error = False
+        Anything else is counted and dropped; nothing here raises on bad input.
+        """
+        c = self.counters
+        for m in self.frames(data):
+            c.received += 1
+            if addr not in self.peers and len(self.peers) < 8:
+                self.peers.append(addr)  # replies go to whoever talked to us (authentically)
+            try:
+                self.on_message(self, m, addr)
+            except Exception as exc:
+                # Escaping datagram_received would make asyncio close this socket for good.
+                c.handler_errors += 1
+                try:
+                    loop = asyncio.get_running_loop()
+                except RuntimeError:
+                    raise exc from None
+                loop.call_exception_handler(
+                    {
+                        "message": f"sitl link {self.name}: handling {m.get_type()} failed",
+                        "exception": exc,
+                        "protocol": self,
+                    }
+                )
+
+    def frames(self, data: bytes) -> list[mavlink.MAVLink_message]:
+        """Split one datagram into accepted messages, counting garbage and rejections."""
+        c = self.counters
+        out: list[mavlink.MAVLink_message] = []
+        n = len(data)
+        i = 0
+        junk = False  # inside a stretch of garbage
+        while i < n:
+            b = data[i]
+            if b != STX_V2 and b != STX_V1:
+                j2, j1 = data.find(b"\xfd", i), data.find(b"\xfe", i)
+                j = min(j2, j1) if j2 >= 0 and j1 >= 0 else max(j2, j1)
+                junk = True
+                if j < 0:
+                    break
+                i = j
+                continue
+            length = self._frame_length(data, i, n)
+            if length <= 0 or i + length > n:  # bad header or truncated: resync
+                junk = True
+                i += 1
+                continue
+            frame = data[i : i + length]
+            try:
+                m = self.parser.decode(bytearray(frame))
+            except Exception:  # pymavlink raises MAVError (and worse) on corrupt frames
+                m = None
+            if m is None or isinstance(m, mavlink.MAVLink_unknown):
+                junk = True  # bad CRC/payload, or an id we cannot check: resync
+                i += 1
+                continue
+            if junk:
+                c.garbage += 1
+                junk = False
+            i += length
+            if self.signing_key is not None and not self._verify(frame, m):
+                continue
+            out.append(m)
+        if junk:
+            c.garbage += 1
+        return out
+
+    @staticmethod
+    def _frame_length(data: bytes, i: int, n: int) -> int:
+        """Length of the frame starting at ``i`` from its header (0: not a frame header)."""
+        if data[i] == STX_V2:
+            if n - i < 3:
+                return 0
+            flags = data[i + 2]
+            if flags & ~SIGNED:
+                return 0  # an incompatibility flag we do not know: not for us
+            return 12 + data[i + 1] + (SIGNATURE_LEN if flags & SIGNED else 0)
+        return 8 + data[i + 1] if n - i >= 2 else 0
+
+    def _verify(self, frame: bytes, m: mavlink.MAVLink_message) -> bool:
+        """MAVLink 2 signature and replay check of a decoded frame (counts rejections)."""
+        c = self.counters
+        if frame[0] != STX_V2 or not frame[2] & SIGNED:
+            c.rejected_signature += 1  # unsigned (or MAVLink 1, which cannot be signed)
+            return False
+        digest = hashlib.sha256(self.signing_key + frame[:-6]).digest()[:6]
+        if not hmac.compare_digest(digest, frame[-6:]):
+            c.rejected_signature += 1  # other key, or tampered with
+            return False
+        st = self.signing_state
+        stamp = int.from_bytes(frame[-12:-6], "little")
+        stream = (frame[-13], frame[5], frame[6])  # link id, system, component
+        last = st.streams.get(stream)
+        if last is not None:
+            fresh = stamp > last
+        else:
+            fresh = stamp + NEW_STREAM_WINDOW >= max(st.timestamp, signing_timestamp())
+        if not fresh:
+            c.rejected_signature += 1
+            c.replayed += 1
+            return False
+        st.streams[stream] = stamp
+        if stamp > st.timestamp:
+            st.timestamp = stamp
+        m._signed = True
+        m._link_id = frame[-13]
+        return True
 
     # --- sending ----------------------------------------------------------------------
     def encoder(self, sysid: int) -> mavlink.MAVLink:
+        """Sequence number and signing clock of what ``sysid`` sends on this link."""
         enc = self._encoders.get(sysid)
         if enc is None:
             enc = mavlink.MAVLink(None, sysid, mavlink.MAV_COMP_ID_AUTOPILOT1)
             if self.signing_key is not None:
                 enc.signing.secret_key = self.signing_key
                 enc.signing.sign_outgoing = True
-                enc.signing.link_id = 1
-                enc.signing.timestamp = _signing_timestamp()
+                enc.signing.link_id = self.link_id
+                enc.signing.timestamp = signing_timestamp()
             self._encoders[sysid] = enc
         return enc
 
     def pack(self, sysid: int, msg: mavlink.MAVLink_message) -> bytes:
-        enc = self.encoder(sysid)
-        buf = msg.pack(enc)
-        enc.seq = (enc.seq + 1) % 256
-        return buf
+        """One MAVLink 2 frame of ``msg`` from ``sysid`` (signed with a key); bumps seq."""
+        enc = self._encoders.get(sysid) or self.encoder(sysid)
+        if _crc16 is None:  # pragma: no cover
+            buf = msg.pack(enc)
+            enc.seq = (enc.seq + 1) % 256
+            return buf
+        spec = _SPECS.get(type(msg)) or _spec(type(msg))
+        payload = spec.packer.pack(*spec.values(msg))
+        # MAVLink 2 strips trailing zero bytes of the payload (keeping at least one).
+        payload = payload.rstrip(b"\0") or payload[:1]
+        key = self.signing_key
+        msg_id = spec.msg_id
+        header = _HEADER_V2.pack(
+            STX_V2,
+            len(payload),
+            SIGNED if key is not None else 0,
+            0,
+            enc.seq,
+            sysid,
+            enc.srcComponent,
+            msg_id & 0xFFFF,
+            msg_id >> 16,
+        )
+        enc.seq = (enc.seq + 1) & 0xFF
+        body = header + payload
+        crc = _crc16(body[1:] + spec.crc_extra)
+        frame = body + crc.to_bytes(2, "little")
+        if key is None:
+            return frame
+        sig = enc.signing
+        # Strictly increasing, and never behind wall time (MAVLink: "time since 2015").
+        stamp = max(sig.timestamp, signing_timestamp())
+        sig.timestamp = stamp + 1
+        frame += _SIGN_PREFIX.pack(sig.link_id, stamp)[:7]
+        return frame + hashlib.sha256(key + frame).digest()[:6]
 
     def send_bytes(self, buf: bytes) -> None:
-        if self.transport is None:
+        """Send one frame to every peer (``sent`` counts frames × peers)."""
+        transport = self.transport
+        if transport is None or transport.is_closing():
             return
+        if self.coalesce:
+            if not self._queue:
+                asyncio.get_running_loop().call_soon(self._flush)
+            self._queue.append(buf)
+            return
+        sendto = transport.sendto
         for peer in self.peers:
-            self.transport.sendto(buf, peer)
-            self.counters.sent += 1
+            sendto(buf, peer)
+        self.counters.sent += len(self.peers)
 
-
-def _signing_timestamp() -> int:
-    """MAVLink signing time: 10 µs units since 2015-01-01."""
-    import time
-
-    return int((time.time() - 1420070400) * 100_000)
+    def _flush(self) -> None:
+        frames, self._queue = self._queue, []
+        transport = self.transport
+        if not frames or transport is None or transport.is_closing():
+            return
+        datagrams: list[bytes] = []
+        batch: list[bytes] = []
+        size = 0
+        for f in frames:
+            if batch and size + len(f) > MAX_DATAGRAM:
+                datagrams.append(b"".join(batch))
+                batch, size = [], 0
+            batch.append(f)
+            size += len(f)
+        datagrams.append(b"".join(batch))
+        sendto = transport.sendto
+        for peer in self.peers:
+            for d in datagrams:
+                sendto(d, peer)
+        self.counters.sent += len(frames) * len(self.peers)

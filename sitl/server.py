@@ -20,7 +20,7 @@ import pymap3d
 from pymavlink.dialects.v20 import common as mavlink
 
 from sitl import telemetry as tm
-from sitl.autopilots import ACCEPTED, AUTOPILOTS, UNSUPPORTED, ArduCopter
+from sitl.autopilots import ACCEPTED, AUTOPILOTS, DENIED, UNSUPPORTED, ArduCopter
 from sitl.config import SitlConfig
 from sitl.fleet import Fleet
 from sitl.link import Address, Link
@@ -69,6 +69,8 @@ class Sitl:
         self.by_sysid = {v.sysid: v for v in self.vehicles}
         if len(self.by_sysid) != config.count:
             raise ValueError("system ids must be unique")
+        if not all(1 <= s <= 255 for s in self.by_sysid):
+            raise ValueError("MAVLink system ids are 1..255 (at most 255 vehicles)")
         self.links: list[Link] = []
         self.links_of: dict[int, list[Link]] = {v.sysid: [] for v in self.vehicles}
         self.geo = tm.Geodetic(self.homes)
@@ -77,10 +79,16 @@ class Sitl:
         self.interval_table = np.array(
             [[v.intervals[m] for m in tm.STREAMED] for v in self.vehicles]
         )
+        # Stagger the slow streams across vehicles so they do not all fall in one step.
+        share = np.arange(config.count)[:, None] / max(config.count, 1)
+        slow = np.isfinite(self.interval_table) & (self.interval_table >= 0.5)
+        self.next_due[slow] = (share * np.where(slow, self.interval_table, 0.0))[slow]
         self._tasks: list[asyncio.Task] = []
         self._wall0 = 0.0
         self._next_logic = 0.0
         self.steps = 0
+        self.telemetry_errors = 0
+        self.last_error: Exception | None = None
 
     def _default_intervals(self) -> dict[int, float]:
         """Streams a fresh link gets: PX4 streams by itself; ArduCopter waits to be asked."""
@@ -138,6 +146,7 @@ class Sitl:
         sysids: Iterable[int],
     ) -> Link:
         link = Link(name, (self.cfg.host, bind), remote, self._on_message, self.cfg.signing_key)
+        link.coalesce = self.cfg.coalesce
         await loop.create_datagram_endpoint(lambda: link, local_addr=(self.cfg.host, bind))
         link.bind = link.transport.get_extra_info("sockname")[:2]
         self.links.append(link)
@@ -177,7 +186,8 @@ class Sitl:
         logic_dt = 1.0 / self.cfg.logic_rate
         while True:
             target = self._target_time(loop)
-            while self.sim_time + dt <= target:
+            budget = loop.time() + 0.02  # when overloaded, still read the sockets
+            while self.sim_time + dt <= target and loop.time() < budget:
                 self.step(dt)
                 self.send_due_telemetry()
                 if self.sim_time >= self._next_logic:
@@ -191,6 +201,8 @@ class Sitl:
         f = self.fleet
         v_sp = f.setpoints(self.sim_time, self.autopilot.velocity_target_timeout)
         for v in self.vehicles:
+            if v.faults.schedule:
+                v.faults.advance(self.sim_time)
             if v.faults.failure == "falls" and not f.falling[v.index] and f.in_air[v.index]:
                 f.falling[v.index] = True
         touched = f.step(v_sp, dt)
@@ -217,9 +229,13 @@ class Sitl:
         lla = self.geo.update(self.fleet, t, noise)
         for i, k in zip(*np.nonzero(due), strict=True):
             v = self.vehicles[i]
-            msg = self._build(v, tm.STREAMED[k], t, lla)
-            if msg is not None:
-                self.send(v, msg)
+            try:
+                msg = self._build(v, tm.STREAMED[k], t, lla)
+                if msg is not None:
+                    self.send(v, msg)
+            except (ValueError, OverflowError) as exc:  # one broken vehicle must not stop the rest
+                self.telemetry_errors += 1
+                self.last_error = exc
 
     def _gps_noise(self) -> np.ndarray:
         sig = np.array([v.faults.gps_noise for v in self.vehicles])
@@ -370,6 +386,10 @@ class Sitl:
             result = v._cmd_land(t)
         elif cmd == M.MAV_CMD_NAV_RETURN_TO_LAUNCH:
             result = v._cmd_rtl(t)
+        elif cmd in (M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAV_CMD_REQUEST_MESSAGE) and not (
+            math.isfinite(p[0]) and (cmd == M.MAV_CMD_REQUEST_MESSAGE or math.isfinite(p[1]))
+        ):
+            result = DENIED
         elif cmd == M.MAV_CMD_SET_MESSAGE_INTERVAL:
             result = self._set_interval(v, int(p[0]), p[1], t)
         elif cmd == M.MAV_CMD_REQUEST_MESSAGE:

@@ -172,6 +172,9 @@ class Vehicle:
         if round(p1) == 1:
             if self.armed:
                 return ACCEPTED
+            if self.faults.failure:
+                self.statustext("PreArm: motors failed", M.MAV_SEVERITY_CRITICAL)
+                return refused  # a crashed or silent vehicle stays down
             if not force and not self.ready(t):
                 self.statustext("PreArm: Need Position Estimate", M.MAV_SEVERITY_CRITICAL)
                 return refused
@@ -322,6 +325,11 @@ class Vehicle:
         yaw: float = math.nan,
         yaw_rate: float = math.nan,
     ) -> None:
+        if (not mask & IGNORE_VEL and not np.isfinite(vel).all()) or (
+            pos is not None and not mask & IGNORE_POS and not np.isfinite(pos).all()
+        ):
+            self.counters["rejected_setpoints"] = self.counters.get("rejected_setpoints", 0) + 1
+            return  # a NaN setpoint would poison the physics of the whole fleet
         target = (mask, pos, vel, t, yaw, yaw_rate)
         if self.mode != self.ap.external_mode:
             if isinstance(self.ap, Px4):

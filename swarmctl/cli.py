@@ -168,7 +168,7 @@ def cmd_sitl(args: argparse.Namespace) -> int:
 
     from sitl.cli import config_from_args, serve
 
-    asyncio.run(serve(config_from_args(args), args.loss, args.latency, args.jitter))
+    asyncio.run(serve(config_from_args(args), args.loss, args.latency, args.jitter, args.faults))
     return 0
 
 

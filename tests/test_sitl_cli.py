@@ -11,31 +11,9 @@ import time
 from pathlib import Path
 
 from pymavlink.dialects.v20 import common as mavlink
+from udp_ports import free_udp_base
 
 ROOT = Path(__file__).resolve().parent.parent
-
-
-def _free_udp_ports(n: int) -> int:
-    """A base port with ``n`` consecutive free UDP ports on 127.0.0.1."""
-    for _ in range(50):
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-            s.bind(("127.0.0.1", 0))
-            base = s.getsockname()[1]
-        if base + n >= 65535:
-            continue
-        socks = []
-        try:
-            for k in range(n):
-                t = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(t)
-                t.bind(("127.0.0.1", base + k))
-            return base
-        except OSError:
-            continue
-        finally:
-            for t in socks:
-                t.close()
-    raise RuntimeError("no free port range")
 
 
 def _heartbeats(sock: socket.socket, seconds: float) -> dict[int, mavlink.MAVLink_message]:
@@ -76,7 +54,7 @@ def _run(args: list[str], shared_port: int) -> tuple[dict, str, int]:
 
 
 def test_swarmctl_sitl_shared_link_px4() -> None:
-    port = _free_udp_ports(1)
+    port = free_udp_base(1)
     seen, out, rc = _run(
         [
             "-m",
@@ -100,7 +78,7 @@ def test_swarmctl_sitl_shared_link_px4() -> None:
 
 
 def test_python_m_sitl_ardupilot_ports() -> None:
-    port = _free_udp_ports(1)
+    port = free_udp_base(1)
     # ArduPilot convention: vehicle i sends to base + 10 i; vehicle 1 (i = 0) hits our port.
     seen, out, rc = _run(
         [
@@ -125,3 +103,29 @@ def test_python_m_sitl_ardupilot_ports() -> None:
     assert hb.autopilot == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
     assert hb.base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
     assert f"-> 127.0.0.1:{port + 10}" in out  # the second vehicle's port
+
+
+def test_fault_schedule_file_silences_a_vehicle(tmp_path: Path) -> None:
+    port = free_udp_base(1)
+    schedule = tmp_path / "faults.yaml"
+    schedule.write_text("- {t: 0.0, vehicle: 0, failure: silent}\n")
+    seen, out, rc = _run(
+        [
+            "-m",
+            "sitl",
+            "--count",
+            "2",
+            "--layout",
+            "shared",
+            "--shared-port",
+            str(port),
+            "--speedup",
+            "4",
+            "--faults",
+            str(schedule),
+            "--coalesce",
+        ],
+        port,
+    )
+    assert rc == 0, out
+    assert list(seen) == [2], out  # vehicle 1 (index 0) is silent from the start

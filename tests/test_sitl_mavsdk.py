@@ -18,7 +18,6 @@ import contextlib
 import itertools
 import json
 import math
-import socket
 import threading
 from collections.abc import AsyncIterator, Awaitable, Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -44,6 +43,7 @@ from mavsdk.asyncio.plugins.offboard import (
 )
 from mavsdk.asyncio.plugins.param import ParamAsync
 from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync
+from udp_ports import free_udp_base
 
 from sitl.config import SitlConfig
 from sitl.modes import Mode
@@ -65,27 +65,6 @@ PX4_MAIN_MODE_OFFBOARD = 6
 
 
 # --- helpers ---------------------------------------------------------------------------
-def free_udp_base(n: int) -> int:
-    """A port P with P .. P+n-1 all free on 127.0.0.1 for UDP (MAVSDK binds them)."""
-    for _ in range(100):
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
-            probe.bind(("127.0.0.1", 0))
-            base = probe.getsockname()[1]
-        if base + n > 65535:
-            continue
-        socks = []
-        try:
-            for k in range(n):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", base + k))
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-        return base
-    raise RuntimeError(f"no {n} consecutive free UDP ports found")
 
 
 def wall(sim_s: float) -> float:
