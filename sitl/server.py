@@ -194,7 +194,8 @@ class Sitl:
                     self._next_logic = self.sim_time + logic_dt
                     for v in self.vehicles:
                         v.periodic(self.sim_time)
-            await asyncio.sleep(period)
+            behind = self.sim_time + dt <= self._target_time(loop)
+            await asyncio.sleep(0 if behind else period)  # behind: just let the sockets in
 
     def step(self, dt: float) -> None:
         """One physics step of the whole fleet (public so tests can run it without I/O)."""
