@@ -67,9 +67,6 @@ def signing_timestamp(now: float | None = None) -> int:
     return int(((time.time() if now is None else now) - SIGNING_EPOCH) * 100_000)
 
 
-_signing_timestamp = signing_timestamp  # old name
-
-
 @dataclass
 class LinkCounters:
     received: int = 0

@@ -16,7 +16,11 @@ PAPER = ROOT / "configs" / "paper-rect4.yaml"
 
 def swarmctl(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", "swarmctl", *args], capture_output=True, text=True, cwd=ROOT, timeout=300
+        [sys.executable, "-m", "swarmctl", *args],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=300,
     )
 
 
@@ -35,16 +39,36 @@ def test_simulate_writes_csv_and_plots(tmp_path: Path) -> None:
 
 
 def test_simulate_reports_a_failed_run(tmp_path: Path) -> None:
-    r = swarmctl("simulate", "--mission", str(PAPER), "--method", "fpf", "--seed", "7",
-                 "--out", str(tmp_path), "--no-plots")
+    r = swarmctl(
+        "simulate",
+        "--mission",
+        str(PAPER),
+        "--method",
+        "fpf",
+        "--seed",
+        "7",
+        "--out",
+        str(tmp_path),
+        "--no-plots",
+    )
     # Seed 7 puts two agents in one quadrant: FPF (model) ends with a shared slot.
     assert r.returncode == 1
     assert "NOT converged   shared slot" in r.stdout
 
 
 def test_compare_writes_json_and_plot(tmp_path: Path) -> None:
-    r = swarmctl("compare", "--mission", str(PAPER), "--trials", "30", "--seed", "3",
-                 "--out", str(tmp_path), "--quiet")
+    r = swarmctl(
+        "compare",
+        "--mission",
+        str(PAPER),
+        "--trials",
+        "30",
+        "--seed",
+        "3",
+        "--out",
+        str(tmp_path),
+        "--quiet",
+    )
     assert r.returncode == 0, r.stderr
     report = json.loads((tmp_path / "compare.json").read_text())
     assert report["trials"] == 30 and report["seed"] == 3

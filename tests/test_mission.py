@@ -48,12 +48,27 @@ def test_bundled_missions_are_valid(path: Path) -> None:
         ({"formation__offsets": [[0, 0], [0, 0]]}, "formation", "same slot"),
         ({"formation__shape": "ring"}, "formation", "not both"),
         ({"method": "apf"}, "method", "mapf"),
-        ({"obstacles": [{"type": "circle", "center": [0, 5], "radius": -1}]}, "obstacles[0].radius", "greater than 0"),
+        (
+            {"obstacles": [{"type": "circle", "center": [0, 5], "radius": -1}]},
+            "obstacles[0].radius",
+            "greater than 0",
+        ),
         ({"obstacles": [{"type": "blob", "center": [0, 5]}]}, "obstacles[0]", "blob"),
-        ({"obstacles": [{"type": "polygon", "vertices": [[0, 0], [2, 0], [1, 1], [2, 2], [0, 2]]}]},
-         "obstacles[0]", "convex"),
+        (
+            {
+                "obstacles": [
+                    {"type": "polygon", "vertices": [[0, 0], [2, 0], [1, 1], [2, 2], [0, 2]]}
+                ]
+            },
+            "obstacles[0]",
+            "convex",
+        ),
         ({"start__box__lower": [-10, -10, 0]}, "start.box.lower", "formation is 2D"),
-        ({"start__positions": [[0, 0], [1, 1]], "start__box": ...}, "start.positions", "2 positions for 4 slots"),
+        (
+            {"start__positions": [[0, 0], [1, 1]], "start__box": ...},
+            "start.positions",
+            "2 positions for 4 slots",
+        ),
         ({"leader__waypoints": [[0, 10]]}, "leader", "need a 'speed'"),
         ({"plant__G": [[1, 0], [0, 0]]}, "plant", "singular"),
         ({"gains__K": [[1, 2], [2, 1]]}, "gains", "positive definite"),
@@ -100,9 +115,15 @@ def test_shapes_and_3d_missions_build() -> None:
     data["plant"] = {"F": [2, 4, 1], "G": [[2, 0, 0], [0, 2, 0], [0, 0, 2]]}
     data["start"] = {"box": {"lower": [-10, -10, -10], "upper": [10, 10, 10]}}
     data["leader"] = {"start": [0, 0, 0]}
-    data["obstacles"] = [{"type": "prism", "vertices": [[0, 0], [2, 0], [2, 2]], "z_min": 0, "z_max": 5}]
+    data["obstacles"] = [
+        {"type": "prism", "vertices": [[0, 0], [2, 0], [2, 2]], "z_min": 0, "z_max": 5}
+    ]
     sc = scenario_from_mission(parse_mission(data))
     assert sc.formation.n == 8 and sc.dim == 3
     with pytest.raises(MissionError, match=r"plant\.F: has 2 components"):
-        parse_mission(_edit(formation={"shape": "cube", "per_side": 2, "spacing": 4.0},
-                            start={"box": {"lower": [-1, -1, -1], "upper": [1, 1, 1]}}))
+        parse_mission(
+            _edit(
+                formation={"shape": "cube", "per_side": 2, "spacing": 4.0},
+                start={"box": {"lower": [-1, -1, -1], "upper": [1, 1, 1]}},
+            )
+        )
