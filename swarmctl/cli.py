@@ -70,7 +70,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     print(f"switch time     {switch}")
     if ok:
         print(f"converged       {_fmt(out.converge_time[0])} {unit} (tolerance {sc.tolerance})")
-        print(f"run ended       {_fmt(out.end_time[0])} {unit} (leader trajectory flown)")
+        print(f"run ended       {_fmt(out.end_time[0])} {unit}")
     else:
         print(f"NOT converged   {out.failure[0]} (run ended at {_fmt(out.end_time[0])} {unit})")
     print("final errors    " + " ".join(_fmt(e, 4) for e in out.final_errors[0]))

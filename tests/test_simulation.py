@@ -150,3 +150,22 @@ def test_leader_deadlock_on_an_obstacle_across_the_path() -> None:
     assert out.deadlocked[0]
     assert out.failure[0] == "leader deadlock"
     assert not out.obstacle_entry[0]
+
+
+@pytest.mark.parametrize("method", ["mapf", "mapf-assigned"])
+def test_formation_avoids_a_moving_obstacle(method: str) -> None:
+    """A ball drifting west across the path: the leader swerves behind it (east)."""
+
+    def scenario(k_c: float) -> Scenario:
+        return dataclasses.replace(
+            _obstacle_scenario(k_c),
+            obstacles=[Ball(np.array([8.0, 20.0]), 1.5, velocity=np.array([-0.02, 0.0]))],
+        )
+
+    start = np.array([[[-6.0, -5.0], [5.0, -6.0], [6.0, 4.0], [-5.0, 6.0]]])
+    out = run(scenario(1.0), start, method, record=True)
+    assert out.success[0], out.failure[0]
+    assert not out.obstacle_entry[0]
+    assert out.history.arrays()["leader"][:, 0].max() > 1.0
+    blind = run(scenario(1e-9), start, method)
+    assert blind.obstacle_entry[0]
