@@ -12,15 +12,16 @@ import asyncio
 import contextlib
 import itertools
 import math
-import socket
 import statistics
 import time
-from collections.abc import AsyncIterator, Callable
+from collections.abc import AsyncIterator
 
 import numpy as np
 import pymap3d
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
+from udp_ports import bind_consecutive
+from waiting import sim_wait, until
 
 from sitl.config import SitlConfig
 from sitl.faults import Faults, apply_schedule, drive
@@ -33,23 +34,6 @@ SPEEDUP = 10.0
 
 
 # --- a ground station ---------------------------------------------------------------------
-def bind_consecutive(n: int, step: int = 1) -> list[socket.socket]:
-    """n UDP sockets bound to free ports base + step·i on 127.0.0.1 (kept bound)."""
-    for _ in range(50):
-        first = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        first.bind(("127.0.0.1", 0))
-        base = first.getsockname()[1]
-        socks = [first]
-        try:
-            for i in range(1, n):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", base + step * i))
-            return socks
-        except OSError:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free consecutive UDP ports")
 
 
 class Gcs(asyncio.DatagramProtocol):
@@ -107,20 +91,6 @@ class Gcs(asyncio.DatagramProtocol):
                     return m
             await asyncio.sleep(0.003)
         return None
-
-
-async def until(pred: Callable[[], bool], timeout: float = 5.0, what: str = "") -> None:
-    deadline = time.monotonic() + timeout
-    while not pred():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what or pred}")
-        await asyncio.sleep(0.003)
-
-
-async def sim_wait(sitl: Sitl, dt: float) -> None:
-    """Wait ``dt`` simulated seconds."""
-    t = sitl.sim_time + dt
-    await until(lambda: sitl.sim_time >= t, 10 * dt / sitl.cfg.speedup + 3, f"sim time {t}")
 
 
 @contextlib.asynccontextmanager

@@ -14,11 +14,13 @@ import math
 import random
 import socket
 import time
-from collections.abc import AsyncIterator, Callable
+from collections.abc import AsyncIterator
 
 import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
+from udp_ports import bind_consecutive
+from waiting import sim_wait, until
 
 from sitl.config import SitlConfig
 from sitl.link import Link, signing_timestamp
@@ -107,37 +109,6 @@ class Gcs(asyncio.DatagramProtocol):
         start = len(self.msgs)
         buf = self.send(command(self.sysid, cmd, *params), mav)
         return await self.ack(cmd, start, timeout), buf
-
-
-async def until(pred: Callable[[], bool], timeout: float = 5.0, what: str = "") -> None:
-    deadline = time.monotonic() + timeout
-    while not pred():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what or pred}")
-        await asyncio.sleep(0.003)
-
-
-async def sim_wait(sitl: Sitl, dt: float) -> None:
-    t = sitl.sim_time + dt
-    await until(lambda: sitl.sim_time >= t, 10 * dt / sitl.cfg.speedup + 3, f"sim time {t}")
-
-
-def bind_consecutive(n: int) -> list[socket.socket]:
-    for _ in range(50):
-        first = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        first.bind(("127.0.0.1", 0))
-        base = first.getsockname()[1]
-        socks = [first]
-        try:
-            for i in range(1, n):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", base + i))
-            return socks
-        except OSError:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free consecutive UDP ports")
 
 
 @contextlib.asynccontextmanager
