@@ -1,0 +1,81 @@
+"""The messages of one vehicle on a connection: latest of each type, and waiting for one."""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import AsyncIterator, Callable
+from typing import TYPE_CHECKING
+
+from pymavlink.dialects.v20 import common as mavlink
+
+if TYPE_CHECKING:
+    from swarmctl.link.connection import Address, Connection
+
+Predicate = Callable[[mavlink.MAVLink_message], bool]
+
+
+class Channel:
+    """One vehicle (system id) on a connection."""
+
+    def __init__(self, connection: Connection, sysid: int, address: Address) -> None:
+        self.connection = connection
+        self.sysid = sysid
+        self.address = address
+        self.latest: dict[str, mavlink.MAVLink_message] = {}
+        self.conflict: Exception | None = None
+        self.last_heartbeat_wall = 0.0
+        self._waiters: list[tuple[str, Predicate, asyncio.Future]] = []
+        self._streams: list[tuple[str, asyncio.Queue]] = []
+
+    def deliver(self, m: mavlink.MAVLink_message) -> None:
+        kind = m.get_type()
+        self.latest[kind] = m
+        for entry in list(self._waiters):
+            want, pred, fut = entry
+            if want == kind and not fut.done() and pred(m):
+                fut.set_result(m)
+                self._waiters.remove(entry)
+        for want, queue in self._streams:
+            if want == kind:
+                queue.put_nowait(m)
+
+    def check(self) -> None:
+        """Raise if this system id turned out to be shared by two vehicles."""
+        if self.conflict is not None:
+            raise self.conflict
+
+    def send(self, msg: mavlink.MAVLink_message) -> None:
+        self.check()
+        self.connection.send(msg, self.address)
+
+    async def wait_for(self, kind: str, pred: Predicate | None = None, timeout: float = 5.0):
+        """The next ``kind`` message satisfying ``pred`` (TimeoutError after ``timeout`` s)."""
+        fut: asyncio.Future = asyncio.get_running_loop().create_future()
+        entry = (kind, pred or (lambda _m: True), fut)
+        self._waiters.append(entry)
+        try:
+            return await asyncio.wait_for(fut, timeout)
+        finally:
+            if entry in self._waiters:
+                self._waiters.remove(entry)
+
+    async def messages(self, kind: str) -> AsyncIterator[mavlink.MAVLink_message]:
+        """``async for m in channel.messages("GLOBAL_POSITION_INT"):`` every one that arrives."""
+        queue: asyncio.Queue = asyncio.Queue()
+        entry = (kind, queue)
+        self._streams.append(entry)
+        try:
+            while True:
+                yield await queue.get()
+        finally:
+            self._streams.remove(entry)
+
+    @property
+    def heartbeat(self) -> mavlink.MAVLink_message | None:
+        return self.latest.get("HEARTBEAT")
+
+    @property
+    def vehicle_time(self) -> float | None:
+        """The vehicle's own clock (s) from its latest time_boot_ms: simulated under SITL."""
+        m = self.latest.get("GLOBAL_POSITION_INT") or self.latest.get("LOCAL_POSITION_NED")
+        return None if m is None else m.time_boot_ms / 1000.0

@@ -1,0 +1,223 @@
+"""One vehicle as the bridge commands it: async verbs that wait until they took effect.
+
+Every command waits for its COMMAND_ACK (retried, as MAVSDK does: 4 tries, 0.5 s apart)
+and every mode change for the HEARTBEAT to show the mode, so a verb that returns has
+happened on the vehicle.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from swarmctl.link.channel import Channel
+from swarmctl.link.dialects import Dialect, dialect_for
+from swarmctl.link.errors import CommandRejected, CommandTimeout, ModeTimeout
+
+M = mavlink
+#: SET_POSITION_TARGET_LOCAL_NED: velocity only (ignore position, acceleration, yaw, yaw rate).
+VELOCITY_MASK = 0x0DC7
+FORCE = 21196
+
+
+class Vehicle:
+    def __init__(self, channel: Channel, stream_period: float = 0.05) -> None:
+        if channel.heartbeat is None:
+            raise ValueError("a vehicle is known only after its first HEARTBEAT")
+        self.ch = channel
+        self.dialect: Dialect = dialect_for(channel.heartbeat)
+        #: Wall seconds between re-sent setpoints (MAVSDK: 20 Hz), well inside PX4's
+        #: COM_OF_LOSS_T and ArduCopter's 3 s timeout even at a SITL speedup of 10.
+        self.stream_period = stream_period
+        self._velocity = (0.0, 0.0, 0.0)
+        self._streamer: asyncio.Task | None = None
+
+    @property
+    def sysid(self) -> int:
+        return self.ch.sysid
+
+    @property
+    def armed(self) -> bool:
+        return bool(self.ch.heartbeat.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
+
+    @property
+    def mode(self) -> str:
+        return self.dialect.mode_name(self.ch.heartbeat.custom_mode)
+
+    @property
+    def relative_altitude(self) -> float | None:
+        m = self.ch.latest.get("GLOBAL_POSITION_INT")
+        return None if m is None else m.relative_alt / 1000.0
+
+    # --- commands -----------------------------------------------------------------------
+    async def command(
+        self,
+        cmd: int,
+        *params: float,
+        retries: int = 4,
+        timeout: float = 0.5,
+        what: str = "command",
+    ) -> mavlink.MAVLink_message:
+        p = [*params, *[0.0] * (7 - len(params))]
+        for attempt in range(retries):
+            self.ch.send(M.MAVLink_command_long_message(self.sysid, 1, cmd, attempt, *p))
+            try:
+                ack = await self.ch.wait_for("COMMAND_ACK", lambda m: m.command == cmd, timeout)
+            except TimeoutError:
+                continue
+            if ack.result == M.MAV_RESULT_IN_PROGRESS:
+                continue
+            if ack.result != M.MAV_RESULT_ACCEPTED:
+                raise CommandRejected(cmd, ack.result, what)
+            return ack
+        raise CommandTimeout(
+            f"{what}: no COMMAND_ACK from vehicle {self.sysid} after {retries} tries"
+        )
+
+    async def request_streams(self) -> None:
+        """Ask for the telemetry the controller needs (ArduPilot sends none unless asked)."""
+        for msg_id, rate in self.dialect.streams.items():
+            await self.command(
+                M.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / rate, what=f"stream {msg_id}"
+            )
+
+    async def set_mode(self, name: str, timeout: float = 5.0) -> None:
+        params = self.dialect.set_mode_params(name, self.armed)
+        await self.command(M.MAV_CMD_DO_SET_MODE, *params, what=f"mode {name}")
+        await self._until(
+            lambda: self.mode == name,
+            timeout,
+            ModeTimeout(f"vehicle {self.sysid} never showed {name}"),
+        )
+
+    @property
+    def ready(self) -> bool:
+        """GPS healthy and pre-arm checks passed (SYS_STATUS), home known."""
+        st = self.ch.latest.get("SYS_STATUS")
+        need = M.MAV_SYS_STATUS_PREARM_CHECK | M.MAV_SYS_STATUS_SENSOR_GPS
+        healthy = st is not None and st.onboard_control_sensors_health & need == need
+        return healthy and "HOME_POSITION" in self.ch.latest
+
+    async def wait_ready(self, timeout: float = 60.0) -> None:
+        """Wait for the pre-flight state a take-off needs (streams must be on: request_streams)."""
+        await self._until(
+            lambda: self.ready, timeout, TimeoutError(f"vehicle {self.sysid} never became ready")
+        )
+
+    async def arm(self, force: bool = False, timeout: float = 5.0) -> None:
+        await self.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1, FORCE if force else 0, what="arm")
+        await self._until(
+            lambda: self.armed, timeout, ModeTimeout(f"vehicle {self.sysid} never showed armed")
+        )
+
+    async def takeoff(self, altitude: float, timeout: float = 30.0) -> None:
+        """Arm if needed and climb to ``altitude`` metres above home; returns once there."""
+        if self.dialect.takeoff_in_velocity_mode and self.mode != self.dialect.velocity_mode:
+            await self.set_mode(self.dialect.velocity_mode)
+        if not self.armed:
+            await self.arm()
+        home = self.ch.latest.get("HOME_POSITION")
+        home_amsl = None if home is None else home.altitude / 1000.0
+        await self.command(
+            M.MAV_CMD_NAV_TAKEOFF,
+            *self.dialect.takeoff_params(altitude, home_amsl),
+            what="take-off",
+        )
+        await self._until(
+            lambda: (self.relative_altitude or 0.0) >= 0.9 * altitude,
+            timeout,
+            TimeoutError(f"vehicle {self.sysid} did not reach {altitude} m"),
+        )
+
+    def send_velocity(self, north: float, east: float, down: float) -> None:
+        """Command a velocity in LOCAL_NED (m/s); the stream re-sends it until changed."""
+        self._velocity = (float(north), float(east), float(down))
+        self._send_setpoint()
+
+    def _send_setpoint(self) -> None:
+        t = self.ch.vehicle_time or 0.0
+        n, e, d = self._velocity
+        self.ch.send(
+            M.MAVLink_set_position_target_local_ned_message(
+                int(t * 1000),
+                self.sysid,
+                1,
+                M.MAV_FRAME_LOCAL_NED,
+                VELOCITY_MASK,
+                0,
+                0,
+                0,
+                n,
+                e,
+                d,
+                0,
+                0,
+                0,
+                0,
+                0,
+            )
+        )
+
+    async def _stream(self) -> None:
+        while True:
+            self._send_setpoint()
+            await asyncio.sleep(self.stream_period)
+
+    async def start_velocity_control(self) -> None:
+        """Stream setpoints and enter the mode that follows them (PX4 OFFBOARD, ArduPilot GUIDED).
+
+        The stream starts first and never pauses: PX4 refuses OFFBOARD unless setpoints
+        already stream, and fails safe once they stop for COM_OF_LOSS_T.
+        """
+        self._velocity = (0.0, 0.0, 0.0)
+        if self._streamer is None:
+            self._streamer = asyncio.create_task(self._stream(), name=f"setpoints {self.sysid}")
+        if self.dialect.stream_before_velocity_mode:
+            await asyncio.sleep(3 * self.stream_period)
+        await self.set_mode(self.dialect.velocity_mode)
+
+    async def stop_velocity_control(self) -> None:
+        if self._streamer is not None:
+            self._streamer.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._streamer
+            self._streamer = None
+
+    async def hold(self) -> None:
+        """Stop where it is: zero velocity, then the autopilot's own hold mode."""
+        if self._streamer is not None:
+            self.send_velocity(0.0, 0.0, 0.0)
+        await self.set_mode(self.dialect.hold_mode)
+        await self.stop_velocity_control()
+
+    async def land(self) -> None:
+        await self.command(
+            M.MAV_CMD_NAV_LAND, 0, 0, 0, math.nan, math.nan, math.nan, math.nan, what="land"
+        )
+        await self._until(
+            lambda: self.mode == "LAND", 5.0, ModeTimeout(f"vehicle {self.sysid} never showed LAND")
+        )
+
+    async def return_to_launch(self) -> None:
+        await self.command(M.MAV_CMD_NAV_RETURN_TO_LAUNCH, what="return to launch")
+        await self._until(
+            lambda: self.mode == "RTL", 5.0, ModeTimeout(f"vehicle {self.sysid} never showed RTL")
+        )
+
+    async def wait_disarmed(self, timeout: float = 60.0) -> None:
+        await self._until(
+            lambda: not self.armed, timeout, TimeoutError(f"vehicle {self.sysid} still armed")
+        )
+
+    async def _until(self, done, timeout: float, error: Exception) -> None:
+        """Poll the latest telemetry until ``done()``; raise ``error`` after ``timeout`` s."""
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + timeout
+        while not done():
+            self.ch.check()
+            if loop.time() > deadline:
+                raise error
+            await asyncio.sleep(0.02)
