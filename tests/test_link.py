@@ -163,3 +163,31 @@ def test_commands_time_out_clearly_when_the_vehicle_stops_answering() -> None:
 def test_bad_endpoints_are_named(text: str) -> None:
     with pytest.raises(EndpointError, match=text.split(":")[0]):
         Endpoint.parse(text)
+
+
+def test_positions_of_all_vehicles_share_one_ned_frame() -> None:
+    from swarmctl.link.frames import SharedFrame
+
+    async def main() -> None:
+        port = free_udp_base(1)
+        async with (
+            Connection(Endpoint.parse(f"udpin:127.0.0.1:{port}")) as link,
+            _sitl("ardupilot", port, count=4) as sitl,
+        ):
+            vehicles = [Vehicle(ch) for ch in await link.vehicles(4)]
+            for v in vehicles:
+                await v.request_streams()
+            await asyncio.gather(*(v.wait_ready(10.0) for v in vehicles))
+            frame = SharedFrame.at_home(vehicles[0].ch.latest["HOME_POSITION"])
+            await asyncio.sleep(0.2)
+            pos = np.array([frame.position(v.ch.latest["GLOBAL_POSITION_INT"]) for v in vehicles])
+            # Homes on a 2 × 2 grid 3 m apart (vehicle k: north 3·(k // 2), east 3·(k % 2)),
+            # each vehicle's own local origin at its home: the shared frame puts them apart.
+            expected = np.array([[0, 0, 0], [0, 3, 0], [3, 0, 0], [3, 3, 0]], dtype=float)
+            np.testing.assert_allclose(pos, expected + sitl.fleet.pos, atol=0.02)
+            back = frame.to_geodetic(pos)
+            np.testing.assert_allclose(
+                frame.to_ned(back[:, 0], back[:, 1], back[:, 2]), pos, atol=1e-6
+            )
+
+    asyncio.run(main())
