@@ -148,9 +148,10 @@ class Mapf(FormationController):
         pairs = self._pairs(x, self.neighbour_radius)
         v = velocity_command(self._by_phase(x, leader, pairs), leader_velocity, self.config.s_max)
         # As in the pseudo-code, the switch is tested after the command: it acts next tick.
-        self.phase = np.where((self.phase == 1) & self.rule.ready(x, leader), 2, self.phase).astype(
-            np.int8
-        )
+        # Once every swarm is in Phase 2 (latched) the test is skipped.
+        if (self.phase == 1).any():
+            ready = self.rule.ready(x, leader)
+            self.phase = np.where((self.phase == 1) & ready, 2, self.phase).astype(np.int8)
         return v
 
 
@@ -248,8 +249,13 @@ class MapfAssigned(FormationController):
         cfg = self.config
         slots = self.formation.slots(leader)
         repulsion = self._repulsion(x)
-        f1 = self._phase1(x, leader, repulsion)
-        switching = (self.phase == 1) & self._ready(x, leader, f1)
+        in_phase1 = self.phase == 1
+        f1 = None
+        if in_phase1.any():  # Phase-1 forces and the switch test only while some swarm needs them
+            f1 = self._phase1(x, leader, repulsion)
+            switching = in_phase1 & self._ready(x, leader, f1)
+        else:
+            switching = np.zeros_like(in_phase1)
         self._renew(x, slots, t, switching)
         self.phase = np.where(switching, 2, self.phase).astype(np.int8)
 
@@ -262,7 +268,7 @@ class MapfAssigned(FormationController):
             force_assigned_slot(x, targets, cfg.gains.k_a2), cfg.s_max
         )
         f2 = attraction + repulsion
-        force = np.where((self.phase == 2)[..., None, None], f2, f1)
+        force = f2 if f1 is None else np.where((self.phase == 2)[..., None, None], f2, f1)
         return velocity_command(force, leader_velocity, cfg.s_max)
 
     def _ready(self, x: Array, leader: Array, f1: Array) -> np.ndarray:
