@@ -15,6 +15,8 @@ class SitlConfig:
     home: tuple[float, float, float] = (47.397742, 8.545594, 488.0)
     spacing: float = 3.0
     home_noise: float = 0.0
+    #: Explicit homes as (north, east) metres from ``home``, one per vehicle (instead of the grid).
+    home_offsets: list[tuple[float, float]] | None = None
     sysids: list[int] | None = None  # default 1..N
     speedup: float = 1.0
     physics_rate: float = 50.0

@@ -37,6 +37,10 @@ def grid_homes(cfg: SitlConfig, rng: np.random.Generator) -> np.ndarray:
     k = np.arange(cfg.count)
     north = (k // side) * cfg.spacing
     east = (k % side) * cfg.spacing
+    if cfg.home_offsets is not None:
+        if len(cfg.home_offsets) != cfg.count:
+            raise ValueError(f"{len(cfg.home_offsets)} home offsets for {cfg.count} vehicles")
+        north, east = np.array(cfg.home_offsets, dtype=float).T
     north = north + rng.normal(0, cfg.home_noise, cfg.count) if cfg.home_noise else north
     east = east + rng.normal(0, cfg.home_noise, cfg.count) if cfg.home_noise else east
     lat, lon, alt = pymap3d.ned2geodetic(north, east, np.zeros(cfg.count), *cfg.home)

@@ -18,8 +18,15 @@ EXIT_FAILED = 1
 EXIT_BAD_INPUT = 2
 
 
-def _load(path: str) -> Mission:
-    return load_mission(path)
+def _load(path: str, simulate: bool = False) -> Mission:
+    mission = load_mission(path)
+    if simulate:
+        from swarmctl.mission.schema import simulation_errors
+
+        problems = simulation_errors(mission)
+        if problems:
+            raise MissionError(path, problems)
+    return mission
 
 
 def _out_dir(arg: str | None, mission: Mission) -> Path:
@@ -50,7 +57,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     from swarmctl.sim.scenario import scenario_from_mission
     from swarmctl.sim.starts import random_starts
 
-    mission = _load(args.mission)
+    mission = _load(args.mission, simulate=True)
     sc = scenario_from_mission(mission, args.method)
     seed = mission.sim.seed if args.seed is None else args.seed
     if sc.start_positions is not None:
@@ -112,7 +119,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     from swarmctl.sim.scenario import scenario_from_mission
     from swarmctl.sim.study import compare
 
-    mission = _load(args.mission)
+    mission = _load(args.mission, simulate=True)
     sc = scenario_from_mission(mission)
     seed = mission.sim.seed if args.seed is None else args.seed
     methods = args.methods or list(METHODS)

@@ -12,18 +12,20 @@ from __future__ import annotations
 from typing import Annotated, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, PositiveInt, model_validator
+from pydantic import Field, PositiveFloat, PositiveInt, model_validator
 
 from swarmctl.control import formations as shapes
 from swarmctl.control.formations import Formation
 from swarmctl.control.methods import METHODS
-
-Vec = Annotated[list[float], Field(min_length=2, max_length=3)]
-NonNegFloat = Annotated[float, Field(ge=0)]
-
-
-class Section(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True, populate_by_name=True)
+from swarmctl.mission.flight import (
+    FailsafeSpec,
+    FlightSpec,
+    GeofenceSpec,
+    LogSpec,
+    SitlSpec,
+    VehiclesSpec,
+)
+from swarmctl.mission.schema_base import NonNegFloat, Section, Vec
 
 
 class FormationSpec(Section):
@@ -274,8 +276,17 @@ class Mission(Section):
     plant: PlantSpec = PlantSpec()
     leader: LeaderSpec = LeaderSpec()
     obstacles: list[ObstacleSpec] = []
-    start: StartSpec
+    #: Where the agents start: needed by the simulator; for a flight they start where
+    #: they are (the bundled SITL places its vehicles there).
+    start: StartSpec | None = None
     sim: SimSpec = SimSpec()
+    # --- flying (swarmctl fly) ---
+    vehicles: VehiclesSpec = VehiclesSpec()
+    flight: FlightSpec = FlightSpec()
+    geofence: GeofenceSpec | None = None
+    failsafe: FailsafeSpec = FailsafeSpec()
+    log: LogSpec = LogSpec()
+    sitl: SitlSpec | None = None
 
 
 def consistency_errors(mission: Mission) -> list[tuple[str, str]]:
@@ -293,10 +304,12 @@ def consistency_errors(mission: Mission) -> list[tuple[str, str]]:
         ("leader.velocity", mission.leader.velocity),
     ]
     checks += [(f"leader.waypoints[{i}]", w) for i, w in enumerate(mission.leader.waypoints or [])]
-    checks += [(f"start.positions[{i}]", p) for i, p in enumerate(mission.start.positions or [])]
-    if mission.start.box is not None:
-        checks += [("start.box.lower", mission.start.box.lower)]
-        checks += [("start.box.upper", mission.start.box.upper)]
+    start = mission.start
+    if start is not None:
+        checks += [(f"start.positions[{i}]", p) for i, p in enumerate(start.positions or [])]
+    if start is not None and start.box is not None:
+        checks += [("start.box.lower", start.box.lower)]
+        checks += [("start.box.upper", start.box.upper)]
     for i, ob in enumerate(mission.obstacles):
         for key in ("center", "lower", "upper", "velocity"):
             checks.append((f"obstacles[{i}].{key}", getattr(ob, key, None)))
@@ -307,8 +320,32 @@ def consistency_errors(mission: Mission) -> list[tuple[str, str]]:
     ]
     if mission.gains.K is not None and len(mission.gains.K) != d:
         errors.append(("gains.K", f"must be {d}×{d} for a {d}D formation"))
-    if mission.start.positions is not None and len(mission.start.positions) != formation.n:
-        errors.append(
-            ("start.positions", f"{len(mission.start.positions)} positions for {formation.n} slots")
-        )
+    if start is not None and start.positions is not None and len(start.positions) != formation.n:
+        errors.append(("start.positions", f"{len(start.positions)} positions for {formation.n} slots"))
+    errors += flight_errors(mission, formation)
     return errors
+
+
+def flight_errors(mission: Mission, formation: Formation) -> list[tuple[str, str]]:
+    """Checks of the flying sections against the formation."""
+    errors: list[tuple[str, str]] = []
+    n = formation.n
+    v = mission.vehicles
+    if v.sysids is not None and len(v.sysids) != n:
+        errors.append(("vehicles.sysids", f"{len(v.sysids)} system ids for {n} slots"))
+    if v.count is not None and v.count != n:
+        errors.append(("vehicles.count", f"{v.count} vehicles for {n} slots"))
+    if mission.flight.geodetic_waypoints is not None and mission.leader.waypoints is not None:
+        errors.append(
+            ("flight.geodetic_waypoints", "give either these or leader.waypoints, not both")
+        )
+    if mission.flight.geodetic_waypoints is not None and mission.leader.speed is None:
+        errors.append(("leader.speed", "geodetic waypoints need a speed"))
+    return errors
+
+
+def simulation_errors(mission: Mission) -> list[tuple[str, str]]:
+    """What the simulator needs beyond the schema: a start."""
+    if mission.start is None:
+        return [("start", "the simulator needs a 'start' section (positions or box)")]
+    return []

@@ -12,7 +12,7 @@ from swarmctl.control.leader import LeaderParams, Trajectory
 from swarmctl.control.methods import ControlConfig
 from swarmctl.control.obstacles import Ball, Box, Obstacle, Polygon
 from swarmctl.control.tasks import Array
-from swarmctl.mission.schema import BallSpec, BoxSpec, Mission, PolygonSpec
+from swarmctl.mission.schema import BallSpec, BoxSpec, Mission, PolygonSpec, StartSpec
 
 
 @dataclass(frozen=True)
@@ -107,7 +107,7 @@ def scenario_from_mission(mission: Mission, method: str | None = None) -> Scenar
         np.array(pl.G, dtype=float),
         None if pl.F_estimate is None else np.array(pl.F_estimate, dtype=float),
     )
-    st = mission.start
+    st = mission.start if mission.start is not None else StartSpec(box=None, positions=[])
     return Scenario(
         formation=formation,
         control=control,
@@ -120,7 +120,7 @@ def scenario_from_mission(mission: Mission, method: str | None = None) -> Scenar
         dt=mission.sim.dt,
         horizon=mission.sim.horizon,
         leader_start=ld.start_when,
-        start_positions=None if st.positions is None else np.array(st.positions, dtype=float),
+        start_positions=None if not st.positions else np.array(st.positions, dtype=float),
         start_box=None
         if st.box is None
         else StartBox(np.array(st.box.lower), np.array(st.box.upper), st.min_separation),

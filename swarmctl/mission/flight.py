@@ -1,0 +1,192 @@
+"""Mission sections for flying real (or SITL) vehicles: links, flight, geofence, failsafes.
+
+The simulator ignores these; ``swarmctl fly`` needs them (each has defaults, so a
+simulator mission is flyable as it is against the standard ports). Every length is in
+metres in the shared NED frame (north, east) about the mission origin, altitudes are
+metres above the origin, times are vehicle seconds.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Annotated, Literal
+
+from pydantic import Field, PositiveFloat, PositiveInt, field_validator, model_validator
+
+from swarmctl.mission.schema_base import NonNegFloat, Section
+
+LatLon = Annotated[list[float], Field(min_length=2, max_length=2)]
+LatLonAlt = Annotated[list[float], Field(min_length=3, max_length=3)]
+NorthEast = Annotated[list[float], Field(min_length=2, max_length=2)]
+SysId = Annotated[int, Field(ge=1, le=254)]
+
+
+class SigningSpec(Section):
+    """A MAVLink 2 signing key: 32 bytes as 64 hex digits, from a file or the environment.
+
+    The key itself is never written in the mission (or any log), only where to find it.
+    """
+
+    key_file: str | None = None
+    key_env: str | None = None
+
+    @model_validator(mode="after")
+    def _one_source(self) -> SigningSpec:
+        if (self.key_file is None) == (self.key_env is None):
+            raise ValueError("give either 'key_file' or 'key_env'")
+        return self
+
+    def load_key(self, base: Path | None = None) -> bytes:
+        """The 32-byte key; ValueError says what is wrong (never the key)."""
+        if self.key_env is not None:
+            text = os.environ.get(self.key_env)
+            if text is None:
+                raise ValueError(f"environment variable {self.key_env} is not set")
+            where = f"environment variable {self.key_env}"
+        else:
+            path = Path(self.key_file)
+            if base is not None and not path.is_absolute():
+                path = base / path
+            try:
+                text = path.read_text().strip()
+            except OSError as exc:
+                raise ValueError(f"cannot read {path}: {exc.strerror}") from None
+            where = str(path)
+        try:
+            key = bytes.fromhex(text.strip())
+        except ValueError:
+            raise ValueError(f"{where} does not hold hex digits") from None
+        if len(key) != 32:
+            raise ValueError(f"{where} holds {len(key)} bytes; a signing key has 32")
+        return key
+
+
+class VehiclesSpec(Section):
+    """Where the vehicles are and who they are."""
+
+    #: Connection strings: udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, serial:DEVICE:BAUD.
+    links: Annotated[list[str], Field(min_length=1)] = ["udpin:0.0.0.0:14550"]
+    #: The expected system ids, in slot order; default: the first ``count`` to appear.
+    sysids: list[SysId] | None = None
+    #: How many vehicles to wait for when ``sysids`` is not given (default: one per slot).
+    count: PositiveInt | None = None
+    #: "auto" takes each vehicle's dialect from its HEARTBEAT; otherwise a mismatch is an error.
+    autopilot: Literal["auto", "px4", "ardupilot"] = "auto"
+    signing: SigningSpec | None = None
+    connect_timeout: PositiveFloat = 30.0
+
+    @field_validator("links")
+    @classmethod
+    def _links_parse(cls, links: list[str]) -> list[str]:
+        from swarmctl.link.endpoint import Endpoint
+
+        for text in links:
+            Endpoint.parse(text)  # EndpointError is a ValueError: named by pydantic
+        return links
+
+    @field_validator("sysids")
+    @classmethod
+    def _unique(cls, sysids: list[int] | None) -> list[int] | None:
+        if sysids is not None and len(set(sysids)) != len(sysids):
+            raise ValueError("a system id is listed twice")
+        return sysids
+
+
+class FlightSpec(Section):
+    """How the flight goes, from take-off to the end action."""
+
+    #: Take-off and formation altitude above the origin (m).
+    altitude: PositiveFloat = 10.0
+    #: Altitude layers: the k-th vehicle (slot order) flies at altitude + k · layer_step, so
+    #: that the gathering phase cannot bring two vehicles to one point.
+    layer_step: NonNegFloat = 0.0
+    #: Control ticks per vehicle second; velocity setpoints go out at this rate.
+    rate: Annotated[float, Field(gt=0, le=100)] = 20.0
+    #: Position stream requested from every vehicle (Hz); default: the control rate.
+    telemetry_rate: Annotated[float, Field(gt=0, le=100)] | None = None
+    #: Proportional gain (1/s) of the altitude hold and its speed limit (m/s).
+    altitude_gain: PositiveFloat = 1.0
+    max_climb: PositiveFloat = 1.5
+    takeoff_timeout: PositiveFloat = 60.0
+    #: Longest the formation control may run (vehicle seconds) before the end action.
+    max_time: PositiveFloat = 600.0
+    #: Hold the formation this long after the trajectory ends, then the end action.
+    hold_at_end: NonNegFloat = 3.0
+    end: Literal["land", "rtl"] = "land"
+    #: The shared frame's origin (lat°, lon°, alt m AMSL); default: the first vehicle's home.
+    origin: LatLonAlt | None = None
+    #: Leader waypoints as (lat°, lon°), instead of ``leader.waypoints`` in metres.
+    geodetic_waypoints: list[LatLon] | None = None
+
+
+class GeofenceSpec(Section):
+    """Where the swarm may fly: a polygon (north, east in metres or lat/lon) and altitudes."""
+
+    polygon: Annotated[list[NorthEast], Field(min_length=3)] | None = None
+    polygon_geodetic: Annotated[list[LatLon], Field(min_length=3)] | None = None
+    #: Maximum horizontal distance from the origin (m), as PX4's GF_MAX_HOR_DIST.
+    radius: PositiveFloat | None = None
+    min_altitude: float | None = None
+    max_altitude: PositiveFloat | None = None
+    #: A breach is predicted when position + commanded velocity × lookahead leaves the fence.
+    lookahead: NonNegFloat = 2.0
+
+    @model_validator(mode="after")
+    def _one_polygon(self) -> GeofenceSpec:
+        if self.polygon is not None and self.polygon_geodetic is not None:
+            raise ValueError("give either 'polygon' or 'polygon_geodetic', not both")
+        if (
+            self.min_altitude is not None
+            and self.max_altitude is not None
+            and self.min_altitude >= self.max_altitude
+        ):
+            raise ValueError("min_altitude must be below max_altitude")
+        return self
+
+
+class FailsafeSpec(Section):
+    """What the bridge does when something goes wrong."""
+
+    #: A vehicle is lost after this long without a HEARTBEAT or a position.
+    link_timeout: PositiveFloat = 3.0
+    #: Lost vehicle: fly on without it (slots reassigned), hold everyone, or land everyone.
+    on_link_loss: Literal["continue", "hold", "land"] = "continue"
+    #: A position older than this makes the swarm hold until fresh again (then link loss).
+    stale_after: PositiveFloat = 0.5
+    #: Hold when two vehicles (3D distance) come closer than this (m); 0 disables it.
+    min_separation: NonNegFloat = 1.0
+    #: After a failsafe hold: land everyone after ``hold_time`` ("land"), or stay ("wait").
+    after_hold: Literal["land", "wait"] = "land"
+    hold_time: NonNegFloat = 5.0
+    #: Pre-flight: refuse to arm below this battery charge (percent; 0 disables it).
+    min_battery: Annotated[float, Field(ge=0, le=100)] = 20.0
+    #: Largest distance (m) a vehicle may be from its home at pre-flight.
+    max_home_distance: PositiveFloat = 1000.0
+
+
+class LogSpec(Section):
+    """The flight's records: ``flight.jsonl`` (per tick) and ``flight.tlog`` (all MAVLink)."""
+
+    #: Output folder; default runs/<mission name>.
+    dir: str | None = None
+    tlog: bool = True
+    #: Write the paper-style figures of the flight when it ends.
+    plots: bool = True
+
+
+class SitlSpec(Section):
+    """Spawn the bundled SITL stand-in in-process, one vehicle per slot.
+
+    Homes are the mission's ``start`` (positions, or random in the box) about ``home``,
+    or a grid ``spacing`` apart; the plant is the mission's ``plant``.
+    """
+
+    autopilot: Literal["px4", "ardupilot"] = "px4"
+    speedup: PositiveFloat = 1.0
+    home: LatLonAlt = [47.397742, 8.545594, 488.0]
+    spacing: PositiveFloat = 3.0
+    ready_after: NonNegFloat = 2.0
+    #: First-order multicopter velocity response instead of the paper's LTI plant.
+    multicopter: bool = False
+    seed: int = 0
