@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import time
 from collections.abc import AsyncIterator, Callable
 from typing import TYPE_CHECKING
 
@@ -22,6 +23,9 @@ class Channel:
         self.sysid = sysid
         self.address = address
         self.latest: dict[str, mavlink.MAVLink_message] = {}
+        #: Wall time (monotonic) each message type last arrived, and how many arrived.
+        self.received_at: dict[str, float] = {}
+        self.counts: dict[str, int] = {}
         self.conflict: Exception | None = None
         self.last_heartbeat_wall = 0.0
         self._waiters: list[tuple[str, Predicate, asyncio.Future]] = []
@@ -30,6 +34,8 @@ class Channel:
     def deliver(self, m: mavlink.MAVLink_message) -> None:
         kind = m.get_type()
         self.latest[kind] = m
+        self.received_at[kind] = time.monotonic()
+        self.counts[kind] = self.counts.get(kind, 0) + 1
         for entry in list(self._waiters):
             want, pred, fut = entry
             if want == kind and not fut.done() and pred(m):

@@ -8,14 +8,15 @@ happened on the vehicle.
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import math
+import time
 
 from pymavlink.dialects.v20 import common as mavlink
 
 from swarmctl.link.channel import Channel
 from swarmctl.link.dialects import Dialect, dialect_for
 from swarmctl.link.errors import CommandRejected, CommandTimeout, ModeTimeout
+from swarmctl.link.streamer import SetpointStreamer
 
 M = mavlink
 #: SET_POSITION_TARGET_LOCAL_NED: velocity only (ignore position, acceleration, yaw, yaw rate).
@@ -24,16 +25,21 @@ FORCE = 21196
 
 
 class Vehicle:
-    def __init__(self, channel: Channel, stream_period: float = 0.05) -> None:
+    """``streamer`` is shared by a swarm; a vehicle alone gets its own (20 Hz wall), which
+    keeps the last velocity until changed, as MAVSDK's offboard plugin does."""
+
+    def __init__(self, channel: Channel, streamer: SetpointStreamer | None = None) -> None:
         if channel.heartbeat is None:
             raise ValueError("a vehicle is known only after its first HEARTBEAT")
         self.ch = channel
         self.dialect: Dialect = dialect_for(channel.heartbeat)
-        #: Wall seconds between re-sent setpoints (MAVSDK: 20 Hz), well inside PX4's
-        #: COM_OF_LOSS_T and ArduCopter's 3 s timeout even at a SITL speedup of 10.
-        self.stream_period = stream_period
-        self._velocity = (0.0, 0.0, 0.0)
-        self._streamer: asyncio.Task | None = None
+        #: Re-sends setpoints well inside PX4's COM_OF_LOSS_T and ArduCopter's 3 s
+        #: timeout, even at a SITL speedup of 10.
+        self.streamer = streamer or SetpointStreamer(max_age=math.inf)
+        self._own_streamer = streamer is None
+        self.velocity = (0.0, 0.0, 0.0)
+        self.velocity_set_at = 0.0
+        self.setpoint_sent_at = 0.0
 
     @property
     def sysid(self) -> int:
@@ -132,14 +138,20 @@ class Vehicle:
             TimeoutError(f"vehicle {self.sysid} did not reach {altitude} m"),
         )
 
+    @property
+    def streaming(self) -> bool:
+        return self in self.streamer
+
     def send_velocity(self, north: float, east: float, down: float) -> None:
         """Command a velocity in LOCAL_NED (m/s); the stream re-sends it until changed."""
-        self._velocity = (float(north), float(east), float(down))
-        self._send_setpoint()
+        self.velocity = (float(north), float(east), float(down))
+        self.velocity_set_at = time.monotonic()
+        self.send_setpoint()
 
-    def _send_setpoint(self) -> None:
+    def send_setpoint(self) -> None:
         t = self.ch.vehicle_time or 0.0
-        n, e, d = self._velocity
+        self.setpoint_sent_at = time.monotonic()
+        n, e, d = self.velocity
         self.ch.send(
             M.MAVLink_set_position_target_local_ned_message(
                 int(t * 1000),
@@ -161,37 +173,48 @@ class Vehicle:
             )
         )
 
-    async def _stream(self) -> None:
-        while True:
-            self._send_setpoint()
-            await asyncio.sleep(self.stream_period)
-
     async def start_velocity_control(self) -> None:
         """Stream setpoints and enter the mode that follows them (PX4 OFFBOARD, ArduPilot GUIDED).
 
         The stream starts first and never pauses: PX4 refuses OFFBOARD unless setpoints
         already stream, and fails safe once they stop for COM_OF_LOSS_T.
         """
-        self._velocity = (0.0, 0.0, 0.0)
-        if self._streamer is None:
-            self._streamer = asyncio.create_task(self._stream(), name=f"setpoints {self.sysid}")
+        self.send_velocity(0.0, 0.0, 0.0)
+        self.streamer.add(self)
         if self.dialect.stream_before_velocity_mode:
-            await asyncio.sleep(3 * self.stream_period)
+            await asyncio.sleep(3 * self.streamer.period)
         await self.set_mode(self.dialect.velocity_mode)
 
     async def stop_velocity_control(self) -> None:
-        if self._streamer is not None:
-            self._streamer.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await self._streamer
-            self._streamer = None
+        self.streamer.remove(self)
+        if self._own_streamer:
+            await self.streamer.close()
 
     async def hold(self) -> None:
         """Stop where it is: zero velocity, then the autopilot's own hold mode."""
-        if self._streamer is not None:
+        if self.streaming:
             self.send_velocity(0.0, 0.0, 0.0)
         await self.set_mode(self.dialect.hold_mode)
         await self.stop_velocity_control()
+
+    def hold_now(self) -> None:
+        """Zero velocity and one hold-mode command, without waiting for anything.
+
+        For an exit that cannot wait (a second Ctrl-C): the vehicle stops on the
+        zero setpoint and holds on the mode command even if its ACK is never read.
+        """
+        try:
+            if self.streaming:
+                self.send_velocity(0.0, 0.0, 0.0)
+            params = self.dialect.set_mode_params(self.dialect.hold_mode, self.armed)
+            self.ch.send(
+                M.MAVLink_command_long_message(
+                    self.sysid, 1, M.MAV_CMD_DO_SET_MODE, 0, *params, 0, 0, 0, 0
+                )
+            )
+        except Exception:  # best effort on the way out
+            pass
+        self.streamer.remove(self)
 
     async def land(self) -> None:
         await self.command(

@@ -75,6 +75,8 @@ class VehiclesSpec(Section):
     autopilot: Literal["auto", "px4", "ardupilot"] = "auto"
     signing: SigningSpec | None = None
     connect_timeout: PositiveFloat = 30.0
+    #: How long pre-flight waits for every vehicle to be ready (GPS, home, pre-arm checks).
+    ready_timeout: PositiveFloat = 90.0
 
     @field_validator("links")
     @classmethod
