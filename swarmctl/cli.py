@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 from collections.abc import Sequence
@@ -170,6 +171,100 @@ def cmd_compare(args: argparse.Namespace) -> int:
     return 0
 
 
+EXIT_ABORTED = 3
+EXIT_NO_VEHICLES = 4
+
+
+def cmd_fly(args: argparse.Namespace) -> int:
+    import asyncio
+    import signal
+
+    from swarmctl.fly.errors import FlightError, MissingVehicles
+    from swarmctl.fly.events import EventBus
+    from swarmctl.fly.flight import ABORT, Flight
+    from swarmctl.fly.plan import PlanError, flight_problems, signing_key
+    from swarmctl.fly.view import JsonEvents, TerminalView
+
+    mission = _load(args.mission)
+    problems = flight_problems(mission)
+    if problems:
+        raise MissionError(args.mission, problems)
+    try:
+        signing_key(mission, Path(args.mission))
+    except PlanError as exc:
+        raise MissionError(args.mission, [(exc.field, str(exc).split(": ", 1)[1])]) from None
+    out = _out_dir(args.out or mission.log.dir, mission)
+    bus = EventBus()
+    flight = Flight(
+        mission,
+        Path(args.mission),
+        use_sitl=not args.no_sitl,
+        out_dir=out,
+        bus=bus,
+        links=args.link or None,
+    )
+
+    async def main():
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, flight.request_abort)
+        return await flight.run()
+
+    if args.json:
+        bus.subscribe(JsonEvents())
+        view = contextlib.nullcontext()
+    else:
+        view = TerminalView(flight.status, bus.history)
+    try:
+        with view:
+            result = asyncio.run(main())
+    except MissingVehicles as exc:
+        print(f"swarmctl fly: {exc}", file=sys.stderr)
+        return EXIT_NO_VEHICLES
+    except FlightError as exc:
+        print(f"swarmctl fly: {exc}", file=sys.stderr)
+        return EXIT_FAILED
+    written = []
+    if mission.log.plots and not args.no_plots and (out / "flight.jsonl").exists():
+        try:
+            from swarmctl.record.plot_flight import plot_flight
+
+            written = plot_flight(out / "flight.jsonl", out)
+        except ImportError as exc:
+            print(f"plots skipped: {exc} (pip install 'swarmctl[plots]')", file=sys.stderr)
+    summary = {
+        "outcome": result.outcome,
+        "formed": result.formed,
+        "formed_at": result.formed_at,
+        "landed": result.landed,
+        "log": str(out / "flight.jsonl"),
+        "plots": [str(p) for p in written],
+    }
+    if args.json:
+        print(json.dumps({"kind": "summary", **summary}))
+    else:
+        formed = (
+            f"formed at t = {result.formed_at:.1f} s" if result.formed else "formation NOT reached"
+        )
+        print(
+            f"{mission.name}: {result.outcome}, {formed}, {'landed' if result.landed else 'NOT all landed'}"
+        )
+        print("wrote " + ", ".join([str(out / "flight.jsonl"), *map(str, written)]))
+    if result.outcome == ABORT:
+        return EXIT_ABORTED
+    return 0 if result.success else EXIT_FAILED
+
+
+def cmd_plot(args: argparse.Namespace) -> int:
+    from swarmctl.record.plot_flight import plot_flight
+
+    log = Path(args.log)
+    out = Path(args.out) if args.out else log.parent
+    written = plot_flight(log, out, gif=args.gif)
+    print("wrote " + ", ".join(str(p) for p in written))
+    return 0
+
+
 def cmd_sitl(args: argparse.Namespace) -> int:
     import asyncio
 
@@ -205,6 +300,29 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--no-plots", action="store_true")
     c.add_argument("--quiet", action="store_true", help="no progress bar")
     c.set_defaults(func=cmd_compare)
+
+    f = sub.add_parser(
+        "fly", help="fly a mission over MAVLink (the bundled SITL if it has a sitl: section)"
+    )
+    f.add_argument("--mission", required=True)
+    f.add_argument(
+        "--no-sitl", action="store_true", help="ignore the sitl: section; fly what the links reach"
+    )
+    f.add_argument(
+        "--link", action="append", metavar="URL", help="override vehicles.links (repeatable)"
+    )
+    f.add_argument("--out", help="log folder (default: log.dir or runs/<mission name>)")
+    f.add_argument(
+        "--json", action="store_true", help="print events as JSON lines instead of the live view"
+    )
+    f.add_argument("--no-plots", action="store_true")
+    f.set_defaults(func=cmd_fly)
+
+    pl = sub.add_parser("plot", help="the paper-style figures of a flight log")
+    pl.add_argument("log", metavar="LOG", help="a flight.jsonl written by swarmctl fly")
+    pl.add_argument("--out", help="output folder (default: the log's)")
+    pl.add_argument("--gif", action="store_true")
+    pl.set_defaults(func=cmd_plot)
 
     from sitl.cli import add_arguments
 

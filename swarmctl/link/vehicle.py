@@ -83,9 +83,12 @@ class Vehicle:
             f"{what}: no COMMAND_ACK from vehicle {self.sysid} after {retries} tries"
         )
 
-    async def request_streams(self) -> None:
+    async def request_streams(self, position_rate: float | None = None) -> None:
         """Ask for the telemetry the controller needs (ArduPilot sends none unless asked)."""
-        for msg_id, rate in self.dialect.streams.items():
+        streams = dict(self.dialect.streams)
+        if position_rate is not None:
+            streams[M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT] = position_rate
+        for msg_id, rate in streams.items():
             await self.command(
                 M.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / rate, what=f"stream {msg_id}"
             )

@@ -321,7 +321,9 @@ def consistency_errors(mission: Mission) -> list[tuple[str, str]]:
     if mission.gains.K is not None and len(mission.gains.K) != d:
         errors.append(("gains.K", f"must be {d}×{d} for a {d}D formation"))
     if start is not None and start.positions is not None and len(start.positions) != formation.n:
-        errors.append(("start.positions", f"{len(start.positions)} positions for {formation.n} slots"))
+        errors.append(
+            ("start.positions", f"{len(start.positions)} positions for {formation.n} slots")
+        )
     errors += flight_errors(mission, formation)
     return errors
 

@@ -1,0 +1,28 @@
+"""One error type per way a flight can end before it flies."""
+
+from __future__ import annotations
+
+
+class FlightError(Exception):
+    """Base of every flight failure; the message is what the operator reads."""
+
+
+class MissingVehicles(FlightError):
+    """Not every expected vehicle was heard within the connect timeout."""
+
+
+class WrongAutopilot(FlightError):
+    """A vehicle's HEARTBEAT names another autopilot than the mission expects."""
+
+
+class PreflightFailed(FlightError):
+    """Pre-flight checks failed; ``problems`` lists ``(sysid, what)``. Nothing was armed."""
+
+    def __init__(self, problems: list[tuple[int, str]]) -> None:
+        self.problems = problems
+        lines = [f"vehicle {sysid}: {what}" for sysid, what in problems]
+        super().__init__("pre-flight checks failed:\n  " + "\n  ".join(lines))
+
+
+class Aborted(FlightError):
+    """The operator aborted (Ctrl-C, SIGTERM)."""

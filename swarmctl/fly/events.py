@@ -1,0 +1,82 @@
+"""What happens in a flight, as events and a status snapshot that every view reads.
+
+The terminal view, the ``--json`` printer, the flight log (and later MQTT) all
+subscribe to the same stream, so they can never disagree about what happened.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from typing import Any, Literal
+
+Level = Literal["info", "warning", "error"]
+
+
+@dataclass(frozen=True)
+class Event:
+    kind: str
+    message: str
+    t: float | None = None  # vehicle seconds since control start (None before it)
+    sysid: int | None = None
+    level: Level = "info"
+    wall: float = field(default_factory=time.time)
+    data: dict[str, Any] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d.update(d.pop("data"))
+        return d
+
+
+@dataclass
+class VehicleStatus:
+    sysid: int
+    slot: int
+    autopilot: str = ""
+    state: str = "connecting"  # connecting, ready, airborne, controlled, holding, landing, landed, lost, taken-over
+    mode: str = ""
+    armed: bool = False
+    link_quality: float = 0.0  # fraction of the expected position messages received
+    battery: float | None = None
+    position: tuple[float, float, float] | None = None  # north, east, up (m)
+    geodetic: tuple[float, float, float] | None = None
+    velocity: tuple[float, float, float] | None = None
+    setpoint: tuple[float, float, float] | None = None
+    error: float | None = None  # distance to its slot (m)
+
+
+@dataclass
+class FlightStatus:
+    mission: str
+    phase: str = "connect"
+    t: float | None = None
+    formation_error: float | None = None
+    min_separation: float | None = None
+    leader: tuple[float, float] | None = None
+    vehicles: list[VehicleStatus] = field(default_factory=list)
+    ticks: int = 0
+
+
+Listener = Callable[[Event], None]
+
+
+class EventBus:
+    def __init__(self) -> None:
+        self.listeners: list[Listener] = []
+        self.history: list[Event] = []
+
+    def subscribe(self, listener: Listener) -> None:
+        self.listeners.append(listener)
+
+    def emit(self, event: Event) -> Event:
+        self.history.append(event)
+        for listener in list(self.listeners):
+            with contextlib.suppress(Exception):  # a broken view must never stop the flight
+                listener(event)
+        return event
+
+    def kinds(self) -> list[str]:
+        return [e.kind for e in self.history]

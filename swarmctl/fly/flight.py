@@ -1,0 +1,757 @@
+"""A whole flight, as a state machine for the swarm and for each vehicle.
+
+connect and identify → pre-flight checks → arm and take off (layered) → setpoint stream
+→ OFFBOARD / GUIDED → formation control (gather, form, trajectory, hold) → end action →
+disarmed on the ground. One ticker runs the controller for every vehicle at once, on
+vehicle time. Whatever ends the control loop (the mission is done, a failsafe, the
+operator, an exception) goes through :meth:`Flight._end`, which stops every commanded
+vehicle before anything else, so no vehicle is ever left flying on a stale velocity.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import time
+from collections.abc import Awaitable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from swarmctl.control.metrics import min_separation
+from swarmctl.fly.clock import VehicleClock
+from swarmctl.fly.errors import (
+    Aborted,
+    FlightError,
+    MissingVehicles,
+    PreflightFailed,
+    WrongAutopilot,
+)
+from swarmctl.fly.events import Event, EventBus, FlightStatus, Level, VehicleStatus
+from swarmctl.fly.formation_control import FormationControl, Step
+from swarmctl.fly.plan import FlightPlan, build_plan, signing_key
+from swarmctl.link.connection import Connection
+from swarmctl.link.endpoint import Endpoint
+from swarmctl.link.frames import SharedFrame
+from swarmctl.link.streamer import SetpointStreamer
+from swarmctl.link.vehicle import Vehicle
+from swarmctl.mission.schema import Mission
+
+#: Control-loop outcomes.
+DONE, FAILSAFE_HOLD, LAND_ALL, ABORT, MAX_TIME, NO_VEHICLES = (
+    "done",
+    "failsafe-hold",
+    "land-all",
+    "abort",
+    "max-time",
+    "no-vehicles",
+)
+
+
+@dataclass
+class FlightResult:
+    outcome: str
+    formed: bool
+    formed_at: float | None
+    landed: bool
+    out_dir: Path | None
+    events: list[Event] = field(default_factory=list)
+
+    @property
+    def success(self) -> bool:
+        return self.outcome == DONE and self.formed and self.landed
+
+
+class Flight:
+    """``result = await Flight(mission).run()``; ``request_abort()`` from a signal handler."""
+
+    def __init__(
+        self,
+        mission: Mission,
+        mission_path: Path | None = None,
+        *,
+        use_sitl: bool = True,
+        out_dir: Path | None = None,
+        bus: EventBus | None = None,
+        links: list[str] | None = None,
+    ) -> None:
+        self.mission = mission
+        self.mission_path = mission_path
+        self.use_sitl = use_sitl and mission.sitl is not None
+        self.out_dir = out_dir
+        self.bus = bus or EventBus()
+        self.link_urls = links or list(mission.vehicles.links)
+        self.n = mission.formation.build().n
+        self.status = FlightStatus(mission.name)
+        self.clock = VehicleClock()
+        self.streamer = SetpointStreamer()
+        self.connections: list[Connection] = []
+        self.vehicles: list[Vehicle] = []
+        self.sitl: Any = None
+        self.plan: FlightPlan | None = None
+        self.control: FormationControl | None = None
+        self.log: Any = None
+        self.tlog: Any = None
+        #: Vehicle index → state (see VehicleStatus.state).
+        self.state: list[str] = []
+        self.commanded: list[int] = []  # vehicle indices the controller flies, in its order
+        self._abort = asyncio.Event()
+        self._abort_count = 0
+        self._stale_since: float | None = None
+        self._last_ref_msg: Any = None
+        self._counts_at: list[tuple[float, int]] = []
+        self._pending_events: list[Event] = []
+        self.t0 = 0.0
+        self.ticks = 0
+        self._clock_task: asyncio.Task | None = None
+
+    # --- events -------------------------------------------------------------------------
+    def emit(
+        self, kind: str, message: str, sysid: int | None = None, level: Level = "info", **data
+    ) -> Event:
+        t = self.mission_time() if self.control is not None else None
+        ev = Event(kind, message, t, sysid, level, data=data)
+        if self.log is not None:
+            self.log.event(kind, message, t=t, sysid=sysid, level=level, **data)
+        else:
+            self._pending_events.append(ev)
+        return self.bus.emit(ev)
+
+    def mission_time(self, wall: float | None = None) -> float:
+        """Vehicle seconds since formation control started."""
+        return self.clock.now(wall) - self.t0
+
+    async def _watch_clock(self) -> None:
+        """Learn the vehicles' clock rate from connect on, so control starts on it."""
+        while True:
+            self._observe_clock()
+            await asyncio.sleep(0.05)
+
+    def _phase(self, phase: str) -> None:
+        if self.status.phase != phase:
+            previous = self.status.phase
+            self.status.phase = phase
+            self.emit("phase", f"{previous} → {phase}", phase=phase, previous=previous)
+
+    # --- operator -----------------------------------------------------------------------
+    def request_abort(self) -> None:
+        """First call: hold every vehicle, then land. Second: hold at once and exit."""
+        self._abort_count += 1
+        if self._abort_count == 1:
+            self.emit("abort", "operator abort: holding, then landing", level="warning")
+            self._abort.set()
+        else:
+            self.emit("abort", "second abort: hold sent, exiting now", level="error")
+            for v in self.vehicles:
+                v.hold_now()
+            raise SystemExit(130)
+
+    async def _guard(self, awaitable: Awaitable):
+        """Await, unless the operator aborts first (then :class:`Aborted`)."""
+        task = asyncio.ensure_future(awaitable)
+        stop = asyncio.ensure_future(self._abort.wait())
+        try:
+            done, _ = await asyncio.wait({task, stop}, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            stop.cancel()
+        if task in done:
+            return task.result()
+        task.cancel()
+        with contextlib.suppress(BaseException):
+            await task
+        raise Aborted("aborted by the operator")
+
+    # --- the whole flight ---------------------------------------------------------------
+    async def run(self) -> FlightResult:
+        outcome = ABORT
+        landed = False
+        try:
+            await self._open()
+            await self._guard(self._connect())
+            await self._guard(self._preflight())
+            try:
+                await self._guard(self._take_off())
+                await self._guard(self._start_control())
+                outcome = await self._control_loop()
+            except Aborted:
+                outcome = ABORT
+            except Exception as exc:  # anything airborne must be brought down
+                self.emit("error", f"flight error: {exc!r}", level="error")
+                outcome = ABORT
+            landed = await self._end(outcome)
+        except Aborted:
+            self.emit("end", "aborted before take-off: nothing was armed", level="warning")
+        finally:
+            await self._close(outcome, landed)
+        formed_at = None if self.control is None else self.control.formed_at
+        return FlightResult(
+            outcome, formed_at is not None, formed_at, landed, self.out_dir, self.bus.history
+        )
+
+    async def _open(self) -> None:
+        key = signing_key(self.mission, self.mission_path)
+        tlog = None
+        if self.out_dir is not None and self.mission.log.tlog:
+            from swarmctl.link.tlog import Tlog
+
+            self.out_dir.mkdir(parents=True, exist_ok=True)
+            tlog = self.tlog = Tlog(self.out_dir / "flight.tlog")
+        if self.use_sitl:
+            from sitl.server import Sitl
+            from swarmctl.fly.sitl_launch import sitl_config
+
+            conn = Connection(Endpoint("udpin", "127.0.0.1", 0), signing_key=key, **_tlog(tlog))
+            await conn.open()
+            self.connections.append(conn)
+            cfg = sitl_config(self.mission, conn.local_address[1])
+            if key is not None:
+                cfg.signing_key = key
+            self.sitl = Sitl(cfg)
+            await self.sitl.start()
+            self.emit(
+                "sitl",
+                f"bundled SITL: {cfg.count} {cfg.autopilot} vehicles, speedup {cfg.speedup:g}",
+            )
+        else:
+            for url in self.link_urls:
+                conn = Connection(Endpoint.parse(url), signing_key=key, **_tlog(tlog))
+                await conn.open()
+                self.connections.append(conn)
+                self.emit("link", f"listening on {url}" if url.startswith("udpin") else f"{url}")
+
+    async def _close(self, outcome: str, landed: bool) -> None:
+        if self._clock_task is not None:
+            self._clock_task.cancel()
+        await self.streamer.close()
+        if self.log is not None:
+            summary = {"outcome": outcome, "landed": landed, "ticks": self.ticks}
+            if self.control is not None:
+                summary["formed_at"] = self.control.formed_at
+            self.log.close(summary)
+        for conn in self.connections:
+            await conn.close()
+        if self.tlog is not None:
+            self.tlog.close()
+        if self.sitl is not None:
+            await self.sitl.stop()
+
+    # --- connect and identify -----------------------------------------------------------
+    async def _connect(self) -> None:
+        spec = self.mission.vehicles
+        self._phase("connect")
+        want = spec.sysids
+        timeout = spec.connect_timeout
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + timeout
+        while True:
+            seen = {}
+            for conn in self.connections:
+                for sysid, ch in conn.channels.items():
+                    seen.setdefault(sysid, ch)
+            if want is not None and all(s in seen for s in want):
+                channels = [seen[s] for s in want]
+                break
+            if want is None and len(seen) >= self.n:
+                channels = [seen[s] for s in sorted(seen)[: self.n]]
+                break
+            if loop.time() > deadline:
+                links = ", ".join(str(c.endpoint) for c in self.connections)
+                heard = ", ".join(map(str, sorted(seen))) or "none"
+                if want is not None:
+                    missing = ", ".join(str(s) for s in want if s not in seen)
+                    raise MissingVehicles(
+                        f"vehicle(s) {missing} not heard within {timeout:g} s on {links} "
+                        f"(heard: {heard}); nothing was commanded"
+                    )
+                raise MissingVehicles(
+                    f"{len(seen)} of {self.n} vehicles heard within {timeout:g} s on {links} "
+                    f"(heard: {heard}); nothing was commanded"
+                )
+            await asyncio.sleep(0.05)
+        self.vehicles = [Vehicle(ch, self.streamer) for ch in channels]
+        self.state = ["connected"] * self.n
+        expect = spec.autopilot
+        for v in self.vehicles:
+            if expect != "auto" and v.dialect.name != expect:
+                raise WrongAutopilot(
+                    f"vehicle {v.sysid} is {v.dialect.name}, but vehicles.autopilot is {expect}"
+                )
+        self._clock_task = asyncio.create_task(self._watch_clock(), name="vehicle-clock")
+        self.status.vehicles = [
+            VehicleStatus(v.sysid, k, v.dialect.name) for k, v in enumerate(self.vehicles)
+        ]
+        self.emit(
+            "connected",
+            "vehicles " + ", ".join(f"{v.sysid} ({v.dialect.name})" for v in self.vehicles),
+            sysids=[v.sysid for v in self.vehicles],
+        )
+
+    # --- pre-flight ---------------------------------------------------------------------
+    async def _preflight(self) -> None:
+        self._phase("preflight")
+        rate = self.mission.flight.telemetry_rate or self.mission.flight.rate
+        await asyncio.gather(*(v.request_streams(position_rate=rate) for v in self.vehicles))
+        timeout = self.mission.vehicles.ready_timeout
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + timeout
+        while not all(v.ready and v.ch.latest.get("GLOBAL_POSITION_INT") for v in self.vehicles):
+            if loop.time() > deadline:
+                raise PreflightFailed(
+                    [(v.sysid, _not_ready(v)) for v in self.vehicles if not v.ready]
+                )
+            await asyncio.sleep(0.05)
+        frame = self._frame()
+        ned = self._positions(frame)[0]
+        plan = self.plan = build_plan(self.mission, frame, ned[:, :2].mean(axis=0))
+        problems: list[tuple[int, str]] = []
+        fs = self.mission.failsafe
+        for k, v in enumerate(self.vehicles):
+            st = v.ch.latest.get("SYS_STATUS")
+            if fs.min_battery > 0 and st is not None and 0 <= st.battery_remaining < fs.min_battery:
+                problems.append(
+                    (v.sysid, f"battery {st.battery_remaining} % < {fs.min_battery:g} %")
+                )
+            home = v.ch.latest["HOME_POSITION"]
+            home_ned = frame.to_ned(home.latitude / 1e7, home.longitude / 1e7, home.altitude / 1e3)
+            if np.linalg.norm(ned[k, :2] - home_ned[:2]) > fs.max_home_distance:
+                problems.append((v.sysid, f"more than {fs.max_home_distance:g} m from its home"))
+            if v.armed:
+                problems.append((v.sysid, "already armed (someone else is flying it?)"))
+        if plan.geofence is not None:
+            flat = plan.geofence.violations(ned[:, :2], np.full(self.n, np.nan))
+            for k, what in enumerate(flat):
+                for w in what:
+                    if "m from" in w or "polygon" in w:
+                        problems.append((self.vehicles[k].sysid, f"starts {w}"))
+        if problems:
+            raise PreflightFailed(problems)
+        self._open_log(frame)
+        self.state = ["ready"] * self.n
+        self.emit("preflight", "pre-flight checks passed")
+
+    def _frame(self) -> SharedFrame:
+        origin = self.mission.flight.origin
+        if origin is None and self.use_sitl:
+            origin = self.mission.sitl.home
+        if origin is not None:
+            return SharedFrame(*origin)
+        return SharedFrame.at_home(self.vehicles[0].ch.latest["HOME_POSITION"])
+
+    def _open_log(self, frame: SharedFrame) -> None:
+        if self.out_dir is None:
+            return
+        from swarmctl.record.flightlog import FlightLog
+
+        m = self.mission
+        header = {
+            "mission": m.name,
+            "method": m.method,
+            "units": m.units,
+            "sysids": [v.sysid for v in self.vehicles],
+            "autopilots": [v.dialect.name for v in self.vehicles],
+            "offsets": self.plan.scenario.formation.offsets.tolist(),
+            "tolerance": m.tolerance,
+            "origin": [frame.lat, frame.lon, frame.alt],
+            "obstacles": [o.model_dump() for o in m.obstacles],
+            "rate": m.flight.rate,
+        }
+        self.log = FlightLog(self.out_dir / "flight.jsonl", header)
+        for ev in self._pending_events:
+            self.log.event(ev.kind, ev.message, t=ev.t, sysid=ev.sysid, level=ev.level, **ev.data)
+        self._pending_events.clear()
+
+    # --- take-off and control start -----------------------------------------------------
+    async def _take_off(self) -> None:
+        self._phase("takeoff")
+        alts = self.plan.altitudes
+        timeout = self.mission.flight.takeoff_timeout
+
+        async def one(k: int, v: Vehicle) -> None:
+            await v.takeoff(float(alts[k]), timeout)
+            self.state[k] = "airborne"
+            self.emit("airborne", f"vehicle {v.sysid} at {alts[k]:.1f} m", sysid=v.sysid)
+
+        await _all(one(k, v) for k, v in enumerate(self.vehicles))
+
+    async def _start_control(self) -> None:
+        async def one(k: int, v: Vehicle) -> None:
+            await v.start_velocity_control()
+            self.state[k] = "controlled"
+
+        await _all(one(k, v) for k, v in enumerate(self.vehicles))
+        self.commanded = list(range(self.n))
+        fs = self.mission.failsafe
+        self.control = FormationControl(
+            self.plan.scenario, self.mission.flight.hold_at_end, max(fs.min_separation, 1.0)
+        )
+        self.t0 = self.clock.now()
+        self.emit("control", f"{self.vehicles[0].dialect.velocity_mode}: formation control starts")
+
+    # --- the control loop ---------------------------------------------------------------
+    async def _control_loop(self) -> str:
+        period = 1.0 / self.mission.flight.rate
+        t_next = self.mission_time()
+        while True:
+            if self._abort.is_set():
+                return ABORT
+            now = self.mission_time()
+            if now < t_next:
+                await asyncio.sleep(self.clock.wall_seconds(t_next - now))
+                continue
+            t_next += period
+            if t_next < now:
+                t_next = now + period
+            outcome = self.tick()
+            if outcome is not None:
+                return outcome
+
+    def tick(self) -> str | None:
+        """One control tick for the whole swarm; an outcome ends the loop."""
+        wall = time.monotonic()
+        self._observe_clock()
+        t = self.mission_time(wall)
+        fs = self.mission.failsafe
+        rate = self.clock.rate
+        ned, _ = self._positions(self.plan.frame)
+        pos_age = np.array(
+            [
+                (wall - v.ch.received_at.get("GLOBAL_POSITION_INT", -np.inf)) * rate
+                for v in self.vehicles
+            ]
+        )
+        hb_age = np.array([(wall - v.ch.last_heartbeat_wall) * rate for v in self.vehicles])
+
+        outcome = self._check_links(ned, pos_age, hb_age, fs)
+        if outcome is not None:
+            return outcome
+        if not self.commanded:
+            return NO_VEHICLES
+        idx = np.array(self.commanded)
+        ne, up = ned[:, :2], -ned[:, 2]
+
+        stale = pos_age[idx] > fs.stale_after
+        if stale.any():
+            if self._stale_since is None:
+                self._stale_since = t
+                late = [self.vehicles[k].sysid for k in idx[stale]]
+                self.emit(
+                    "stale", f"stale position from {late}: holding", level="warning", sysids=late
+                )
+            for k in idx:
+                self.vehicles[k].send_velocity(0.0, 0.0, 0.0)
+            self._record(t, wall, None, idx, ned, "stale-hold")
+            return None
+        if self._stale_since is not None:
+            self.emit("fresh", "positions fresh again: control resumes")
+            self._stale_since = None
+
+        foreign = [
+            k
+            for k in range(self.n)
+            if k not in self.commanded and self._visible(k, pos_age, hb_age)
+        ]
+        step = self.control.step(t, ne[idx], ne[foreign] if foreign else None)
+        alt_target = self.plan.altitudes[idx]
+        fl = self.mission.flight
+        v_up = np.clip(fl.altitude_gain * (alt_target - up[idx]), -fl.max_climb, fl.max_climb)
+
+        if self.plan.geofence is not None:
+            breach = self.plan.geofence.predicted(ne[idx], up[idx], step.v, v_up)
+            bad = [(self.vehicles[k].sysid, w) for k, w in zip(idx, breach, strict=True) if w]
+            if bad:
+                text = "; ".join(f"vehicle {s} would be {', '.join(w)}" for s, w in bad)
+                self.emit(
+                    "geofence",
+                    f"predicted geofence breach: {text}",
+                    level="error",
+                    sysids=[s for s, _ in bad],
+                )
+                self._record(t, wall, step, idx, ned, "failsafe-hold")
+                return FAILSAFE_HOLD
+        if fs.min_separation > 0:
+            seen = [
+                k for k in range(self.n) if k in self.commanded or self._visible(k, pos_age, hb_age)
+            ]
+            if len(seen) > 1:
+                p = np.column_stack([ne[seen], up[seen]])
+                d = np.linalg.norm(p[:, None] - p[None], axis=-1)
+                d[np.diag_indices(len(seen))] = np.inf
+                if d.min() < fs.min_separation:
+                    a, b = np.unravel_index(d.argmin(), d.shape)
+                    pair = [self.vehicles[seen[a]].sysid, self.vehicles[seen[b]].sysid]
+                    self.emit(
+                        "separation",
+                        f"vehicles {pair[0]} and {pair[1]} are {d.min():.2f} m "
+                        f"apart (< {fs.min_separation:g} m)",
+                        level="error",
+                        sysids=pair,
+                    )
+                    self._record(t, wall, step, idx, ned, "failsafe-hold")
+                    return FAILSAFE_HOLD
+
+        for j, k in enumerate(idx):
+            self.vehicles[k].send_velocity(step.v[j, 0], step.v[j, 1], -v_up[j])
+        self._phase(step.phase)
+        if step.reached and self.control.formed_at == t:
+            self.emit("formed", f"formation reached at t = {t:.1f} s", formed_at=t)
+        self._record(t, wall, step, idx, ned, step.phase, v_up)
+        if step.done:
+            return DONE
+        if t > fl.max_time:
+            self.emit(
+                "max-time", f"formation control ran {fl.max_time:g} s: ending", level="warning"
+            )
+            return MAX_TIME
+        return None
+
+    def _observe_clock(self) -> None:
+        for k in self.commanded or range(len(self.vehicles)):
+            m = self.vehicles[k].ch.latest.get("GLOBAL_POSITION_INT")
+            if m is None:
+                continue
+            if m is not self._last_ref_msg:
+                self._last_ref_msg = m
+                self.clock.observe(
+                    m.time_boot_ms / 1000.0, self.vehicles[k].ch.received_at["GLOBAL_POSITION_INT"]
+                )
+            return
+
+    def _visible(self, k: int, pos_age: np.ndarray, hb_age: np.ndarray) -> bool:
+        """A vehicle we do not command but still see flying (an obstacle to the others)."""
+        fs = self.mission.failsafe
+        v = self.vehicles[k]
+        rel = v.relative_altitude
+        return (
+            pos_age[k] < fs.link_timeout
+            and hb_age[k] < fs.link_timeout
+            and rel is not None
+            and rel > 0.5
+        )
+
+    def _check_links(self, ned, pos_age, hb_age, fs) -> str | None:
+        for k, v in enumerate(self.vehicles):
+            fresh = pos_age[k] < fs.stale_after and hb_age[k] < min(fs.link_timeout, 2.0)
+            if self.state[k] == "lost" and fresh:
+                self.state[k] = "back"
+                self.emit(
+                    "vehicle-back",
+                    f"vehicle {v.sysid} is heard again; it is not re-used",
+                    sysid=v.sysid,
+                    level="warning",
+                )
+        for k in list(self.commanded):
+            v = self.vehicles[k]
+            if hb_age[k] > fs.link_timeout or pos_age[k] > fs.link_timeout:
+                what = "heartbeat" if hb_age[k] > fs.link_timeout else "position"
+                self._retire(k, ned, "lost")
+                self.emit(
+                    "vehicle-lost",
+                    f"vehicle {v.sysid}: no {what} for {fs.link_timeout:g} s "
+                    f"(policy: {fs.on_link_loss})",
+                    sysid=v.sysid,
+                    level="error",
+                )
+                if fs.on_link_loss == "hold":
+                    return FAILSAFE_HOLD
+                if fs.on_link_loss == "land":
+                    return LAND_ALL
+                continue
+            if v.mode != v.dialect.velocity_mode or not v.armed:
+                self._retire(k, ned, "taken-over")
+                self.streamer.remove(v)
+                self.emit(
+                    "takeover",
+                    f"vehicle {v.sysid} left {v.dialect.velocity_mode} "
+                    f"(now {v.mode or 'unknown'}, {'armed' if v.armed else 'disarmed'}): "
+                    "no longer commanded, avoided as an obstacle",
+                    sysid=v.sysid,
+                    level="warning",
+                )
+        return None
+
+    def _retire(self, k: int, ned: np.ndarray, state: str) -> None:
+        j = self.commanded.index(k)
+        x = ned[self.commanded, :2]
+        self.commanded.remove(k)
+        self.state[k] = state
+        self.streamer.remove(self.vehicles[k])
+        if self.commanded:
+            self.control.retire(j, x)
+
+    def _positions(self, frame: SharedFrame) -> tuple[np.ndarray, np.ndarray]:
+        """NED positions ``(n, 3)`` in the shared frame (NaN where unknown) and a has-fix mask."""
+        lat = np.full(len(self.vehicles), np.nan)
+        lon, alt = lat.copy(), lat.copy()
+        for k, v in enumerate(self.vehicles):
+            m = v.ch.latest.get("GLOBAL_POSITION_INT")
+            if m is not None and not (m.lat == 0 and m.lon == 0):
+                lat[k], lon[k], alt[k] = m.lat / 1e7, m.lon / 1e7, m.alt / 1e3
+        ok = ~np.isnan(lat)
+        ned = np.full((len(self.vehicles), 3), np.nan)
+        if ok.any():
+            ned[ok] = frame.to_ned(lat[ok], lon[ok], alt[ok])
+        return ned, ok
+
+    def _record(self, t, wall, step: Step | None, idx, ned, phase: str, v_up=None) -> None:
+        self.ticks += 1
+        n = self.n
+        x = [None if np.isnan(p).any() else [p[0], p[1], -p[2]] for p in ned]
+        v: list = [None] * n
+        errors: list = [None] * n
+        for j, k in enumerate(idx):
+            vel = self.vehicles[k].velocity
+            v[k] = list(vel)
+            if step is not None and j < len(step.errors):
+                errors[k] = float(step.errors[j])
+        active = [k in self.commanded for k in range(n)]
+        sep = None
+        pts = ned[~np.isnan(ned).any(axis=1)]
+        if len(pts) > 1:
+            sep = float(min_separation(pts * [1, 1, -1]))
+        st = self.status
+        st.t, st.ticks = t, self.ticks
+        if step is not None:
+            st.formation_error = step.formation_error
+            st.leader = (float(step.leader[0]), float(step.leader[1]))
+        st.min_separation = sep
+        self._update_vehicle_status(ned, v, errors)
+        latency = (time.monotonic() - wall) * 1000.0
+        if self.log is not None:
+            self.log.tick(
+                t=t,
+                wall=time.time(),
+                phase=phase,
+                ctrl_phase=0 if step is None else step.ctrl_phase,
+                active=active,
+                x=x,
+                v=v,
+                leader=None if step is None else step.leader,
+                nominal=None if step is None else step.nominal,
+                errors=errors,
+                formation_error=None if step is None else step.formation_error,
+                min_separation=sep,
+                latency_ms=latency,
+                modes=[veh.mode for veh in self.vehicles],
+            )
+        if self.tlog is not None:
+            self.tlog.flush()
+
+    def _update_vehicle_status(self, ned, v, errors) -> None:
+        wall = time.monotonic()
+        window = 1.0
+        expected = (self.mission.flight.telemetry_rate or self.mission.flight.rate) * window
+        if not self._counts_at or wall - self._counts_at[0][0] >= window:
+            counts = [veh.ch.counts.get("GLOBAL_POSITION_INT", 0) for veh in self.vehicles]
+            if self._counts_at:
+                span = (wall - self._counts_at[0][0]) * self.clock.rate
+                for k, s in enumerate(self.status.vehicles):
+                    got = counts[k] - self._counts_at[0][1][k]
+                    s.link_quality = min(1.0, got / max(expected * span / window, 1e-9))
+            self._counts_at = [(wall, counts)]
+        for k, s in enumerate(self.status.vehicles):
+            veh = self.vehicles[k]
+            s.state = self.state[k]
+            s.mode = veh.mode
+            s.armed = veh.armed
+            p = ned[k]
+            s.position = None if np.isnan(p).any() else (float(p[0]), float(p[1]), float(-p[2]))
+            s.setpoint = v[k] if v[k] is None else tuple(v[k])
+            s.error = errors[k]
+            st = veh.ch.latest.get("SYS_STATUS")
+            s.battery = (
+                None if st is None or st.battery_remaining < 0 else float(st.battery_remaining)
+            )
+
+    # --- the end ------------------------------------------------------------------------
+    async def _end(self, outcome: str) -> bool:
+        """Stop every commanded vehicle, then the end action; True once all are down."""
+        flying = [k for k in range(self.n) if self.state[k] in ("controlled", "airborne")]
+        fs = self.mission.failsafe
+        if outcome in (FAILSAFE_HOLD, ABORT):
+            self._phase("failsafe-hold" if outcome == FAILSAFE_HOLD else "abort-hold")
+            await self._each(flying, "hold", lambda v: v.hold())
+            if outcome == FAILSAFE_HOLD:
+                self.emit("hold", f"holding (after_hold: {fs.after_hold})", level="warning")
+                wait = fs.hold_time if fs.after_hold == "land" else None
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(self._abort.wait(), wait)
+        else:
+            for k in flying:
+                self.vehicles[k].send_velocity(0.0, 0.0, 0.0)
+        action = self.mission.flight.end if outcome in (DONE, MAX_TIME, NO_VEHICLES) else "land"
+        self._phase("landing" if action == "land" else "rtl")
+        verb = (lambda v: v.land()) if action == "land" else (lambda v: v.return_to_launch())
+        await self._each(flying, action, verb)
+        for k in flying:
+            await self.vehicles[k].stop_velocity_control()
+            self.state[k] = "landing"
+        timeout = max(self.plan.altitudes.max() / 0.5 + 30.0, 60.0) if self.plan else 60.0
+        down = await self._each(flying, "wait-disarmed", lambda v: v.wait_disarmed(timeout))
+        for k in flying:
+            if down.get(k):
+                self.state[k] = "landed"
+        self._phase("done")
+        landed = all(down.get(k) for k in flying)
+        level: Level = "info" if landed else "error"
+        self.emit(
+            "end",
+            f"{outcome}: {len([k for k in flying if down.get(k)])} of {len(flying)} "
+            f"vehicles down and disarmed",
+            level=level,
+            outcome=outcome,
+            landed=landed,
+        )
+        return landed
+
+    async def _each(self, ks: list[int], what: str, verb) -> dict[int, bool]:
+        async def one(k: int) -> bool:
+            v = self.vehicles[k]
+            try:
+                await verb(v)
+                return True
+            except Exception as exc:
+                self.emit(
+                    "command-failed",
+                    f"vehicle {v.sysid}: {what} failed: {exc}",
+                    sysid=v.sysid,
+                    level="error",
+                )
+                return False
+
+        results = await asyncio.gather(*(one(k) for k in ks))
+        return dict(zip(ks, results, strict=True))
+
+
+def _tlog(tlog) -> dict:  # TEMPORARY until Connection takes tlog
+    return {} if tlog is None else {"tlog": tlog}
+
+
+def _not_ready(v: Vehicle) -> str:
+    st = v.ch.latest.get("SYS_STATUS")
+    if st is None:
+        return "no SYS_STATUS (telemetry streams not arriving?)"
+    from pymavlink.dialects.v20 import common as M
+
+    problems = []
+    if not st.onboard_control_sensors_health & M.MAV_SYS_STATUS_SENSOR_GPS:
+        problems.append("GPS unhealthy")
+    if not st.onboard_control_sensors_health & M.MAV_SYS_STATUS_PREARM_CHECK:
+        problems.append("pre-arm checks failing")
+    if "HOME_POSITION" not in v.ch.latest:
+        problems.append("no home position")
+    if "GLOBAL_POSITION_INT" not in v.ch.latest:
+        problems.append("no position")
+    return ", ".join(problems) or "not ready"
+
+
+async def _all(coros) -> None:
+    """Run all; if any fails, let the others finish, then raise the first failure."""
+    results = await asyncio.gather(*coros, return_exceptions=True)
+    for r in results:
+        if isinstance(r, BaseException):
+            raise r
+
+
+__all__ = ["Flight", "FlightError", "FlightResult"]

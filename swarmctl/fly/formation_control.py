@@ -1,0 +1,123 @@
+"""The formation controller of a flight: controller, modified leader and slots (no I/O).
+
+One :meth:`FormationControl.step` per control tick for all the vehicles it commands.
+When a vehicle drops out (lost link, pilot took over), :meth:`retire` rebuilds the
+controller over the remaining vehicles: they keep the slots an optimal assignment
+gives them, the formation keeps its shape minus the freed slots (re-centred on the
+trajectory, eq. 2) and the phase is kept, so a formed swarm does not gather again.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from swarmctl.control.assignment import optimal_assignment
+from swarmctl.control.formations import Formation
+from swarmctl.control.leader import ModifiedLeader
+from swarmctl.control.methods import FormationController, make_controller
+from swarmctl.control.metrics import formation_status
+from swarmctl.control.obstacles import Ball, Obstacle
+from swarmctl.control.tasks import Array
+from swarmctl.sim.scenario import Scenario
+
+
+@dataclass(frozen=True)
+class Step:
+    v: Array  # (m, 2) commanded horizontal velocities of the commanded vehicles
+    errors: Array  # (m,) distance of each to its (nearest) slot
+    formation_error: float
+    reached: bool
+    phase: str  # gather, form, trajectory, hold
+    ctrl_phase: int
+    leader: Array
+    nominal: Array
+    done: bool
+
+
+class FormationControl:
+    def __init__(self, scenario: Scenario, hold_at_end: float, foreign_radius: float) -> None:
+        self.sc = scenario
+        self.hold_at_end = hold_at_end
+        self.foreign_radius = foreign_radius
+        self.slots = np.arange(scenario.formation.n)  # slots still in the formation
+        self.formation = scenario.formation
+        self.ctrl: FormationController = make_controller(
+            scenario.method, self.formation, scenario.control
+        )
+        self.leader = ModifiedLeader(
+            scenario.trajectory, list(scenario.obstacles), scenario.leader, self.ctrl.lam
+        )
+        self.released_at: float | None = 0.0 if scenario.leader_start == "start" else None
+        self.formed_at: float | None = None
+        self.held_since: float | None = None
+        self.t_prev: float | None = None
+
+    def retire(self, index: int, x: Array) -> None:
+        """Drop the ``index``-th commanded vehicle; ``x`` are all commanded positions now."""
+        keep = np.delete(np.arange(len(x)), index)
+        slots = self.formation.slots(self.leader.position)
+        chosen = optimal_assignment(x[keep], slots) if len(keep) else np.array([], int)
+        self.slots = self.slots[np.sort(chosen)]
+        phase = int(self.ctrl.phase)
+        if len(keep) == 0:
+            return
+        self.formation = Formation(self.sc.formation.offsets[self.slots])
+        self.ctrl = make_controller(self.sc.method, self.formation, self.sc.control)
+        if phase == 2 and len(keep) > 1:
+            self.ctrl.phase = np.full((), 2, dtype=np.int8)
+
+    def step(self, t: float, x: Array, foreign: Array | None = None) -> Step:
+        """One tick at vehicle time ``t`` for commanded positions ``x`` ``(m, 2)``.
+
+        ``foreign`` are vehicles we see but no longer command: obstacles for the leader.
+        """
+        dt = 0.0 if self.t_prev is None else max(t - self.t_prev, 0.0)
+        self.t_prev = t
+        obstacles: list[Obstacle] = list(self.sc.obstacles)
+        if foreign is not None:
+            obstacles += [Ball(np.asarray(p, float), self.foreign_radius) for p in foreign]
+        self.leader.obstacles = obstacles
+        released = self.released_at is not None and t >= self.released_at
+        tau = 0.0 if self.released_at is None else t - self.released_at
+        xr = self.leader.position.copy()
+        vr = self.leader.step(tau, t, dt, released) if dt > 0 else self.leader.velocity
+        v = self.ctrl.velocity(x, xr, vr, t)
+        slots = self.formation.slots(self.leader.position)
+        errors, reached = formation_status(x, slots, self.sc.tolerance)
+        reached = bool(reached) and int(self.ctrl.phase) == 2
+        if reached and self.formed_at is None:
+            self.formed_at = t
+            if self.released_at is None:
+                self.released_at = t
+        trajectory_over = (
+            self.released_at is not None
+            and t - self.released_at >= self.sc.trajectory.duration
+            and np.linalg.norm(self.leader.velocity) < 1e-3 * self.sc.control.s_max
+        )
+        if reached and trajectory_over:
+            self.held_since = t if self.held_since is None else self.held_since
+        else:
+            self.held_since = None
+        done = self.held_since is not None and t - self.held_since >= self.hold_at_end
+        if int(self.ctrl.phase) == 1:
+            phase = "gather"
+        elif self.released_at is None or (not reached and self.formed_at is None):
+            phase = "form"
+        elif trajectory_over:
+            phase = "hold"
+        else:
+            phase = "trajectory"
+        nominal = self.leader.nominal(max(tau, 0.0) if released else 0.0)
+        return Step(
+            v=np.asarray(v),
+            errors=np.asarray(errors),
+            formation_error=float(errors.sum()),
+            reached=reached,
+            phase=phase,
+            ctrl_phase=int(self.ctrl.phase),
+            leader=self.leader.position.copy(),
+            nominal=np.asarray(nominal),
+            done=done,
+        )

@@ -1,0 +1,51 @@
+"""The bundled SITL, spawned in-process for a mission with a ``sitl:`` section.
+
+Its vehicles stand where the mission's ``start`` puts them (explicit positions, or
+random in the box with the mission's seed) about ``sitl.home``, which is then the
+shared frame's origin, so the mission's coordinates are the SITL's.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from sitl.config import SitlConfig
+from sitl.fleet import Dynamics
+from swarmctl.mission.schema import Mission
+from swarmctl.sim.scenario import StartBox
+from swarmctl.sim.starts import random_starts
+
+
+def sitl_config(mission: Mission, port: int) -> SitlConfig:
+    """A SITL whose vehicles all send to 127.0.0.1:``port`` from one socket."""
+    s = mission.sitl
+    assert s is not None
+    n = mission.formation.build().n
+    offsets = None
+    st = mission.start
+    if st is not None and st.positions:
+        offsets = [(float(p[0]), float(p[1])) for p in st.positions]
+    elif st is not None and st.box is not None:
+        box = StartBox(np.array(st.box.lower), np.array(st.box.upper), st.min_separation)
+        starts = random_starts(box, 1, n, np.random.default_rng(mission.sim.seed))[0]
+        offsets = [(float(p[0]), float(p[1])) for p in starts]
+    pl = mission.plant
+    dynamics = Dynamics(
+        F=np.array(pl.F, dtype=float),
+        G=np.array(pl.G, dtype=float),
+        F_estimate=None if pl.F_estimate is None else np.array(pl.F_estimate, dtype=float),
+        multicopter=s.multicopter,
+    )
+    return SitlConfig(
+        count=n,
+        autopilot=s.autopilot,
+        home=tuple(s.home),
+        spacing=s.spacing,
+        home_offsets=offsets,
+        speedup=s.speedup,
+        ready_after=s.ready_after,
+        layout="shared",
+        shared_port=port,
+        seed=s.seed,
+        dynamics=dynamics,
+    )

@@ -1,0 +1,117 @@
+"""The operator's views: a live terminal table (rich) and a JSON-lines event printer."""
+
+from __future__ import annotations
+
+import json
+import sys
+from typing import TextIO
+
+from rich.console import Console, Group
+from rich.live import Live
+from rich.table import Table
+from rich.text import Text
+
+from swarmctl.fly.events import Event, FlightStatus
+
+LEVEL_STYLE = {"info": "", "warning": "yellow", "error": "bold red"}
+
+
+def _f(value: float | None, digits: int = 1) -> str:
+    return "—" if value is None else f"{value:.{digits}f}"
+
+
+def render(status: FlightStatus, events: list[Event]) -> Group:
+    """The whole screen: a header line, a row per vehicle and the latest events."""
+    head = Text.assemble(
+        (f"{status.mission}  ", "bold"),
+        ("phase ", "dim"),
+        (f"{status.phase}  ", "bold cyan"),
+        ("t ", "dim"),
+        f"{_f(status.t)} s  ",
+        ("formation error ", "dim"),
+        f"{_f(status.formation_error, 2)} m  ",
+        ("min separation ", "dim"),
+        f"{_f(status.min_separation, 2)} m",
+    )
+    table = Table(expand=False, box=None, pad_edge=False)
+    for col in (
+        "sysid",
+        "autopilot",
+        "state",
+        "mode",
+        "armed",
+        "link",
+        "battery",
+        "north",
+        "east",
+        "up",
+        "error",
+    ):
+        table.add_column(
+            col, justify="right" if col not in ("autopilot", "state", "mode") else "left"
+        )
+    for v in status.vehicles:
+        p = v.position or (None, None, None)
+        style = "red" if v.state in ("lost", "taken-over") else ""
+        table.add_row(
+            str(v.sysid),
+            v.autopilot,
+            v.state,
+            v.mode or "—",
+            "yes" if v.armed else "no",
+            f"{100 * v.link_quality:.0f} %",
+            "—" if v.battery is None else f"{v.battery:.0f} %",
+            _f(p[0]),
+            _f(p[1]),
+            _f(p[2]),
+            _f(v.error, 2),
+            style=style,
+        )
+    lines = [
+        Text(
+            f"{'' if e.t is None else f'{e.t:7.1f} '}{e.kind:<14} {e.message}",
+            style=LEVEL_STYLE[e.level],
+        )
+        for e in events[-8:]
+    ]
+    return Group(head, table, Text(""), *lines)
+
+
+class TerminalView:
+    """``with TerminalView(flight.status, bus):`` redraws four times a second."""
+
+    def __init__(
+        self, status: FlightStatus, events: list[Event], console: Console | None = None
+    ) -> None:
+        self.status = status
+        self.events = events
+        self.console = console or Console(stderr=False)
+        self.live = Live(console=self.console, refresh_per_second=4, get_renderable=self._render)
+
+    def _render(self) -> Group:
+        return render(self.status, self.events)
+
+    def __enter__(self) -> TerminalView:
+        self.live.__enter__()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.live.__exit__(None, None, None)
+
+
+class JsonEvents:
+    """One JSON object per event on ``stream`` (stdout), flushed at once, for scripts."""
+
+    def __init__(self, stream: TextIO | None = None) -> None:
+        self.stream = stream or sys.stdout
+
+    def __call__(self, event: Event) -> None:
+        self.stream.write(json.dumps(event.to_dict(), default=_plain) + "\n")
+        self.stream.flush()
+
+
+def _plain(obj):
+    try:
+        return obj.tolist()
+    except AttributeError:
+        return str(obj)
