@@ -1,5 +1,7 @@
 # The paper's section-4 setup, verbatim (abstract units), read as in NOTES.md:
 # four LTI agents (eq. 37) form a 4 × 4 square from random starts.
+# `swarmctl fly` flies it on the bundled SITL (the sitl: section at the end): the
+# paper's plant F, G is the SITL's, one abstract unit is a metre, one time unit a second.
 name: paper-rect4
 description: MAPF formation generation, Ma'arif et al. section 4 (rectangle of four)
 units: paper
@@ -30,3 +32,15 @@ sim:
   dt: 0.05
   horizon: 400
   seed: 7
+# Flying it (ignored by simulate and compare): the SITL places its vehicles at the
+# random start of sim.seed; at S_max = 0.1 m/s the flight takes ~150 s of vehicle time (15 s at speedup 10).
+flight:
+  altitude: 5.0
+  layer_step: 1.0
+  max_time: 400
+  hold_at_end: 2.0
+failsafe:
+  min_separation: 0.5
+  stale_after: 1.0
+sitl:
+  speedup: 10            # the in-process SITL and the bridge share one event loop

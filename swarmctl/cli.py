@@ -232,6 +232,8 @@ def cmd_fly(args: argparse.Namespace) -> int:
             written = plot_flight(out / "flight.jsonl", out)
         except ImportError as exc:
             print(f"plots skipped: {exc} (pip install 'swarmctl[plots]')", file=sys.stderr)
+        except ValueError as exc:  # nothing flown under control: no figure to draw
+            print(f"plots skipped: {exc}", file=sys.stderr)
     summary = {
         "outcome": result.outcome,
         "formed": result.formed,

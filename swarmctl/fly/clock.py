@@ -23,6 +23,8 @@ class VehicleClock:
         self._samples: deque[tuple[float, float]] = deque()
         self._anchor_wall = time.monotonic()
         self._anchor_t = 0.0
+        #: Whether the rate has been measured (not just assumed).
+        self.calibrated = False
 
     def now(self, wall: float | None = None) -> float:
         """Vehicle seconds since the clock started."""
@@ -44,6 +46,7 @@ class VehicleClock:
                 t = self.now(wall)
                 self._anchor_wall, self._anchor_t = wall, t
                 self.rate = min(max(rate, 0.01), 1000.0)
+                self.calibrated = True
 
     def reset_reference(self) -> None:
         self._samples.clear()

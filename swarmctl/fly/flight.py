@@ -127,6 +127,7 @@ class Flight:
         """Learn the vehicles' clock rate from connect on, so control starts on it."""
         while True:
             self._observe_clock()
+            self.streamer.rate = self.clock.rate
             await asyncio.sleep(0.05)
 
     def _phase(self, phase: str) -> None:
@@ -296,7 +297,9 @@ class Flight:
         timeout = self.mission.vehicles.ready_timeout
         loop = asyncio.get_running_loop()
         deadline = loop.time() + timeout
-        while not all(v.ready and v.ch.latest.get("GLOBAL_POSITION_INT") for v in self.vehicles):
+        while not self.clock.calibrated or not all(
+            v.ready and v.ch.latest.get("GLOBAL_POSITION_INT") for v in self.vehicles
+        ):
             if loop.time() > deadline:
                 raise PreflightFailed(
                     [(v.sysid, _not_ready(v)) for v in self.vehicles if not v.ready]
@@ -414,7 +417,7 @@ class Flight:
         t = self.mission_time(wall)
         fs = self.mission.failsafe
         rate = self.clock.rate
-        ned, _ = self._positions(self.plan.frame)
+        ned, has_fix = self._positions(self.plan.frame)
         pos_age = np.array(
             [
                 (wall - v.ch.received_at.get("GLOBAL_POSITION_INT", -np.inf)) * rate
@@ -431,7 +434,7 @@ class Flight:
         idx = np.array(self.commanded)
         ne, up = ned[:, :2], -ned[:, 2]
 
-        stale = pos_age[idx] > fs.stale_after
+        stale = (pos_age[idx] > fs.stale_after) | ~has_fix[idx]
         if stale.any():
             if self._stale_since is None:
                 self._stale_since = t
@@ -667,7 +670,15 @@ class Flight:
     # --- the end ------------------------------------------------------------------------
     async def _end(self, outcome: str) -> bool:
         """Stop every commanded vehicle, then the end action; True once all are down."""
-        flying = [k for k in range(self.n) if self.state[k] in ("controlled", "airborne")]
+        flying = [
+            k
+            for k in range(self.n)
+            if self.state[k] in ("controlled", "airborne")
+            or (self.state[k] in ("ready", "connected") and self.vehicles[k].armed)
+        ]
+        # A lost vehicle that came back was never re-used; now that the flight ends it
+        # is landed with the others (its own failsafe had it holding or landing).
+        flying += [k for k in range(self.n) if self.state[k] == "back" and self.vehicles[k].armed]
         fs = self.mission.failsafe
         if outcome in (FAILSAFE_HOLD, ABORT):
             self._phase("failsafe-hold" if outcome == FAILSAFE_HOLD else "abort-hold")

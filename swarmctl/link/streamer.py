@@ -21,11 +21,13 @@ if TYPE_CHECKING:
 
 
 class SetpointStreamer:
-    def __init__(self, period: float = 0.05, max_age: float = 0.5) -> None:
-        #: Wall seconds between re-sends (MAVSDK: 20 Hz).
+    def __init__(self, period: float = 0.05, max_age: float = 0.5, rate: float = 1.0) -> None:
+        #: Vehicle seconds between re-sends (MAVSDK: 20 Hz).
         self.period = period
-        #: Wall seconds after which an unrenewed non-zero velocity is replaced by zero.
+        #: Vehicle seconds after which an unrenewed non-zero velocity is replaced by zero.
         self.max_age = max_age
+        #: Vehicle seconds per wall second (a SITL speedup); the flight keeps it current.
+        self.rate = rate
         self.vehicles: dict[int, Vehicle] = {}
         self.zeroed = 0  # how many stale velocities were replaced by zero
         self._task: asyncio.Task | None = None
@@ -51,11 +53,12 @@ class SetpointStreamer:
     def service(self, now: float | None = None) -> None:
         """Re-send what is due (and zero what is stale); called every period."""
         now = time.monotonic() if now is None else now
+        max_age, period = self.max_age / self.rate, self.period / self.rate
         for v in list(self.vehicles.values()):
-            if v.velocity != (0.0, 0.0, 0.0) and now - v.velocity_set_at > self.max_age:
+            if v.velocity != (0.0, 0.0, 0.0) and now - v.velocity_set_at > max_age:
                 v.velocity = (0.0, 0.0, 0.0)
                 self.zeroed += 1
-            if now - v.setpoint_sent_at >= 0.9 * self.period:
+            if now - v.setpoint_sent_at >= 0.9 * period:
                 try:
                     v.send_setpoint()
                 except Exception:  # a vehicle whose link failed must not stop the others
@@ -64,4 +67,4 @@ class SetpointStreamer:
     async def _run(self) -> None:
         while True:
             self.service()
-            await asyncio.sleep(self.period)
+            await asyncio.sleep(self.period / self.rate)

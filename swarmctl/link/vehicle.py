@@ -185,7 +185,7 @@ class Vehicle:
         self.send_velocity(0.0, 0.0, 0.0)
         self.streamer.add(self)
         if self.dialect.stream_before_velocity_mode:
-            await asyncio.sleep(3 * self.streamer.period)
+            await asyncio.sleep(3 * self.streamer.period / self.streamer.rate)
         await self.set_mode(self.dialect.velocity_mode)
 
     async def stop_velocity_control(self) -> None:

@@ -1,0 +1,307 @@
+"""``swarmctl fly`` end to end against the bundled SITL (in-process, real UDP), both dialects.
+
+Each flight runs at a SITL speedup so the suite stays fast; what is asserted is what a
+user sees: events, the vehicles' ground truth in the SITL, and the flight log.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import copy
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import yaml
+
+from sitl.modes import Mode
+from swarmctl.control.obstacles import Ball
+from swarmctl.fly.errors import MissingVehicles
+from swarmctl.fly.flight import ABORT, DONE, FAILSAFE_HOLD, LAND_ALL, Flight, FlightResult
+from swarmctl.mission.load import parse_mission
+
+SPEEDUP = 10.0
+
+#: A small, quick rect4: 8 m × 6 m rectangle, one 24 m leg north past an obstacle.
+BASE: dict[str, Any] = {
+    "name": "test-fly",
+    "formation": {"shape": "rectangle", "rows": 2, "cols": 2, "spacing": 8.0, "spacing_y": 6.0},
+    "method": "mapf-assigned",
+    "limits": {"s_max": 4.0},
+    "tolerance": 0.5,
+    "plant": {"F": [0, 0], "G": [[1, 0], [0, 1]]},
+    "leader": {
+        "start": [0, 0],
+        "waypoints": [[24, 0]],
+        "speed": 2.0,
+        "k_c": 40.0,
+        "rho0": 6.0,
+        "s0": 1.5,
+        "k_t": 0.2,
+    },
+    "obstacles": [{"type": "circle", "center": [8, 9], "radius": 2.5}],
+    "start": {"positions": [[-3, -3], [-3, 3], [3, -3], [3, 3]]},
+    "vehicles": {"sysids": [1, 2, 3, 4], "connect_timeout": 5.0, "ready_timeout": 20.0},
+    "flight": {"altitude": 5.0, "layer_step": 1.5, "hold_at_end": 1.0, "max_time": 120},
+    "failsafe": {"min_separation": 1.0, "hold_time": 1.0},
+    "log": {"plots": False},
+    "sitl": {"autopilot": "px4", "speedup": SPEEDUP, "ready_after": 0.5},
+}
+
+
+def mission(**changes: Any):
+    """BASE with sections updated (a nested dict merges into its section)."""
+    data = copy.deepcopy(BASE)
+    for key, value in changes.items():
+        if isinstance(value, dict) and isinstance(data.get(key), dict):
+            data[key].update(value)
+        else:
+            data[key] = value
+    return parse_mission(data)
+
+
+def fly(m, tmp_path: Path, during=None) -> tuple[FlightResult, Flight, dict]:
+    """Fly ``m``; ``during(flight)`` runs alongside; returns the result and SITL ground truth."""
+    truth: dict = {}
+
+    async def main() -> FlightResult:
+        flight = Flight(m, out_dir=tmp_path)
+        truth["flight"] = flight
+        task = asyncio.create_task(flight.run())
+        spy = asyncio.create_task(_watch(flight, truth))
+        extra = asyncio.create_task(during(flight)) if during else None
+        try:
+            return await task
+        finally:
+            spy.cancel()
+            if extra is not None:
+                extra.cancel()
+
+    result = asyncio.run(main())
+    return result, truth["flight"], truth
+
+
+async def _watch(flight: Flight, truth: dict) -> None:
+    """Record SITL ground truth while the flight runs (and its last state)."""
+    path: list[np.ndarray] = []
+    truth["path"] = path
+    while True:
+        if flight.sitl is not None:
+            path.append(flight.sitl.fleet.pos.copy())
+            truth["armed"] = flight.sitl.fleet.armed.copy()
+            truth["in_air"] = flight.sitl.fleet.in_air.copy()
+            truth["commands"] = sum(v.counters["commands"] for v in flight.sitl.vehicles)
+        await asyncio.sleep(0.01)
+
+
+async def wait_phase(flight: Flight, *phases: str, timeout: float = 30.0) -> None:
+    loop = asyncio.get_running_loop()
+    end = loop.time() + timeout
+    while flight.status.phase not in phases:
+        assert loop.time() < end, f"phase {flight.status.phase}, waiting for {phases}"
+        await asyncio.sleep(0.01)
+
+
+def kinds(result: FlightResult) -> list[str]:
+    return [e.kind for e in result.events]
+
+
+def events(result: FlightResult, kind: str):
+    return [e for e in result.events if e.kind == kind]
+
+
+def all_down(truth: dict) -> bool:
+    return not truth["armed"].any() and not truth["in_air"].any()
+
+
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
+def test_rect4_forms_flies_the_route_past_the_obstacle_and_lands(autopilot, tmp_path) -> None:
+    m = mission(sitl={"autopilot": autopilot})
+    result, flight, truth = fly(m, tmp_path)
+    assert result.outcome == DONE and result.formed and result.landed, kinds(result)
+    assert all_down(truth)
+    # Formed within tolerance, then the leader flew to the last waypoint.
+    from swarmctl.record.flightlog import read_flight_log
+
+    log = read_flight_log(tmp_path / "flight.jsonl")
+    hold = [i for i, p in enumerate(log.phase) if p == "hold"]
+    assert hold, "never held the formation at the end of the route"
+    last = hold[-1]
+    assert np.all(log.errors[last] <= m.tolerance)
+    assert np.linalg.norm(log.leader[last] - [24, 0]) < 0.5
+    # No vehicle ever entered the obstacle (SITL ground truth; its home is the origin).
+    path = np.array(truth["path"])  # (T, n, 3) NED about the SITL home
+    ball = Ball(np.array([8.0, 9.0]), 2.5)
+    assert not ball.contains(path[..., :2]).any()
+    # Layered: each vehicle flew at its own altitude.
+    alts = -path[len(path) // 2, :, 2]
+    assert np.allclose(np.sort(alts), 5.0 + 1.5 * np.arange(4), atol=0.5)
+    assert (tmp_path / "flight.tlog").stat().st_size > 0
+
+
+def test_missing_vehicle_times_out_with_a_clear_message_and_commands_nothing(tmp_path) -> None:
+    m = mission(vehicles={"sysids": [1, 2, 3, 7], "connect_timeout": 1.5})
+    with pytest.raises(MissingVehicles, match=r"vehicle\(s\) 7 not heard within 1.5 s"):
+        fly(m, tmp_path)
+
+
+def test_missing_vehicle_sends_no_command(tmp_path) -> None:
+    m = mission(vehicles={"sysids": [1, 2, 3, 7], "connect_timeout": 1.0})
+    truth: dict = {}
+
+    async def main() -> None:
+        flight = Flight(m, out_dir=tmp_path)
+        spy = asyncio.create_task(_watch(flight, truth))
+        with pytest.raises(MissingVehicles):
+            await flight.run()
+        spy.cancel()
+
+    asyncio.run(main())
+    assert truth["commands"] == 0
+    assert not truth["armed"].any()
+
+
+def test_link_loss_continue_flies_on_with_three_and_does_not_reuse_the_vehicle(tmp_path) -> None:
+    m = mission(failsafe={"link_timeout": 1.5, "on_link_loss": "continue"})
+
+    async def cut(flight: Flight) -> None:
+        await wait_phase(flight, "trajectory", "hold")
+        sitl = flight.sitl
+        t = sitl.sim_time
+        sitl.vehicles[1].faults.cuts.append((t, t + 4.0))  # vehicle 2 silent for 4 s
+
+    result, flight, truth = fly(m, tmp_path, cut)
+    lost = events(result, "vehicle-lost")
+    assert [e.sysid for e in lost] == [2]
+    assert [e.sysid for e in events(result, "vehicle-back")] == [2]
+    assert result.outcome == DONE and result.landed
+    assert 1 not in flight.commanded and len(flight.commanded) == 3
+    # Vehicle 2 was not flown in formation again, only landed with the others at the end.
+    back = next(i for i, e in enumerate(result.events) if e.kind == "vehicle-back")
+    assert not any(e.kind == "control" for e in result.events[back:])
+    assert all_down(truth)
+
+
+def test_link_loss_land_policy_lands_everyone(tmp_path) -> None:
+    m = mission(failsafe={"link_timeout": 1.5, "on_link_loss": "land"})
+
+    async def cut(flight: Flight) -> None:
+        await wait_phase(flight, "trajectory", "hold")
+        flight.sitl.vehicles[3].faults.failure = "silent"
+
+    result, flight, truth = fly(m, tmp_path, cut)
+    assert result.outcome == LAND_ALL
+    assert [e.sysid for e in events(result, "vehicle-lost")] == [4]
+    assert not truth["armed"][:3].any() and not truth["in_air"][:3].any()
+
+
+def test_pilot_takeover_stops_commanding_that_vehicle_and_the_rest_fly_on(tmp_path) -> None:
+    m = mission()
+
+    async def take_over(flight: Flight) -> None:
+        await wait_phase(flight, "trajectory")
+        flight.sitl.vehicles[2].set_mode(Mode.HOLD)  # the pilot's mode switch
+
+    result, flight, truth = fly(m, tmp_path, take_over)
+    (ev,) = events(result, "takeover")
+    assert ev.sysid == 3 and "no longer commanded" in ev.message
+    assert flight.state[2] == "taken-over" and 2 not in flight.commanded
+    assert result.outcome == DONE and result.landed
+    # We never landed the pilot's vehicle: it is still in the air, holding.
+    assert truth["in_air"][2] and truth["armed"][2]
+    assert not truth["armed"][[0, 1, 3]].any()
+
+
+def test_predicted_geofence_breach_holds_then_lands(tmp_path) -> None:
+    fence = [[-10, -10], [-10, 10], [10, 10], [10, -10]]  # the route leaves it at north 10
+    m = mission(geofence={"polygon": fence, "lookahead": 2.0})
+    result, flight, truth = fly(m, tmp_path)
+    assert result.outcome == FAILSAFE_HOLD
+    (ev,) = events(result, "geofence")
+    assert "outside the fence polygon" in ev.message
+    assert "failsafe-hold" in [e.data.get("phase") for e in events(result, "phase")]
+    # Held before the fence: nobody crossed north 10 (plus the stopping distance).
+    path = np.array(truth["path"])
+    assert path[..., 0].max() < 10.5
+    assert result.landed and all_down(truth)
+
+
+def test_min_separation_breach_holds_then_lands(tmp_path) -> None:
+    # Stacked without layers, vehicles 6 m apart; a 7 m minimum is breached at once.
+    m = mission(flight={"layer_step": 0.0}, failsafe={"min_separation": 7.0})
+    result, flight, truth = fly(m, tmp_path)
+    assert result.outcome == FAILSAFE_HOLD
+    (ev,) = events(result, "separation")
+    assert "apart (< 7 m)" in ev.message
+    assert result.landed and all_down(truth)
+
+
+def test_stale_telemetry_holds_until_fresh_then_goes_on(tmp_path) -> None:
+    m = mission(failsafe={"stale_after": 0.3, "link_timeout": 5.0})
+
+    async def lose_gps(flight: Flight) -> None:
+        await wait_phase(flight, "trajectory")
+        v = flight.sitl.vehicles[0]
+        v.faults.gps_lost = True
+        t = flight.sitl.sim_time
+        while flight.sitl.sim_time < t + 1.0:
+            await asyncio.sleep(0.01)
+        v.faults.gps_lost = False
+
+    result, flight, truth = fly(m, tmp_path, lose_gps)
+    assert "stale" in kinds(result) and "fresh" in kinds(result)
+    assert kinds(result).index("stale") < kinds(result).index("fresh")
+    assert result.outcome == DONE and result.landed
+
+
+def test_operator_abort_holds_then_lands(tmp_path) -> None:
+    m = mission()
+
+    async def abort(flight: Flight) -> None:
+        await wait_phase(flight, "trajectory")
+        flight.request_abort()
+
+    result, flight, truth = fly(m, tmp_path, abort)
+    assert result.outcome == ABORT
+    ks = kinds(result)
+    assert "abort" in ks
+    phases = [e.data.get("phase") for e in events(result, "phase")]
+    assert phases.index("abort-hold") < phases.index("landing")
+    assert result.landed and all_down(truth)
+
+
+def test_a_crash_in_the_control_loop_stops_and_lands_every_vehicle(tmp_path) -> None:
+    m = mission()
+
+    async def break_controller(flight: Flight) -> None:
+        await wait_phase(flight, "trajectory")
+
+        def broken(*args, **kwargs):
+            raise RuntimeError("controller bug")
+
+        flight.control.step = broken
+
+    result, flight, truth = fly(m, tmp_path, break_controller)
+    (err,) = events(result, "error")
+    assert "controller bug" in err.message
+    assert result.landed and all_down(truth)
+
+
+def test_bad_mission_file_commands_nothing(tmp_path) -> None:
+    import subprocess
+    import sys
+
+    data = copy.deepcopy(BASE)
+    data["flight"]["altitude"] = -5
+    path = tmp_path / "bad.yaml"
+    path.write_text(yaml.safe_dump(data))
+    proc = subprocess.run(
+        [sys.executable, "-m", "swarmctl", "fly", "--mission", str(path), "--json"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert proc.returncode == 2
+    assert f"{path}: flight.altitude: Input should be greater than 0" in proc.stderr
+    assert proc.stdout == ""  # no event: no SITL spawned, no link opened
