@@ -118,7 +118,7 @@ def all_down(truth: dict) -> bool:
 @pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
 def test_rect4_forms_flies_the_route_past_the_obstacle_and_lands(autopilot, tmp_path) -> None:
     m = mission(sitl={"autopilot": autopilot})
-    result, flight, truth = fly(m, tmp_path)
+    result, _flight, truth = fly(m, tmp_path)
     assert result.outcome == DONE and result.formed and result.landed, kinds(result)
     assert all_down(truth)
     # Formed within tolerance, then the leader flew to the last waypoint.
@@ -190,7 +190,7 @@ def test_link_loss_land_policy_lands_everyone(tmp_path) -> None:
         await wait_phase(flight, "trajectory", "hold")
         flight.sitl.vehicles[3].faults.failure = "silent"
 
-    result, flight, truth = fly(m, tmp_path, cut)
+    result, _flight, truth = fly(m, tmp_path, cut)
     assert result.outcome == LAND_ALL
     assert [e.sysid for e in events(result, "vehicle-lost")] == [4]
     assert not truth["armed"][:3].any() and not truth["in_air"][:3].any()
@@ -216,7 +216,7 @@ def test_pilot_takeover_stops_commanding_that_vehicle_and_the_rest_fly_on(tmp_pa
 def test_predicted_geofence_breach_holds_then_lands(tmp_path) -> None:
     fence = [[-10, -10], [-10, 10], [10, 10], [10, -10]]  # the route leaves it at north 10
     m = mission(geofence={"polygon": fence, "lookahead": 2.0})
-    result, flight, truth = fly(m, tmp_path)
+    result, _flight, truth = fly(m, tmp_path)
     assert result.outcome == FAILSAFE_HOLD
     (ev,) = events(result, "geofence")
     assert "outside the fence polygon" in ev.message
@@ -230,7 +230,7 @@ def test_predicted_geofence_breach_holds_then_lands(tmp_path) -> None:
 def test_min_separation_breach_holds_then_lands(tmp_path) -> None:
     # Stacked without layers, vehicles 6 m apart; a 7 m minimum is breached at once.
     m = mission(flight={"layer_step": 0.0}, failsafe={"min_separation": 7.0})
-    result, flight, truth = fly(m, tmp_path)
+    result, _flight, truth = fly(m, tmp_path)
     assert result.outcome == FAILSAFE_HOLD
     (ev,) = events(result, "separation")
     assert "apart (< 7 m)" in ev.message
@@ -249,7 +249,7 @@ def test_stale_telemetry_holds_until_fresh_then_goes_on(tmp_path) -> None:
             await asyncio.sleep(0.01)
         v.faults.gps_lost = False
 
-    result, flight, truth = fly(m, tmp_path, lose_gps)
+    result, _flight, _truth = fly(m, tmp_path, lose_gps)
     assert "stale" in kinds(result) and "fresh" in kinds(result)
     assert kinds(result).index("stale") < kinds(result).index("fresh")
     assert result.outcome == DONE and result.landed
@@ -262,7 +262,7 @@ def test_operator_abort_holds_then_lands(tmp_path) -> None:
         await wait_phase(flight, "trajectory")
         flight.request_abort()
 
-    result, flight, truth = fly(m, tmp_path, abort)
+    result, _flight, truth = fly(m, tmp_path, abort)
     assert result.outcome == ABORT
     ks = kinds(result)
     assert "abort" in ks
@@ -282,7 +282,7 @@ def test_a_crash_in_the_control_loop_stops_and_lands_every_vehicle(tmp_path) -> 
 
         flight.control.step = broken
 
-    result, flight, truth = fly(m, tmp_path, break_controller)
+    result, _flight, truth = fly(m, tmp_path, break_controller)
     (err,) = events(result, "error")
     assert "controller bug" in err.message
     assert result.landed and all_down(truth)
