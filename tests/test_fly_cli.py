@@ -1,0 +1,106 @@
+"""``swarmctl fly`` and ``swarmctl plot`` as a user runs them: processes, signals, files."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import yaml
+from test_fly import BASE
+
+from swarmctl.record.flightlog import read_flight_log
+
+
+def _start(tmp_path: Path, **flight) -> subprocess.Popen:
+    data = {**BASE, "flight": {**BASE["flight"], **flight}}
+    path = tmp_path / "mission.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return subprocess.Popen(
+        [sys.executable, "-m", "swarmctl", "fly", "--mission", str(path), "--json"]
+        + ["--out", str(tmp_path / "out")],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+
+def _read_until(proc: subprocess.Popen, kind: str) -> list[dict]:
+    seen = []
+    for line in proc.stdout:
+        ev = json.loads(line)
+        seen.append(ev)
+        if ev["kind"] == kind:
+            return seen
+    raise AssertionError(f"no {kind!r} event; stderr: {proc.stderr.read()}")
+
+
+def test_sigint_holds_then_lands_and_exits_3(tmp_path: Path) -> None:
+    proc = _start(tmp_path, max_time=600)
+    try:
+        _read_until(proc, "control")
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=120)
+    finally:
+        proc.kill()
+    events = [json.loads(line) for line in out.splitlines()]
+    kinds = [e["kind"] for e in events]
+    assert proc.returncode == 3, err
+    assert "abort" in kinds
+    phases = [e.get("phase") for e in events if e["kind"] == "phase"]
+    assert phases.index("abort-hold") < phases.index("landing")
+    end = next(e for e in events if e["kind"] == "end")
+    assert end["landed"] is True and end["outcome"] == "abort"
+    assert events[-1]["kind"] == "summary" and events[-1]["landed"] is True
+    # The log has every tick up to the abort and the abort itself.
+    log = read_flight_log(tmp_path / "out" / "flight.jsonl")
+    assert len(log.t) > 0
+    assert any(e["kind"] == "abort" for e in log.events)
+    assert log.summary is not None and log.summary["outcome"] == "abort"
+
+
+def test_second_sigint_sends_hold_and_exits_at_once(tmp_path: Path) -> None:
+    proc = _start(tmp_path, max_time=600)
+    try:
+        _read_until(proc, "control")
+        proc.send_signal(signal.SIGINT)
+        _read_until(proc, "abort")
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=30)
+    finally:
+        proc.kill()
+    assert proc.returncode == 130
+    assert "second abort: hold sent" in out
+
+
+def test_sigterm_is_an_abort_too(tmp_path: Path) -> None:
+    proc = _start(tmp_path, max_time=600)
+    try:
+        _read_until(proc, "control")
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=120)
+    finally:
+        proc.kill()
+    assert proc.returncode == 3, err
+    assert '"landed": true' in out.splitlines()[-1]
+
+
+def test_plot_makes_the_figures_of_a_flight(tmp_path: Path) -> None:
+    proc = _start(tmp_path)
+    out, err = proc.communicate(timeout=180)
+    assert proc.returncode == 0, err
+    summary = json.loads(out.splitlines()[-1])
+    assert summary["formed"] and summary["landed"]
+    log = tmp_path / "out" / "flight.jsonl"
+    figures = tmp_path / "figures"
+    done = subprocess.run(
+        [sys.executable, "-m", "swarmctl", "plot", str(log), "--out", str(figures)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert done.returncode == 0, done.stderr
+    for name in ("trajectories.png", "errors.png"):
+        assert (figures / name).stat().st_size > 10_000
