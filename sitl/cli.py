@@ -57,6 +57,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="ArduPilot: vehicle i sends to this + 10 i",
     )
     p.add_argument("--shared-port", type=int, default=14550, help="shared layout: the GCS port")
+    p.add_argument(
+        "--tcp",
+        type=int,
+        metavar="PORT",
+        help="also serve every vehicle on this TCP server port (as ArduPilot SITL's 5760)",
+    )
     p.add_argument("--ready-after", type=float, default=2.0, help="simulated seconds until armable")
     p.add_argument("--signing-key", help="MAVLink 2 signing key: 64 hex digits (32 bytes)")
     p.add_argument(
@@ -111,6 +117,7 @@ def config_from_args(a: argparse.Namespace) -> SitlConfig:
         gcs_port=a.gcs_port,
         ardupilot_port=a.ardupilot_port,
         shared_port=a.shared_port,
+        tcp_port=a.tcp,
         ready_after=a.ready_after,
         signing_key=key,
         dynamics=dyn,
@@ -139,8 +146,13 @@ async def serve(
             apply_schedule(sitl.vehicles, _read_schedule(faults_file))
         print(f"SITL: {cfg.count} {cfg.autopilot} vehicles, speedup {cfg.speedup}", flush=True)
         for entry in sitl.ports():
-            links = ", ".join(f"{b[0]}:{b[1]} -> {r[0]}:{r[1]}" for b, r in entry["links"])
+            links = ", ".join(
+                f"{b[0]}:{b[1]} -> {r[0]}:{r[1]}" for b, r in entry["links"] if r is not None
+            )
             print(f"  sysid {entry['sysid']}: {links}", flush=True)
+        if sitl.tcp is not None:
+            host, port = sitl.tcp.bind
+            print(f"  every vehicle: TCP server on {host}:{port} (tcp:{host}:{port})", flush=True)
         await stop.wait()
         print("SITL: stopping", flush=True)
 

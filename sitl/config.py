@@ -38,6 +38,9 @@ class SitlConfig:
     #: Shared layout: all vehicles send to shared_port from one socket bound to shared_bind.
     shared_port: int = 14550
     shared_bind: int = 0
+    #: Also serve every vehicle on one TCP server port (ArduPilot SITL's 5760; 0: an
+    #: ephemeral port, see ``Sitl.tcp.bind``); None: no TCP server.
+    tcp_port: int | None = None
     #: Simulated seconds from start until GPS fix (half of it) and armable.
     ready_after: float = 2.0
     signing_key: bytes | None = None

@@ -1,9 +1,10 @@
-"""UDP links of the simulated vehicles: framing, signing, garbage and faults.
+"""Links of the simulated vehicles (UDP, and a TCP server): framing, signing, garbage, faults.
 
-A link is one UDP socket. In the default layout each vehicle has its own links (as
-PX4's multi-vehicle SITL or one ArduPilot SITL process per vehicle); with a shared
-link every vehicle talks through one socket, as over a swarm radio, and incoming
-messages are told apart by their target system.
+A link is one UDP socket, or one TCP server port (:class:`TcpLink`, as ArduPilot
+SITL's 5760) whose every client gets all of its vehicles' traffic. In the default
+layout each vehicle has its own links (as PX4's multi-vehicle SITL or one ArduPilot
+SITL process per vehicle); with a shared link every vehicle talks through one socket,
+as over a swarm radio, and incoming messages are told apart by their target system.
 
 Receiving does not use pymavlink's stream parser: a UDP datagram is split into frames
 here, resynchronising one byte after anything that is not a valid frame (pymavlink's
@@ -11,13 +12,16 @@ robust parser skips a whole claimed frame length and so loses a valid frame that
 follows garbage in the same datagram), and signatures are checked here too, because
 pymavlink's ``check_signature`` records a stream's timestamp *before* it verifies the
 signature: one forged packet with a far-future timestamp would lock out every genuine
-packet of that stream. pymavlink still decodes each frame (CRC, payload).
+packet of that stream. pymavlink still decodes each frame (CRC, payload). A TCP
+client's byte stream is split the same way, except that a frame whose rest is still to
+come waits for the next read.
 
 Signing follows the MAVLink 2 rules: a frame is accepted if its signature is valid and
 its timestamp is newer than the last accepted one of its stream (link id, system,
 component); a new stream must be at most one minute older than the vehicle's clock.
 Replay state is shared by all links of one vehicle (as ArduPilot does), so a command
-captured on one port cannot be replayed on the vehicle's other port either.
+captured on one port cannot be replayed on the vehicle's other port either. The TCP
+link serves every vehicle and keeps a replay state of its own.
 
 Sending packs frames here too (byte for byte what ``msg.pack(mavlink.MAVLink(...))``
 gives, at about a third of the cost), and keeps the signing clock at least wall time,
@@ -59,7 +63,21 @@ NEW_STREAM_WINDOW = 6_000_000
 _HEADER_V2 = struct.Struct("<BBBBBBBHB")
 #: Coalesced datagrams stay under a typical MTU (PX4 batches up to about this much).
 MAX_DATAGRAM = 1400
+#: Bytes waiting for a TCP client beyond which frames to it are dropped (whole frames).
+MAX_BACKLOG = 256 * 1024
 _SIGN_PREFIX = struct.Struct("<BQ")
+#: Largest payload of each known message (extensions included).
+_MAX_PAYLOAD = {msg_id: cls.unpacker.size for msg_id, cls in mavlink.mavlink_map.items()}
+
+
+def _plausible(data: bytes, i: int) -> bool:
+    """A whole header at ``i`` names a known message with a payload length it can have."""
+    if data[i] == STX_V2:
+        msg_id = data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16
+    else:
+        msg_id = data[i + 5]
+    most = _MAX_PAYLOAD.get(msg_id)
+    return most is not None and data[i + 1] <= most
 
 
 def signing_timestamp(now: float | None = None) -> int:
@@ -215,41 +233,63 @@ class Link(asyncio.DatagramProtocol):
     def error_received(self, exc: Exception) -> None:  # e.g. ICMP port unreachable
         pass
 
+    def close(self) -> None:
+        if self.transport is not None:
+            self.transport.close()
+
     # --- receiving --------------------------------------------------------------------
     def on_datagram(self, data: bytes, addr: Address) -> None:
         """Handle every valid (and, with a key, authentic and fresh) frame of one datagram.
 
         Anything else is counted and dropped; nothing here raises on bad input.
         """
-        c = self.counters
         for m in self.frames(data):
-            c.received += 1
             if addr not in self.peers and len(self.peers) < 8:
                 self.peers.append(addr)  # replies go to whoever talked to us (authentically)
+            self._deliver(m, addr)
+
+    def _deliver(self, m: mavlink.MAVLink_message, addr: Address) -> None:
+        """Count one accepted message and hand it on; a failing handler is reported, not raised."""
+        c = self.counters
+        c.received += 1
+        try:
+            self.on_message(self, m, addr)
+        except Exception as exc:
+            # Escaping datagram_received would make asyncio close this socket for good.
+            c.handler_errors += 1
             try:
-                self.on_message(self, m, addr)
-            except Exception as exc:
-                # Escaping datagram_received would make asyncio close this socket for good.
-                c.handler_errors += 1
-                try:
-                    loop = asyncio.get_running_loop()
-                except RuntimeError:
-                    raise exc from None
-                loop.call_exception_handler(
-                    {
-                        "message": f"sitl link {self.name}: handling {m.get_type()} failed",
-                        "exception": exc,
-                        "protocol": self,
-                    }
-                )
+                loop = asyncio.get_running_loop()
+            except RuntimeError:
+                raise exc from None
+            loop.call_exception_handler(
+                {
+                    "message": f"sitl link {self.name}: handling {m.get_type()} failed",
+                    "exception": exc,
+                    "protocol": self,
+                }
+            )
 
     def frames(self, data: bytes) -> list[mavlink.MAVLink_message]:
         """Split one datagram into accepted messages, counting garbage and rejections."""
+        out, _used, _junk = self.split(data)
+        return out
+
+    def split(
+        self, data: bytes, stream: bool = False, junk: bool = False
+    ) -> tuple[list[mavlink.MAVLink_message], int, bool]:
+        """Accepted messages of ``data``, the bytes used, and whether it ends in garbage.
+
+        For a datagram (``stream`` False) everything is used: a truncated frame is
+        garbage. On a byte stream a frame whose rest is still to come is left unused
+        (``data[used:]`` starts the next read), and ``junk`` carries a stretch of
+        garbage from one read to the next so that it counts once. On a stream a frame
+        start must also be plausible (a known message id, a payload no longer than
+        that message's) before the rest of the frame is waited for.
+        """
         c = self.counters
         out: list[mavlink.MAVLink_message] = []
         n = len(data)
         i = 0
-        junk = False  # inside a stretch of garbage
         while i < n:
             b = data[i]
             if b != STX_V2 and b != STX_V1:
@@ -257,11 +297,17 @@ class Link(asyncio.DatagramProtocol):
                 j = min(j2, j1) if j2 >= 0 and j1 >= 0 else max(j2, j1)
                 junk = True
                 if j < 0:
+                    i = n
                     break
                 i = j
                 continue
+            if stream and n - i < (10 if b == STX_V2 else 6):
+                break  # the rest of the header is still to come
             length = self._frame_length(data, i, n)
-            if length <= 0 or i + length > n:  # bad header or truncated: resync
+            if stream and length > 0 and _plausible(data, i):
+                if i + length > n:
+                    break  # the rest of the frame is still to come
+            elif length <= 0 or i + length > n:  # bad header or truncated: resync
                 junk = True
                 i += 1
                 continue
@@ -281,9 +327,10 @@ class Link(asyncio.DatagramProtocol):
             if self.signing_key is not None and not self._verify(frame, m):
                 continue
             out.append(m)
-        if junk:
+        if junk and not stream:
             c.garbage += 1
-        return out
+            junk = False
+        return out, i, junk
 
     @staticmethod
     def _frame_length(data: bytes, i: int, n: int) -> int:
@@ -412,3 +459,93 @@ class Link(asyncio.DatagramProtocol):
             for d in datagrams:
                 sendto(d, peer)
         self.counters.sent += len(frames) * len(self.peers)
+
+
+class _TcpClient(asyncio.Protocol):
+    """One accepted connection of a :class:`TcpLink`: its half-read frame and garbage state."""
+
+    def __init__(self, link: TcpLink) -> None:
+        self.link = link
+        self.buf = b""
+        self.junk = False
+        self.transport: asyncio.Transport | None = None
+        self.address: Address = ("", 0)
+
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        self.transport = transport  # type: ignore[assignment]
+        self.address = transport.get_extra_info("peername")[:2]
+        self.link.clients.append(self)
+
+    def data_received(self, data: bytes) -> None:
+        self.link.on_stream(self, data)
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        if self in self.link.clients:
+            self.link.clients.remove(self)
+        if self.buf or self.junk:
+            self.link.counters.garbage += 1  # a frame cut off by the close
+
+
+@dataclass
+class TcpLink(Link):
+    """A TCP server port serving every vehicle of the link, as ArduPilot SITL's 5760.
+
+    Each accepted client gets every frame the link's vehicles send (frames are packed
+    once, so every client sees the same sequence numbers); what a client sends is a
+    byte stream, split into frames across reads, and handled as from any GCS link.
+    ``sent`` counts frames × clients. A client that does not read loses whole frames
+    once MAX_BACKLOG bytes wait for it (``dropped_by_faults``).
+    """
+
+    clients: list[_TcpClient] = field(default_factory=list)
+    server: asyncio.AbstractServer | None = None
+
+    async def start(self) -> None:
+        loop = asyncio.get_running_loop()
+        self.server = await loop.create_server(lambda: _TcpClient(self), *self.bind)
+        self.bind = self.server.sockets[0].getsockname()[:2]
+
+    def on_stream(self, client: _TcpClient, data: bytes) -> None:
+        buf = client.buf + data if client.buf else data
+        messages, used, client.junk = self.split(buf, stream=True, junk=client.junk)
+        client.buf = buf[used:]
+        for m in messages:
+            self._deliver(m, client.address)
+
+    def send_bytes(self, buf: bytes) -> None:
+        if not self.clients:
+            return
+        if self.coalesce:
+            if not self._queue:
+                asyncio.get_running_loop().call_soon(self._flush)
+            self._queue.append(buf)
+            return
+        self._write(buf, 1)
+
+    def _flush(self) -> None:
+        frames, self._queue = self._queue, []
+        if frames:
+            self._write(b"".join(frames), len(frames))
+
+    def _write(self, data: bytes, frames: int) -> None:
+        c = self.counters
+        for client in self.clients:
+            tr = client.transport
+            if tr is None or tr.is_closing():
+                continue
+            if tr.get_write_buffer_size() > MAX_BACKLOG:
+                c.dropped_by_faults += frames
+                continue
+            tr.write(data)
+            c.sent += frames
+
+    def close_clients(self) -> None:
+        """Close every client connection (the server keeps accepting): a dropped link."""
+        for client in list(self.clients):
+            if client.transport is not None:
+                client.transport.close()
+
+    def close(self) -> None:
+        if self.server is not None:
+            self.server.close()
+        self.close_clients()

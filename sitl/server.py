@@ -23,7 +23,7 @@ from sitl import telemetry as tm
 from sitl.autopilots import ACCEPTED, AUTOPILOTS, DENIED, UNSUPPORTED, ArduCopter
 from sitl.config import SitlConfig
 from sitl.fleet import Fleet
-from sitl.link import Address, Link
+from sitl.link import Address, Link, TcpLink
 from sitl.vehicle import Vehicle
 
 M = mavlink
@@ -76,6 +76,8 @@ class Sitl:
         if not all(1 <= s <= 255 for s in self.by_sysid):
             raise ValueError("MAVLink system ids are 1..255 (at most 255 vehicles)")
         self.links: list[Link] = []
+        #: The TCP server link when ``tcp_port`` is set (its ``bind`` is where it listens).
+        self.tcp: TcpLink | None = None
         self.links_of: dict[int, list[Link]] = {v.sysid: [] for v in self.vehicles}
         self.geo = tm.Geodetic(self.homes)
         self.sim_time = 0.0
@@ -137,8 +139,7 @@ class Sitl:
             with contextlib.suppress(asyncio.CancelledError):
                 await task
         for link in self.links:
-            if link.transport is not None:
-                link.transport.close()
+            link.close()
         self._tasks = []
 
     async def _open(
@@ -159,6 +160,20 @@ class Sitl:
         return link
 
     async def _open_links(self, loop: asyncio.AbstractEventLoop) -> None:
+        await self._open_udp_links(loop)
+        cfg = self.cfg
+        if cfg.tcp_port is not None:
+            # One TCP server for every vehicle, besides the UDP links (ArduPilot's 5760);
+            # last in links_of, so the UDP links keep their indices.
+            tcp = TcpLink("tcp", (cfg.host, cfg.tcp_port), None, self._on_message, cfg.signing_key)
+            tcp.coalesce = cfg.coalesce
+            await tcp.start()
+            self.tcp = tcp
+            self.links.append(tcp)
+            for s in self.by_sysid:
+                self.links_of[s].append(tcp)
+
+    async def _open_udp_links(self, loop: asyncio.AbstractEventLoop) -> None:
         cfg, host = self.cfg, self.cfg.host
         if cfg.layout == "shared":
             await self._open(
