@@ -6,6 +6,7 @@ import argparse
 import contextlib
 import json
 import sys
+import time
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -193,7 +194,11 @@ def cmd_fly(args: argparse.Namespace) -> int:
         signing_key(mission, Path(args.mission))
     except PlanError as exc:
         raise MissionError(args.mission, [(exc.field, str(exc).split(": ", 1)[1])]) from None
-    out = _out_dir(args.out or mission.log.dir, mission)
+    if args.out or mission.log.dir:
+        out = Path(args.out or mission.log.dir)
+    else:  # one folder per flight: a flight's records are never overwritten by the next
+        stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime())
+        out = Path("runs") / mission.name / f"flight-{stamp}"
     bus = EventBus()
     flight = Flight(
         mission,

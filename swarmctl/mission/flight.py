@@ -170,7 +170,7 @@ class FailsafeSpec(Section):
 class LogSpec(Section):
     """The flight's records: ``flight.jsonl`` (per tick) and ``flight.tlog`` (all MAVLink)."""
 
-    #: Output folder; default runs/<mission name>.
+    #: Output folder; default runs/<mission name>/flight-<UTC date-time>.
     dir: str | None = None
     tlog: bool = True
     #: Write the paper-style figures of the flight when it ends.
