@@ -194,6 +194,11 @@ def cmd_fly(args: argparse.Namespace) -> int:
         signing_key(mission, Path(args.mission))
     except PlanError as exc:
         raise MissionError(args.mission, [(exc.field, str(exc).split(": ", 1)[1])]) from None
+    if mission.mqtt is not None:
+        try:
+            mission.mqtt.password(Path(args.mission).parent)
+        except ValueError as exc:
+            raise MissionError(args.mission, [("mqtt", str(exc))]) from None
     if args.out or mission.log.dir:
         out = Path(args.out or mission.log.dir)
     else:  # one folder per flight: a flight's records are never overwritten by the next
@@ -272,6 +277,62 @@ def cmd_plot(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_monitor(args: argparse.Namespace) -> int:
+    import asyncio
+    import os
+
+    import aiomqtt
+
+    from swarmctl.fly.view import TerminalView
+    from swarmctl.mqtt.monitor import MonitorState, run_monitor
+
+    prefix = args.prefix
+    if args.mission:
+        m = _load(args.mission)
+        if m.mqtt is not None:
+            prefix = prefix or m.mqtt.topic_prefix(m.name)
+        prefix = prefix or f"swarmctl/{m.name}"
+    if not prefix:
+        print("swarmctl monitor: give --prefix or --mission", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    password = None
+    if args.password_file:
+        password = Path(args.password_file).read_text().strip()
+    elif args.password_env:
+        password = os.environ.get(args.password_env)
+    client_args = {
+        "hostname": args.mqtt,
+        "port": args.port,
+        "username": args.username,
+        "password": password,
+        "protocol": aiomqtt.ProtocolVersion.V5,
+    }
+    if args.tls_ca:
+        import ssl
+
+        client_args["tls_context"] = ssl.create_default_context(cafile=args.tls_ca)
+    state = MonitorState(prefix)
+
+    def show(topic: str, payload: bytes) -> None:
+        print(json.dumps({"topic": topic, "payload": json.loads(payload or b"null")}), flush=True)
+
+    async def main() -> None:
+        await run_monitor(
+            client_args, prefix, show if args.json else None, args.until_offline, state
+        )
+
+    view = contextlib.nullcontext() if args.json else TerminalView(state.status, state.events)
+    try:
+        with view:
+            asyncio.run(main())
+    except KeyboardInterrupt:
+        return 0
+    except aiomqtt.MqttError as exc:
+        print(f"swarmctl monitor: {args.mqtt}:{args.port}: {exc}", file=sys.stderr)
+        return EXIT_FAILED
+    return 0
+
+
 def cmd_sitl(args: argparse.Namespace) -> int:
     import asyncio
 
@@ -330,6 +391,21 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--out", help="output folder (default: the log's)")
     pl.add_argument("--gif", action="store_true")
     pl.set_defaults(func=cmd_plot)
+
+    mo = sub.add_parser("monitor", help="a live view of a flight, built only from MQTT")
+    mo.add_argument("--mqtt", required=True, metavar="HOST", help="the broker")
+    mo.add_argument("--port", type=int, default=1883)
+    mo.add_argument("--prefix", help="topic prefix (default: from --mission)")
+    mo.add_argument("--mission", help="take the prefix from this mission's mqtt section")
+    mo.add_argument("--username")
+    mo.add_argument("--password-file")
+    mo.add_argument("--password-env")
+    mo.add_argument("--tls-ca", metavar="FILE", help="CA certificate: connect with TLS")
+    mo.add_argument("--json", action="store_true", help="print every message as a JSON line")
+    mo.add_argument(
+        "--until-offline", action="store_true", help="exit when the bridge goes offline"
+    )
+    mo.set_defaults(func=cmd_monitor)
 
     from sitl.cli import add_arguments
 

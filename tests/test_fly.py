@@ -44,7 +44,9 @@ BASE: dict[str, Any] = {
     "start": {"positions": [[-3, -3], [-3, 3], [3, -3], [3, 3]]},
     "vehicles": {"sysids": [1, 2, 3, 4], "connect_timeout": 5.0, "ready_timeout": 20.0},
     "flight": {"altitude": 5.0, "layer_step": 1.5, "hold_at_end": 1.0, "max_time": 120},
-    "failsafe": {"min_separation": 1.0, "hold_time": 1.0},
+    # Link timeouts are vehicle seconds: 5 s is 0.5 s of wall time at speedup 10, so a
+    # busy machine that delays the event loop does not read as a lost link.
+    "failsafe": {"min_separation": 1.0, "hold_time": 1.0, "link_timeout": 5.0},
     "log": {"plots": False},
     "sitl": {"autopilot": "px4", "speedup": SPEEDUP, "ready_after": 0.5},
 }
@@ -163,7 +165,7 @@ def test_missing_vehicle_sends_no_command(tmp_path) -> None:
 
 
 def test_link_loss_continue_flies_on_with_three_and_does_not_reuse_the_vehicle(tmp_path) -> None:
-    m = mission(failsafe={"link_timeout": 1.5, "on_link_loss": "continue"})
+    m = mission(failsafe={"link_timeout": 2.0, "on_link_loss": "continue"}, sitl={"speedup": 4.0})
 
     async def cut(flight: Flight) -> None:
         await wait_phase(flight, "trajectory", "hold")
@@ -184,7 +186,7 @@ def test_link_loss_continue_flies_on_with_three_and_does_not_reuse_the_vehicle(t
 
 
 def test_link_loss_land_policy_lands_everyone(tmp_path) -> None:
-    m = mission(failsafe={"link_timeout": 1.5, "on_link_loss": "land"})
+    m = mission(failsafe={"link_timeout": 2.0, "on_link_loss": "land"}, sitl={"speedup": 4.0})
 
     async def cut(flight: Flight) -> None:
         await wait_phase(flight, "trajectory", "hold")

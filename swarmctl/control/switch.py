@@ -45,8 +45,11 @@ class SwitchRule:
 
     def ready(self, x: Array, leader: Array) -> Array:
         """Whether each swarm (batch entry) may enter Phase 2 now."""
-        sigma, dbar = nearest_neighbour_spread(x)
-        spread = sigma / np.maximum(dbar, 1e-12) if self.relative else sigma
+        if x.shape[-2] == 1:  # one agent (the rest of a swarm lost): nothing to spread
+            spread = np.zeros(x.shape[:-2])
+        else:
+            sigma, dbar = nearest_neighbour_spread(x)
+            spread = sigma / np.maximum(dbar, 1e-12) if self.relative else sigma
         centred = np.linalg.norm(x.mean(axis=-2) - leader, axis=-1) < self.eps * self.lam
         gathered = mean_leader_distance(x, leader) < self.lam
         return (spread < self.sigma0) & centred & gathered

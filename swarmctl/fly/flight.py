@@ -40,14 +40,16 @@ from swarmctl.link.vehicle import Vehicle
 from swarmctl.mission.schema import Mission
 
 #: Control-loop outcomes.
-DONE, FAILSAFE_HOLD, LAND_ALL, ABORT, MAX_TIME, NO_VEHICLES = (
+DONE, FAILSAFE_HOLD, LAND_ALL, RTL_ALL, ABORT, MAX_TIME, NO_VEHICLES = (
     "done",
     "failsafe-hold",
     "land-all",
+    "rtl-all",
     "abort",
     "max-time",
     "no-vehicles",
 )
+CONTROL_PHASES = ("gather", "form", "trajectory", "hold", "paused", "stale-hold")
 
 
 @dataclass
@@ -90,6 +92,7 @@ class Flight:
         self.connections: list[Connection] = []
         self.vehicles: list[Vehicle] = []
         self.sitl: Any = None
+        self.mqtt: Any = None
         self.plan: FlightPlan | None = None
         self.control: FormationControl | None = None
         self.log: Any = None
@@ -105,6 +108,8 @@ class Flight:
         self._pending_events: list[Event] = []
         self.t0 = 0.0
         self.ticks = 0
+        self._paused_at: float | None = None
+        self._requested: str | None = None
         self._clock_task: asyncio.Task | None = None
 
     # --- events -------------------------------------------------------------------------
@@ -164,6 +169,105 @@ class Flight:
             await task
         raise Aborted("aborted by the operator")
 
+    # --- operator commands (MQTT, scripts): each answers (accepted, reason) ------------
+    def _not_controlling(self) -> str | None:
+        if self.control is None or self.status.phase not in CONTROL_PHASES:
+            return f"not in formation control (phase {self.status.phase})"
+        if self._requested is not None:
+            return f"the flight is already ending ({self._requested})"
+        return None
+
+    def pause(self) -> tuple[bool, str]:
+        """Hold every vehicle where it is (zero velocity, still in OFFBOARD/GUIDED)."""
+        if (why := self._not_controlling()) is not None:
+            return False, why
+        if self._paused_at is not None:
+            return False, "already paused"
+        self._paused_at = self.mission_time()
+        self.emit("paused", "operator: paused (holding)")
+        return True, "paused"
+
+    def resume(self) -> tuple[bool, str]:
+        if (why := self._not_controlling()) is not None:
+            return False, why
+        if self._paused_at is None:
+            return False, "not paused"
+        self.control.pause_for(self.mission_time() - self._paused_at)
+        self._paused_at = None
+        self.emit("resumed", "operator: resumed")
+        return True, "resumed"
+
+    def land(self) -> tuple[bool, str]:
+        if (why := self._not_controlling()) is not None:
+            return False, why
+        self._requested = LAND_ALL
+        return True, "landing every vehicle"
+
+    def return_to_launch(self) -> tuple[bool, str]:
+        if (why := self._not_controlling()) is not None:
+            return False, why
+        self._requested = RTL_ALL
+        return True, "returning every vehicle to launch"
+
+    def abort(self) -> tuple[bool, str]:
+        if self._abort.is_set():
+            return False, "already aborting"
+        self.request_abort()
+        return True, "aborting: hold, then land"
+
+    def move_leader(
+        self,
+        waypoints: list[list[float]] | None = None,
+        velocity: list[float] | None = None,
+        speed: float | None = None,
+    ) -> tuple[bool, str]:
+        """A new route for the formation centre: waypoints (north, east) at ``speed``, or a velocity."""
+        if (why := self._not_controlling()) is not None:
+            return False, why
+        cap = self.plan.scenario.leader.speed_cap
+        if waypoints is not None:
+            speed = speed or self.mission.leader.speed or 0.5 * cap
+            if speed > cap:
+                return False, f"speed {speed:g} is above the leader's cap {cap:g} m/s"
+            fence = self.plan.geofence
+            if fence is not None:
+                bad = [
+                    p
+                    for p, w in zip(
+                        waypoints,
+                        fence.violations(np.array(waypoints), np.full(len(waypoints), np.nan)),
+                        strict=True,
+                    )
+                    if any("polygon" in x or "m from" in x for x in w)
+                ]
+                if bad:
+                    return False, f"waypoint(s) {bad} outside the geofence"
+        elif velocity is not None and float(np.linalg.norm(velocity)) > cap:
+            return (
+                False,
+                f"velocity {float(np.linalg.norm(velocity)):g} m/s is above the leader's cap {cap:g}",
+            )
+        self.control.set_route(self.mission_time(), waypoints, velocity, speed or 0.0)
+        what = (
+            f"{len(waypoints)} waypoint(s) at {speed:g} m/s"
+            if waypoints is not None
+            else f"velocity {velocity}"
+        )
+        self.emit("route", f"operator: new leader route: {what}")
+        return True, "new route"
+
+    def change_formation(self, formation) -> tuple[bool, str]:
+        if (why := self._not_controlling()) is not None:
+            return False, why
+        if formation.dim != 2:
+            return False, "fly supports planar (2D) formations"
+        if formation.n != self.n:
+            return False, f"the formation has {formation.n} slots; this flight has {self.n}"
+        ned, _ = self._positions(self.plan.frame)
+        self.control.set_formation(formation, ned[self.commanded, :2])
+        self.emit("formation", f"operator: new formation of {formation.n} slots (reassigned)")
+        return True, "new formation"
+
     # --- the whole flight ---------------------------------------------------------------
     async def run(self) -> FlightResult:
         outcome = ABORT
@@ -193,6 +297,12 @@ class Flight:
 
     async def _open(self) -> None:
         key = signing_key(self.mission, self.mission_path)
+        if self.mission.mqtt is not None:
+            from swarmctl.mqtt.interface import MqttInterface
+
+            base = None if self.mission_path is None else self.mission_path.parent
+            self.mqtt = MqttInterface(self, self.mission.mqtt, base)
+            self.mqtt.start()
         tlog = None
         if self.out_dir is not None and self.mission.log.tlog:
             from swarmctl.link.tlog import Tlog
@@ -203,7 +313,7 @@ class Flight:
             from sitl.server import Sitl
             from swarmctl.fly.sitl_launch import sitl_config
 
-            conn = Connection(Endpoint("udpin", "127.0.0.1", 0), signing_key=key, **_tlog(tlog))
+            conn = Connection(Endpoint("udpin", "127.0.0.1", 0), signing_key=key, tlog=tlog)
             await conn.open()
             self.connections.append(conn)
             cfg = sitl_config(self.mission, conn.local_address[1])
@@ -217,7 +327,7 @@ class Flight:
             )
         else:
             for url in self.link_urls:
-                conn = Connection(Endpoint.parse(url), signing_key=key, **_tlog(tlog))
+                conn = Connection(Endpoint.parse(url), signing_key=key, tlog=tlog)
                 await conn.open()
                 self.connections.append(conn)
                 self.emit("link", f"listening on {url}" if url.startswith("udpin") else f"{url}")
@@ -225,6 +335,8 @@ class Flight:
     async def _close(self, outcome: str, landed: bool) -> None:
         if self._clock_task is not None:
             self._clock_task.cancel()
+        if self.mqtt is not None:
+            await self.mqtt.stop()
         await self.streamer.close()
         if self.log is not None:
             summary = {"outcome": outcome, "landed": landed, "ticks": self.ticks}
@@ -406,6 +518,8 @@ class Flight:
             t_next += period
             if t_next < now:
                 t_next = now + period
+            if self._requested is not None:
+                return self._requested
             outcome = self.tick()
             if outcome is not None:
                 return outcome
@@ -449,6 +563,18 @@ class Flight:
         if self._stale_since is not None:
             self.emit("fresh", "positions fresh again: control resumes")
             self._stale_since = None
+
+        if self._paused_at is not None:
+            fl = self.mission.flight
+            v_up = np.clip(
+                fl.altitude_gain * (self.plan.altitudes[idx] - up[idx]), -fl.max_climb, fl.max_climb
+            )
+            for j, k in enumerate(idx):
+                self.vehicles[k].send_velocity(0.0, 0.0, -v_up[j])
+            self.control.t_prev = t
+            self._phase("paused")
+            self._record(t, wall, None, idx, ned, "paused")
+            return None
 
         foreign = [
             k
@@ -662,6 +788,10 @@ class Flight:
             s.position = None if np.isnan(p).any() else (float(p[0]), float(p[1]), float(-p[2]))
             s.setpoint = v[k] if v[k] is None else tuple(v[k])
             s.error = errors[k]
+            m = veh.ch.latest.get("GLOBAL_POSITION_INT")
+            if m is not None and not (m.lat == 0 and m.lon == 0):
+                s.geodetic = (m.lat / 1e7, m.lon / 1e7, m.alt / 1e3)
+                s.velocity = (m.vx / 100.0, m.vy / 100.0, m.vz / 100.0)
             st = veh.ch.latest.get("SYS_STATUS")
             s.battery = (
                 None if st is None or st.battery_remaining < 0 else float(st.battery_remaining)
@@ -692,6 +822,8 @@ class Flight:
             for k in flying:
                 self.vehicles[k].send_velocity(0.0, 0.0, 0.0)
         action = self.mission.flight.end if outcome in (DONE, MAX_TIME, NO_VEHICLES) else "land"
+        if outcome == RTL_ALL:
+            action = "rtl"
         self._phase("landing" if action == "land" else "rtl")
         verb = (lambda v: v.land()) if action == "land" else (lambda v: v.return_to_launch())
         await self._each(flying, action, verb)
@@ -733,10 +865,6 @@ class Flight:
 
         results = await asyncio.gather(*(one(k) for k in ks))
         return dict(zip(ks, results, strict=True))
-
-
-def _tlog(tlog) -> dict:  # TEMPORARY until Connection takes tlog
-    return {} if tlog is None else {"tlog": tlog}
 
 
 def _not_ready(v: Vehicle) -> str:

@@ -9,7 +9,7 @@ trajectory, eq. 2) and the phase is kept, so a formed swarm does not gather agai
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -64,9 +64,50 @@ class FormationControl:
         if len(keep) == 0:
             return
         self.formation = Formation(self.sc.formation.offsets[self.slots])
-        self.ctrl = make_controller(self.sc.method, self.formation, self.sc.control)
+        # λ stays the full formation's: a subset (one slot, at worst) may have none.
+        control = replace(self.sc.control, lam=self.ctrl.lam)
+        self.ctrl = make_controller(self.sc.method, self.formation, control)
         if phase == 2 and len(keep) > 1:
             self.ctrl.phase = np.full((), 2, dtype=np.int8)
+
+    # --- operator commands ---------------------------------------------------------------
+    def pause_for(self, duration: float) -> None:
+        """After a pause: the route resumes where it was (its clock skips the pause)."""
+        if self.released_at is not None:
+            self.released_at += duration
+        self.held_since = None
+
+    def set_route(
+        self, t: float, waypoints: Array | None, velocity: Array | None, speed: float
+    ) -> None:
+        """A new route for the leader, starting where the formation centre is now."""
+        from swarmctl.control.leader import ConstantVelocity, Waypoints
+
+        here = self.leader.position.copy()
+        if waypoints is not None:
+            trajectory = Waypoints(np.vstack([here, np.asarray(waypoints, float)]), speed)
+        else:
+            trajectory = ConstantVelocity(here, np.asarray(velocity, float))
+        self.leader.trajectory = trajectory
+        self.released_at = t
+        self.held_since = None
+
+    def set_formation(self, formation: Formation, x: Array) -> None:
+        """A new formation of as many slots; the commanded vehicles are assigned to it."""
+        self.sc = replace(self.sc, formation=formation)
+        slots = formation.slots(self.leader.position)
+        self.slots = (
+            np.sort(optimal_assignment(x, slots))
+            if len(x) < formation.n
+            else np.arange(formation.n)
+        )
+        self.formation = (
+            Formation(formation.offsets[self.slots]) if len(x) < formation.n else formation
+        )
+        self.ctrl = make_controller(self.sc.method, self.formation, self.sc.control)
+        self.ctrl.phase = np.full((), 2, dtype=np.int8)  # reassign and go: no new gathering
+        self.leader.lam = self.ctrl.lam
+        self.held_since = None
 
     def step(self, t: float, x: Array, foreign: Array | None = None) -> Step:
         """One tick at vehicle time ``t`` for commanded positions ``x`` ``(m, 2)``.
@@ -93,7 +134,7 @@ class FormationControl:
                 self.released_at = t
         trajectory_over = (
             self.released_at is not None
-            and t - self.released_at >= self.sc.trajectory.duration
+            and t - self.released_at >= self.leader.trajectory.duration
             and np.linalg.norm(self.leader.velocity) < 1e-3 * self.sc.control.s_max
         )
         if reached and trajectory_over:

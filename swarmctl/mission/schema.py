@@ -25,6 +25,7 @@ from swarmctl.mission.flight import (
     SitlSpec,
     VehiclesSpec,
 )
+from swarmctl.mission.mqtt import MqttSpec
 from swarmctl.mission.schema_base import NonNegFloat, Section, Vec
 
 
@@ -287,6 +288,7 @@ class Mission(Section):
     failsafe: FailsafeSpec = FailsafeSpec()
     log: LogSpec = LogSpec()
     sitl: SitlSpec | None = None
+    mqtt: MqttSpec | None = None
 
 
 def consistency_errors(mission: Mission) -> list[tuple[str, str]]:

@@ -1,0 +1,82 @@
+"""``swarmctl monitor``: a second operator's live view, built only from MQTT.
+
+It subscribes to the bridge's whole topic tree and rebuilds the same
+:class:`~swarmctl.fly.events.FlightStatus` and event list the bridge's own terminal
+view shows, so both operators see one picture.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+from swarmctl.fly.events import Event, FlightStatus
+from swarmctl.mqtt import payloads
+from swarmctl.mqtt.topics import Topics
+
+
+class MonitorState:
+    def __init__(self, prefix: str) -> None:
+        self.topics = Topics(prefix)
+        self.status = FlightStatus(prefix.rsplit("/", 1)[-1])
+        self.events: list[Event] = []
+        self.acks: list[dict[str, Any]] = []
+        self.bridge: str = "unknown"  # online / offline / unknown
+        self.bad = 0  # payloads that could not be read
+
+    def apply(self, topic: str, payload: bytes) -> None:
+        """Fold one message into the view; unreadable payloads are counted, not fatal."""
+        try:
+            data = json.loads(payload)
+            self._apply(topic, data)
+        except (ValueError, KeyError, TypeError, AttributeError):
+            self.bad += 1
+
+    def _apply(self, topic: str, data: dict[str, Any]) -> None:
+        t = self.topics
+        if topic == t.status:
+            self.bridge = data["state"]
+        elif topic == t.swarm:
+            st = self.status
+            st.mission = data.get("mission", st.mission)
+            st.phase = data["phase"]
+            st.t = data.get("t")
+            st.formation_error = data.get("formation_error")
+            st.min_separation = data.get("min_separation")
+            st.leader = tuple(data["leader"]) if data.get("leader") else None
+            st.ticks = data.get("ticks", st.ticks)
+        elif topic.startswith(f"{t.prefix}/vehicles/"):
+            v = payloads.vehicle_from(data)
+            rows = {r.sysid: r for r in self.status.vehicles}
+            rows[v.sysid] = v
+            self.status.vehicles = [rows[k] for k in sorted(rows, key=lambda s: (rows[s].slot, s))]
+        elif topic == t.events:
+            self.events.append(payloads.event_from(data))
+        elif topic == t.ack:
+            self.acks.append(data)
+
+
+async def run_monitor(
+    client_args: dict[str, Any],
+    prefix: str,
+    on_message=None,
+    until_offline: bool = False,
+    state: MonitorState | None = None,
+) -> MonitorState:
+    """Follow ``prefix`` until cancelled (or until the bridge goes offline after online)."""
+    import aiomqtt
+
+    state = state or MonitorState(prefix)
+    seen_online = False
+    async with aiomqtt.Client(**client_args) as client:
+        await client.subscribe(state.topics.everything, qos=1)
+        async for message in client.messages:
+            topic = str(message.topic)
+            payload = bytes(message.payload or b"")
+            state.apply(topic, payload)
+            if on_message is not None:
+                on_message(topic, payload)
+            seen_online |= state.bridge == "online"
+            if until_offline and seen_online and state.bridge == "offline":
+                return state
+    return state

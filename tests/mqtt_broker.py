@@ -1,0 +1,101 @@
+"""A real mosquitto broker for the tests, on 127.0.0.1 and a free port.
+
+Started from Debian's ``mosquitto`` package (``.ci/run`` installs it) with its own
+configuration: anonymous, or with a password file and an ACL.
+"""
+
+from __future__ import annotations
+
+import shutil
+import socket
+import subprocess
+import time
+from pathlib import Path
+
+#: Who may do what under the prefix ``swarmctl/#`` when auth is on.
+USERS = {"bridge": "bridge-secret", "operator": "operator-secret", "viewer": "viewer-secret"}
+ACL = """\
+user bridge
+topic readwrite swarmctl/#
+
+user operator
+topic read swarmctl/#
+topic write swarmctl/+/cmd
+
+user viewer
+topic read swarmctl/#
+"""
+
+
+def free_tcp_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def mosquitto_available() -> bool:
+    return shutil.which("mosquitto") is not None or Path("/usr/sbin/mosquitto").exists()
+
+
+class Broker:
+    def __init__(self, folder: Path, auth: bool = False, port: int | None = None) -> None:
+        self.folder = folder
+        self.auth = auth
+        self.port = port or free_tcp_port()
+        self.proc: subprocess.Popen | None = None
+        folder.mkdir(parents=True, exist_ok=True)
+        lines = [f"listener {self.port} 127.0.0.1", "persistence false", "user root"]
+        if auth:
+            pw = folder / "passwords"
+            pw.touch()
+            for user, password in USERS.items():
+                subprocess.run(
+                    [_exe("mosquitto_passwd"), "-b", str(pw), user, password], check=True
+                )
+            (folder / "acl").write_text(ACL)
+            lines += ["allow_anonymous false", f"password_file {pw}", f"acl_file {folder / 'acl'}"]
+        else:
+            lines += ["allow_anonymous true"]
+        self.config = folder / "mosquitto.conf"
+        self.config.write_text("\n".join(lines) + "\n")
+
+    def start(self) -> Broker:
+        self.proc = subprocess.Popen(
+            [_exe("mosquitto"), "-c", str(self.config)],
+            stdout=subprocess.DEVNULL,
+            stderr=open(self.folder / "mosquitto.log", "ab"),  # noqa: SIM115
+        )
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline:
+            with socket.socket() as s:
+                if s.connect_ex(("127.0.0.1", self.port)) == 0:
+                    return self
+            time.sleep(0.02)
+        raise RuntimeError(
+            f"mosquitto did not start: {(self.folder / 'mosquitto.log').read_text()}"
+        )
+
+    def stop(self) -> None:
+        if self.proc is not None:
+            self.proc.terminate()
+            self.proc.wait(10)
+            self.proc = None
+
+    def __enter__(self) -> Broker:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+
+def _exe(name: str) -> str:
+    """Debian puts the broker in /usr/sbin, which a non-login PATH may lack."""
+    found = shutil.which(name)
+    if found:
+        return found
+    for folder in ("/usr/sbin", "/usr/bin"):
+        if Path(folder, name).exists():
+            return str(Path(folder, name))
+    raise FileNotFoundError(
+        f"{name} is not installed (apt-get install mosquitto mosquitto-clients)"
+    )
