@@ -43,6 +43,7 @@ class Collector:
         self.messages: list[tuple[str, dict, bool, float]] = []
         self.ready = asyncio.Event()
         self.client: aiomqtt.Client | None = None
+        self.tls = None  # an ssl.SSLContext for a TLS broker
 
     async def run(self) -> None:
         async with aiomqtt.Client(
@@ -51,6 +52,7 @@ class Collector:
             username=self.username,
             password=self.password,
             protocol=aiomqtt.ProtocolVersion.V5,
+            tls_context=self.tls,
         ) as client:
             self.client = client
             await client.subscribe(f"{PREFIX}/#", qos=1)
@@ -89,7 +91,12 @@ def fly_with(m, tmp_path: Path, collector: Collector, during=None):
         run = asyncio.create_task(flight.run())
         extra = asyncio.create_task(during(flight)) if during else None
         try:
-            result = await asyncio.wait_for(run, 240)  # a hang fails the test, not CI
+            try:
+                result = await asyncio.wait_for(asyncio.shield(run), 150)
+            except TimeoutError:  # a hang fails the test (with every task's stack), not CI
+                for task in asyncio.all_tasks():
+                    task.print_stack(file=sys.stderr)
+                raise
             if extra is not None and extra.done() and extra.exception():
                 raise extra.exception()
             await asyncio.sleep(0.3)  # the last messages
@@ -163,7 +170,7 @@ def test_every_command_works_end_to_end_and_is_acknowledged(broker, tmp_path):
         a = await c.command(
             {"id": "m1", "command": "move_leader", "waypoints": [[10, -6]], "speed": 1.5}
         )
-        assert a["accepted"], a
+        assert a["accepted"], a["reason"]
         await wait_phase(flight, "hold")
         seen["leader"] = flight.status.leader
         a = await c.command(
@@ -173,14 +180,14 @@ def test_every_command_works_end_to_end_and_is_acknowledged(broker, tmp_path):
                 "formation": {"shape": "line", "count": 4, "spacing": 5},
             }
         )
-        assert a["accepted"], a
+        assert a["accepted"], a["reason"]
         await asyncio.sleep(1.5)  # 15 s of vehicle time: the line forms
         seen["line_errors"] = max(v.error for v in flight.status.vehicles)
         a = await c.command({"id": "v1", "command": "move_leader", "velocity": [0.5, 0.0]})
-        assert a["accepted"], a
+        assert a["accepted"], a["reason"]
         await asyncio.sleep(0.3)
         a = await c.command({"id": "l1", "command": "land"})
-        assert a["accepted"], a
+        assert a["accepted"], a["reason"]
 
     result, flight = fly_with(m, tmp_path, c, operate)
     assert result.outcome == LAND_ALL and result.landed
@@ -409,3 +416,23 @@ def test_monitor_rebuilds_the_flight_view_from_mqtt_alone(broker, tmp_path):
     assert [v.state for v in state.status.vehicles] == ["landed"] * 4
     assert [e.kind for e in state.events][-1] == "end"
     assert result.outcome == DONE
+
+
+def test_tls_broker_carries_the_telemetry(tmp_path):
+    import ssl
+
+    with Broker(tmp_path / "broker", tls=True) as broker:
+        m = mission(mqtt=mqtt_section(broker, tls={"ca_file": str(broker.ca_file)}))
+
+        async def plain_is_refused() -> None:
+            with pytest.raises(aiomqtt.MqttError):
+                async with aiomqtt.Client("127.0.0.1", broker.port, timeout=3):
+                    pass
+
+        asyncio.run(plain_is_refused())
+        c = Collector(broker.port)
+        c.tls = ssl.create_default_context(cafile=str(broker.ca_file))
+        result, flight = fly_with(m, tmp_path, c)
+    assert result.outcome == DONE
+    assert c.on("vehicles/1") and c.events("formed")
+    assert flight.mqtt.counters["connects"] == 1

@@ -36,7 +36,9 @@ class VehicleStatus:
     sysid: int
     slot: int
     autopilot: str = ""
-    state: str = "connecting"  # connecting, ready, airborne, controlled, holding, landing, landed, lost, taken-over
+    #: connected, ready, airborne, controlled, holding, landing, returning, landed, lost,
+    #: back (lost, heard again, not re-used), taken-over
+    state: str = "connecting"
     mode: str = ""
     armed: bool = False
     link_quality: float = 0.0  # fraction of the expected position messages received

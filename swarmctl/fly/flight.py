@@ -13,6 +13,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import time
+import traceback
 from collections.abc import Awaitable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -49,6 +50,8 @@ DONE, FAILSAFE_HOLD, LAND_ALL, RTL_ALL, ABORT, MAX_TIME, NO_VEHICLES = (
     "max-time",
     "no-vehicles",
 )
+#: Wall seconds between two ticks beyond which the bridge itself was late.
+LATE_TICK = 0.25
 CONTROL_PHASES = ("gather", "form", "trajectory", "hold", "paused", "stale-hold")
 
 
@@ -108,6 +111,8 @@ class Flight:
         self._pending_events: list[Event] = []
         self.t0 = 0.0
         self.ticks = 0
+        self.late_ticks = 0
+        self._last_tick_wall = 0.0
         self._paused_at: float | None = None
         self._requested: str | None = None
         self._clock_task: asyncio.Task | None = None
@@ -130,10 +135,27 @@ class Flight:
 
     async def _watch_clock(self) -> None:
         """Learn the vehicles' clock rate from connect on, so control starts on it."""
+        k = 0
         while True:
             self._observe_clock()
             self.streamer.rate = self.clock.rate
+            k += 1
+            if k % 5 == 0 and self.status.phase not in CONTROL_PHASES:
+                self._refresh_status()  # the control loop updates it itself
             await asyncio.sleep(0.05)
+
+    def _refresh_status(self) -> None:
+        """Vehicle rows from the latest telemetry, outside the control loop."""
+        if not self.status.vehicles:
+            return
+        frame = self.plan.frame if self.plan is not None else None
+        if frame is None and all("HOME_POSITION" in v.ch.latest for v in self.vehicles[:1]):
+            frame = self._frame()
+        if frame is None:
+            return
+        ned, _ = self._positions(frame)
+        keep = [s.setpoint for s in self.status.vehicles], [s.error for s in self.status.vehicles]
+        self._update_vehicle_status(ned, *keep)
 
     def _phase(self, phase: str) -> None:
         if self.status.phase != phase:
@@ -283,7 +305,12 @@ class Flight:
             except Aborted:
                 outcome = ABORT
             except Exception as exc:  # anything airborne must be brought down
-                self.emit("error", f"flight error: {exc!r}", level="error")
+                self.emit(
+                    "error",
+                    f"flight error: {exc!r}",
+                    level="error",
+                    traceback=traceback.format_exc(),
+                )
                 outcome = ABORT
             landed = await self._end(outcome)
         except Aborted:
@@ -335,6 +362,8 @@ class Flight:
     async def _close(self, outcome: str, landed: bool) -> None:
         if self._clock_task is not None:
             self._clock_task.cancel()
+        with contextlib.suppress(Exception):
+            self._refresh_status()  # the final states (landed) for every view
         if self.mqtt is not None:
             await self.mqtt.stop()
         await self.streamer.close()
@@ -540,6 +569,18 @@ class Flight:
         )
         hb_age = np.array([(wall - v.ch.last_heartbeat_wall) * rate for v in self.vehicles])
 
+        # Our own loop was late (a stalled process, a busy machine): what arrived meanwhile
+        # may not be read yet, so ages say nothing about the links. Hold for this tick
+        # and judge the links on the next one.
+        late = self._last_tick_wall and wall - self._last_tick_wall > max(
+            LATE_TICK, 5.0 / (self.mission.flight.rate * rate)
+        )
+        self._last_tick_wall = wall
+        if late:
+            self.late_ticks += 1
+            for k in self.commanded:
+                self.vehicles[k].send_velocity(0.0, 0.0, 0.0)
+            return None
         outcome = self._check_links(ned, pos_age, hb_age, fs)
         if outcome is not None:
             return outcome
@@ -812,6 +853,8 @@ class Flight:
         fs = self.mission.failsafe
         if outcome in (FAILSAFE_HOLD, ABORT):
             self._phase("failsafe-hold" if outcome == FAILSAFE_HOLD else "abort-hold")
+            for k in flying:
+                self.state[k] = "holding"
             await self._each(flying, "hold", lambda v: v.hold())
             if outcome == FAILSAFE_HOLD:
                 self.emit("hold", f"holding (after_hold: {fs.after_hold})", level="warning")
@@ -826,10 +869,11 @@ class Flight:
             action = "rtl"
         self._phase("landing" if action == "land" else "rtl")
         verb = (lambda v: v.land()) if action == "land" else (lambda v: v.return_to_launch())
+        for k in flying:
+            self.state[k] = "landing" if action == "land" else "returning"
         await self._each(flying, action, verb)
         for k in flying:
             await self.vehicles[k].stop_velocity_control()
-            self.state[k] = "landing"
         timeout = max(self.plan.altitudes.max() / 0.5 + 30.0, 60.0) if self.plan else 60.0
         down = await self._each(flying, "wait-disarmed", lambda v: v.wait_disarmed(timeout))
         for k in flying:

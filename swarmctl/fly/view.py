@@ -34,22 +34,9 @@ def render(status: FlightStatus, events: list[Event]) -> Group:
         f"{_f(status.min_separation, 2)} m",
     )
     table = Table(expand=False, box=None, pad_edge=False)
-    for col in (
-        "sysid",
-        "autopilot",
-        "state",
-        "mode",
-        "armed",
-        "link",
-        "battery",
-        "north",
-        "east",
-        "up",
-        "error",
-    ):
-        table.add_column(
-            col, justify="right" if col not in ("autopilot", "state", "mode") else "left"
-        )
+    left = ("ap", "state", "mode")
+    for col in ("sys", "ap", "state", "mode", "arm", "link", "batt", "north", "east", "up", "err"):
+        table.add_column(col, justify="left" if col in left else "right", no_wrap=True)
     for v in status.vehicles:
         p = v.position or (None, None, None)
         style = "red" if v.state in ("lost", "taken-over") else ""
