@@ -50,6 +50,9 @@ class MqttInterface:
             "ignored_retained": 0,
         }
         self._task: asyncio.Task | None = None
+        self._event_ready = asyncio.Event()
+        self._closing = asyncio.Event()
+        self._closed = asyncio.Event()
         self._client: aiomqtt.Client | None = None
         flight.bus.subscribe(self._on_event)
 
@@ -58,24 +61,15 @@ class MqttInterface:
         self._task = asyncio.create_task(self._run(), name="mqtt")
 
     async def stop(self) -> None:
-        """Publish the last events and 'offline' (if connected), then disconnect."""
-        client = self._client
-        if client is not None and self.connected:
-            with contextlib.suppress(Exception):
-                await asyncio.wait_for(self._drain(client), 2.0)
-                await asyncio.wait_for(self._publish_state(client), 2.0)
-                await asyncio.wait_for(
-                    client.publish(
-                        self.topics.status,
-                        payloads.status_payload(
-                            "offline", self.flight.mission.name, reason="ended"
-                        ),
-                        qos=1,
-                        retain=True,
-                        timeout=PUBLISH_TIMEOUT,
-                    ),
-                    2.0,
-                )
+        """Publish the last events, the final state and 'offline' (if connected), then go.
+
+        The publishing task does it, so nothing it already took from the queue can
+        overtake the 'offline' that tells subscribers the flight is over.
+        """
+        if self.connected:
+            self._closing.set()
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self._closed.wait(), 3.0)
         if self._task is not None:
             self._task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
@@ -87,6 +81,7 @@ class MqttInterface:
         # happened meanwhile); telemetry snapshots missed while disconnected are counted.
         try:
             self.events.put_nowait(event)
+            self._event_ready.set()
         except asyncio.QueueFull:
             self.counters["dropped"] += 1
 
@@ -170,16 +165,27 @@ class MqttInterface:
                 self.counters["dropped"] += round(missed) * (1 + len(self.flight.status.vehicles))
             backoff = min(2 * backoff, self.spec.reconnect_max)
 
+    async def _publish_event(self, client: aiomqtt.Client, e: Event) -> None:
+        await client.publish(
+            self.topics.events,
+            payloads.event_payload(e),
+            qos=self.spec.qos,
+            timeout=PUBLISH_TIMEOUT,
+        )
+        self.counters["published"] += 1
+
     async def _drain(self, client: aiomqtt.Client) -> None:
         while not self.events.empty():
-            e = self.events.get_nowait()
-            await client.publish(
-                self.topics.events,
-                payloads.event_payload(e),
-                qos=self.spec.qos,
-                timeout=PUBLISH_TIMEOUT,
-            )
-            self.counters["published"] += 1
+            await self._publish_event(client, self.events.get_nowait())
+
+    async def _publish_offline(self, client: aiomqtt.Client) -> None:
+        await self._drain(client)
+        await self._publish_state(client)
+        offline = payloads.status_payload("offline", self.flight.mission.name, reason="ended")
+        await client.publish(
+            self.topics.status, offline, qos=1, retain=True, timeout=PUBLISH_TIMEOUT
+        )
+        self._closed.set()
 
     async def _publish_state(self, client: aiomqtt.Client) -> None:
         f = self.flight
@@ -205,23 +211,29 @@ class MqttInterface:
         period = 1.0 / self.spec.telemetry_rate
         loop = asyncio.get_running_loop()
         next_at = loop.time()
-        while True:
-            await self._drain(client)
-            if loop.time() >= next_at:
-                await self._publish_state(client)
-                next_at += period
-                if next_at < loop.time():
-                    next_at = loop.time() + period
-            # Wake for the next snapshot, or earlier for an event.
-            with contextlib.suppress(TimeoutError):
-                e = await asyncio.wait_for(self.events.get(), max(next_at - loop.time(), 0.0))
-                await client.publish(
-                    self.topics.events,
-                    payloads.event_payload(e),
-                    qos=self.spec.qos,
-                    timeout=PUBLISH_TIMEOUT,
+        closing = asyncio.ensure_future(self._closing.wait())
+        event = asyncio.ensure_future(self._event_ready.wait())
+        try:
+            while not self._closing.is_set():
+                await self._drain(client)
+                if loop.time() >= next_at:
+                    await self._publish_state(client)
+                    next_at += period
+                    if next_at < loop.time():
+                        next_at = loop.time() + period
+                # Wake for the next snapshot, an event, or the end.
+                await asyncio.wait(
+                    {closing, event},
+                    timeout=max(next_at - loop.time(), 0.0),
+                    return_when=asyncio.FIRST_COMPLETED,
                 )
-                self.counters["published"] += 1
+                if event.done():
+                    self._event_ready.clear()
+                    event = asyncio.ensure_future(self._event_ready.wait())
+            await self._publish_offline(client)
+        finally:
+            closing.cancel()
+            event.cancel()
 
     async def _command_loop(self, client: aiomqtt.Client) -> None:
         async for message in client.messages:
