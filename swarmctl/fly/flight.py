@@ -21,7 +21,6 @@ from typing import Any
 
 import numpy as np
 
-from swarmctl.control.metrics import min_separation
 from swarmctl.fly.clock import VehicleClock
 from swarmctl.fly.errors import (
     Aborted,
@@ -31,28 +30,28 @@ from swarmctl.fly.errors import (
     WrongAutopilot,
 )
 from swarmctl.fly.events import Event, EventBus, FlightStatus, Level, VehicleStatus
-from swarmctl.fly.formation_control import FormationControl, Step
+from swarmctl.fly.formation_control import FormationControl
+from swarmctl.fly.operator import OperatorCommands
+from swarmctl.fly.outcomes import (
+    ABORT,
+    CONTROL_PHASES,
+    DONE,
+    FAILSAFE_HOLD,
+    LAND_ALL,
+    LATE_TICK,
+    MAX_TIME,
+    NO_VEHICLES,
+    RTL_ALL,
+)
 from swarmctl.fly.plan import FlightPlan, build_plan, signing_key
+from swarmctl.fly.preflight import not_ready, preflight_problems
+from swarmctl.fly.recording import FlightRecording
 from swarmctl.link.connection import Connection
 from swarmctl.link.endpoint import Endpoint
 from swarmctl.link.frames import SharedFrame
 from swarmctl.link.streamer import SetpointStreamer
 from swarmctl.link.vehicle import Vehicle
 from swarmctl.mission.schema import Mission
-
-#: Control-loop outcomes.
-DONE, FAILSAFE_HOLD, LAND_ALL, RTL_ALL, ABORT, MAX_TIME, NO_VEHICLES = (
-    "done",
-    "failsafe-hold",
-    "land-all",
-    "rtl-all",
-    "abort",
-    "max-time",
-    "no-vehicles",
-)
-#: Wall seconds between two ticks beyond which the bridge itself was late.
-LATE_TICK = 0.25
-CONTROL_PHASES = ("gather", "form", "trajectory", "hold", "paused", "stale-hold")
 
 
 @dataclass
@@ -69,7 +68,7 @@ class FlightResult:
         return self.outcome == DONE and self.formed and self.landed
 
 
-class Flight:
+class Flight(OperatorCommands, FlightRecording):
     """``result = await Flight(mission).run()``; ``request_abort()`` from a signal handler."""
 
     def __init__(
@@ -144,37 +143,11 @@ class Flight:
                 self._refresh_status()  # the control loop updates it itself
             await asyncio.sleep(0.05)
 
-    def _refresh_status(self) -> None:
-        """Vehicle rows from the latest telemetry, outside the control loop."""
-        if not self.status.vehicles:
-            return
-        frame = self.plan.frame if self.plan is not None else None
-        if frame is None and all("HOME_POSITION" in v.ch.latest for v in self.vehicles[:1]):
-            frame = self._frame()
-        if frame is None:
-            return
-        ned, _ = self._positions(frame)
-        keep = [s.setpoint for s in self.status.vehicles], [s.error for s in self.status.vehicles]
-        self._update_vehicle_status(ned, *keep)
-
     def _phase(self, phase: str) -> None:
         if self.status.phase != phase:
             previous = self.status.phase
             self.status.phase = phase
             self.emit("phase", f"{previous} → {phase}", phase=phase, previous=previous)
-
-    # --- operator -----------------------------------------------------------------------
-    def request_abort(self) -> None:
-        """First call: hold every vehicle, then land. Second: hold at once and exit."""
-        self._abort_count += 1
-        if self._abort_count == 1:
-            self.emit("abort", "operator abort: holding, then landing", level="warning")
-            self._abort.set()
-        else:
-            self.emit("abort", "second abort: hold sent, exiting now", level="error")
-            for v in self.vehicles:
-                v.hold_now()
-            raise SystemExit(130)
 
     async def _guard(self, awaitable: Awaitable):
         """Await, unless the operator aborts first (then :class:`Aborted`)."""
@@ -190,105 +163,6 @@ class Flight:
         with contextlib.suppress(BaseException):
             await task
         raise Aborted("aborted by the operator")
-
-    # --- operator commands (MQTT, scripts): each answers (accepted, reason) ------------
-    def _not_controlling(self) -> str | None:
-        if self.control is None or self.status.phase not in CONTROL_PHASES:
-            return f"not in formation control (phase {self.status.phase})"
-        if self._requested is not None:
-            return f"the flight is already ending ({self._requested})"
-        return None
-
-    def pause(self) -> tuple[bool, str]:
-        """Hold every vehicle where it is (zero velocity, still in OFFBOARD/GUIDED)."""
-        if (why := self._not_controlling()) is not None:
-            return False, why
-        if self._paused_at is not None:
-            return False, "already paused"
-        self._paused_at = self.mission_time()
-        self.emit("paused", "operator: paused (holding)")
-        return True, "paused"
-
-    def resume(self) -> tuple[bool, str]:
-        if (why := self._not_controlling()) is not None:
-            return False, why
-        if self._paused_at is None:
-            return False, "not paused"
-        self.control.pause_for(self.mission_time() - self._paused_at)
-        self._paused_at = None
-        self.emit("resumed", "operator: resumed")
-        return True, "resumed"
-
-    def land(self) -> tuple[bool, str]:
-        if (why := self._not_controlling()) is not None:
-            return False, why
-        self._requested = LAND_ALL
-        return True, "landing every vehicle"
-
-    def return_to_launch(self) -> tuple[bool, str]:
-        if (why := self._not_controlling()) is not None:
-            return False, why
-        self._requested = RTL_ALL
-        return True, "returning every vehicle to launch"
-
-    def abort(self) -> tuple[bool, str]:
-        if self._abort.is_set():
-            return False, "already aborting"
-        self.request_abort()
-        return True, "aborting: hold, then land"
-
-    def move_leader(
-        self,
-        waypoints: list[list[float]] | None = None,
-        velocity: list[float] | None = None,
-        speed: float | None = None,
-    ) -> tuple[bool, str]:
-        """A new route for the formation centre: waypoints (north, east) at ``speed``, or a velocity."""
-        if (why := self._not_controlling()) is not None:
-            return False, why
-        cap = self.plan.scenario.leader.speed_cap
-        if waypoints is not None:
-            speed = speed or self.mission.leader.speed or 0.5 * cap
-            if speed > cap:
-                return False, f"speed {speed:g} is above the leader's cap {cap:g} m/s"
-            fence = self.plan.geofence
-            if fence is not None:
-                bad = [
-                    p
-                    for p, w in zip(
-                        waypoints,
-                        fence.violations(np.array(waypoints), np.full(len(waypoints), np.nan)),
-                        strict=True,
-                    )
-                    if any("polygon" in x or "m from" in x for x in w)
-                ]
-                if bad:
-                    return False, f"waypoint(s) {bad} outside the geofence"
-        elif velocity is not None and float(np.linalg.norm(velocity)) > cap:
-            return (
-                False,
-                f"velocity {float(np.linalg.norm(velocity)):g} m/s is above the leader's cap {cap:g}",
-            )
-        self.control.set_route(self.mission_time(), waypoints, velocity, speed or 0.0)
-        what = (
-            f"{len(waypoints)} waypoint(s) at {speed:g} m/s"
-            if waypoints is not None
-            else f"velocity {velocity}"
-        )
-        self.emit("route", f"operator: new leader route: {what}")
-        return True, "new route"
-
-    def change_formation(self, formation) -> tuple[bool, str]:
-        if (why := self._not_controlling()) is not None:
-            return False, why
-        if formation.dim != 2:
-            return False, "fly supports planar (2D) formations"
-        if formation.n != self.n:
-            return False, f"the formation has {formation.n} slots; this flight has {self.n}"
-        ned, _ = self._positions(self.plan.frame)
-        self.control.set_formation(formation, ned[self.commanded, :2])
-        self.emit("formation", f"operator: new formation of {formation.n} slots (reassigned)")
-        return True, "new formation"
 
     # --- the whole flight ---------------------------------------------------------------
     async def run(self) -> FlightResult:
@@ -443,32 +317,13 @@ class Flight:
         ):
             if loop.time() > deadline:
                 raise PreflightFailed(
-                    [(v.sysid, _not_ready(v)) for v in self.vehicles if not v.ready]
+                    [(v.sysid, not_ready(v)) for v in self.vehicles if not v.ready]
                 )
             await asyncio.sleep(0.05)
         frame = self._frame()
         ned = self._positions(frame)[0]
-        plan = self.plan = build_plan(self.mission, frame, ned[:, :2].mean(axis=0))
-        problems: list[tuple[int, str]] = []
-        fs = self.mission.failsafe
-        for k, v in enumerate(self.vehicles):
-            st = v.ch.latest.get("SYS_STATUS")
-            if fs.min_battery > 0 and st is not None and 0 <= st.battery_remaining < fs.min_battery:
-                problems.append(
-                    (v.sysid, f"battery {st.battery_remaining} % < {fs.min_battery:g} %")
-                )
-            home = v.ch.latest["HOME_POSITION"]
-            home_ned = frame.to_ned(home.latitude / 1e7, home.longitude / 1e7, home.altitude / 1e3)
-            if np.linalg.norm(ned[k, :2] - home_ned[:2]) > fs.max_home_distance:
-                problems.append((v.sysid, f"more than {fs.max_home_distance:g} m from its home"))
-            if v.armed:
-                problems.append((v.sysid, "already armed (someone else is flying it?)"))
-        if plan.geofence is not None:
-            flat = plan.geofence.violations(ned[:, :2], np.full(self.n, np.nan))
-            for k, what in enumerate(flat):
-                for w in what:
-                    if "m from" in w or "polygon" in w:
-                        problems.append((self.vehicles[k].sysid, f"starts {w}"))
+        self.plan = build_plan(self.mission, frame, ned[:, :2].mean(axis=0))
+        problems = preflight_problems(self.vehicles, ned, frame, self.plan, self.mission.failsafe)
         if problems:
             raise PreflightFailed(problems)
         self._open_log(frame)
@@ -482,29 +337,6 @@ class Flight:
         if origin is not None:
             return SharedFrame(*origin)
         return SharedFrame.at_home(self.vehicles[0].ch.latest["HOME_POSITION"])
-
-    def _open_log(self, frame: SharedFrame) -> None:
-        if self.out_dir is None:
-            return
-        from swarmctl.record.flightlog import FlightLog
-
-        m = self.mission
-        header = {
-            "mission": m.name,
-            "method": m.method,
-            "units": m.units,
-            "sysids": [v.sysid for v in self.vehicles],
-            "autopilots": [v.dialect.name for v in self.vehicles],
-            "offsets": self.plan.scenario.formation.offsets.tolist(),
-            "tolerance": m.tolerance,
-            "origin": [frame.lat, frame.lon, frame.alt],
-            "obstacles": [o.model_dump() for o in m.obstacles],
-            "rate": m.flight.rate,
-        }
-        self.log = FlightLog(self.out_dir / "flight.jsonl", header)
-        for ev in self._pending_events:
-            self.log.event(ev.kind, ev.message, t=ev.t, sysid=ev.sysid, level=ev.level, **ev.data)
-        self._pending_events.clear()
 
     # --- take-off and control start -----------------------------------------------------
     async def _take_off(self) -> None:
@@ -764,80 +596,6 @@ class Flight:
             ned[ok] = frame.to_ned(lat[ok], lon[ok], alt[ok])
         return ned, ok
 
-    def _record(self, t, wall, step: Step | None, idx, ned, phase: str, v_up=None) -> None:
-        self.ticks += 1
-        n = self.n
-        x = [None if np.isnan(p).any() else [p[0], p[1], -p[2]] for p in ned]
-        v: list = [None] * n
-        errors: list = [None] * n
-        for j, k in enumerate(idx):
-            vel = self.vehicles[k].velocity
-            v[k] = list(vel)
-            if step is not None and j < len(step.errors):
-                errors[k] = float(step.errors[j])
-        active = [k in self.commanded for k in range(n)]
-        sep = None
-        pts = ned[~np.isnan(ned).any(axis=1)]
-        if len(pts) > 1:
-            sep = float(min_separation(pts * [1, 1, -1]))
-        st = self.status
-        st.t, st.ticks = t, self.ticks
-        if step is not None:
-            st.formation_error = step.formation_error
-            st.leader = (float(step.leader[0]), float(step.leader[1]))
-        st.min_separation = sep
-        self._update_vehicle_status(ned, v, errors)
-        latency = (time.monotonic() - wall) * 1000.0
-        if self.log is not None:
-            self.log.tick(
-                t=t,
-                wall=time.time(),
-                phase=phase,
-                ctrl_phase=0 if step is None else step.ctrl_phase,
-                active=active,
-                x=x,
-                v=v,
-                leader=None if step is None else step.leader,
-                nominal=None if step is None else step.nominal,
-                errors=errors,
-                formation_error=None if step is None else step.formation_error,
-                min_separation=sep,
-                latency_ms=latency,
-                modes=[veh.mode for veh in self.vehicles],
-            )
-        if self.tlog is not None:
-            self.tlog.flush()
-
-    def _update_vehicle_status(self, ned, v, errors) -> None:
-        wall = time.monotonic()
-        window = 1.0
-        expected = (self.mission.flight.telemetry_rate or self.mission.flight.rate) * window
-        if not self._counts_at or wall - self._counts_at[0][0] >= window:
-            counts = [veh.ch.counts.get("GLOBAL_POSITION_INT", 0) for veh in self.vehicles]
-            if self._counts_at:
-                span = (wall - self._counts_at[0][0]) * self.clock.rate
-                for k, s in enumerate(self.status.vehicles):
-                    got = counts[k] - self._counts_at[0][1][k]
-                    s.link_quality = min(1.0, got / max(expected * span / window, 1e-9))
-            self._counts_at = [(wall, counts)]
-        for k, s in enumerate(self.status.vehicles):
-            veh = self.vehicles[k]
-            s.state = self.state[k]
-            s.mode = veh.mode
-            s.armed = veh.armed
-            p = ned[k]
-            s.position = None if np.isnan(p).any() else (float(p[0]), float(p[1]), float(-p[2]))
-            s.setpoint = v[k] if v[k] is None else tuple(v[k])
-            s.error = errors[k]
-            m = veh.ch.latest.get("GLOBAL_POSITION_INT")
-            if m is not None and not (m.lat == 0 and m.lon == 0):
-                s.geodetic = (m.lat / 1e7, m.lon / 1e7, m.alt / 1e3)
-                s.velocity = (m.vx / 100.0, m.vy / 100.0, m.vz / 100.0)
-            st = veh.ch.latest.get("SYS_STATUS")
-            s.battery = (
-                None if st is None or st.battery_remaining < 0 else float(st.battery_remaining)
-            )
-
     # --- the end ------------------------------------------------------------------------
     async def _end(self, outcome: str) -> bool:
         """Stop every commanded vehicle, then the end action; True once all are down."""
@@ -909,24 +667,6 @@ class Flight:
 
         results = await asyncio.gather(*(one(k) for k in ks))
         return dict(zip(ks, results, strict=True))
-
-
-def _not_ready(v: Vehicle) -> str:
-    st = v.ch.latest.get("SYS_STATUS")
-    if st is None:
-        return "no SYS_STATUS (telemetry streams not arriving?)"
-    from pymavlink.dialects.v20 import common as M
-
-    problems = []
-    if not st.onboard_control_sensors_health & M.MAV_SYS_STATUS_SENSOR_GPS:
-        problems.append("GPS unhealthy")
-    if not st.onboard_control_sensors_health & M.MAV_SYS_STATUS_PREARM_CHECK:
-        problems.append("pre-arm checks failing")
-    if "HOME_POSITION" not in v.ch.latest:
-        problems.append("no home position")
-    if "GLOBAL_POSITION_INT" not in v.ch.latest:
-        problems.append("no position")
-    return ", ".join(problems) or "not ready"
 
 
 async def _all(coros) -> None:
