@@ -198,8 +198,11 @@ def test_link_loss_land_policy_lands_everyone(tmp_path) -> None:
     assert not truth["armed"][:3].any() and not truth["in_air"][:3].any()
 
 
-def test_pilot_takeover_stops_commanding_that_vehicle_and_the_rest_fly_on(tmp_path) -> None:
-    m = mission()
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
+def test_pilot_takeover_stops_commanding_that_vehicle_and_the_rest_fly_on(
+    autopilot, tmp_path
+) -> None:
+    m = mission(sitl={"autopilot": autopilot})
 
     async def take_over(flight: Flight) -> None:
         await wait_phase(flight, "trajectory")
@@ -257,8 +260,9 @@ def test_stale_telemetry_holds_until_fresh_then_goes_on(tmp_path) -> None:
     assert result.outcome == DONE and result.landed
 
 
-def test_operator_abort_holds_then_lands(tmp_path) -> None:
-    m = mission()
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
+def test_operator_abort_holds_then_lands(autopilot, tmp_path) -> None:
+    m = mission(sitl={"autopilot": autopilot})
 
     async def abort(flight: Flight) -> None:
         await wait_phase(flight, "trajectory")
@@ -307,3 +311,27 @@ def test_bad_mission_file_commands_nothing(tmp_path) -> None:
     assert proc.returncode == 2
     assert f"{path}: flight.altitude: Input should be greater than 0" in proc.stderr
     assert proc.stdout == ""  # no event: no SITL spawned, no link opened
+
+
+def test_a_signed_flight_flies_with_the_key_from_the_environment(tmp_path, monkeypatch) -> None:
+    key = bytes(range(32))
+    monkeypatch.setenv("SWARMCTL_TEST_KEY", key.hex())
+    m = mission(vehicles={**BASE["vehicles"], "signing": {"key_env": "SWARMCTL_TEST_KEY"}})
+    result, flight, _truth = fly(m, tmp_path)
+    assert result.outcome == DONE and result.landed
+    assert flight.sitl.cfg.signing_key == key
+    # The SITL refuses unsigned frames when keyed: none of ours was refused, and it
+    # received (and so accepted) our commands.
+    counters = flight.sitl.counters()
+    assert counters["rejected_signature"] == 0 and counters["received"] > 0, counters
+    assert key.hex() not in (tmp_path / "flight.jsonl").read_text()
+
+
+def test_the_paper_mission_flies_on_the_sitl(tmp_path) -> None:
+    from swarmctl.mission import load_mission
+
+    m = load_mission(Path(__file__).parent.parent / "configs" / "paper-rect4.yaml")
+    result, flight, _truth = fly(m, tmp_path)
+    assert result.outcome == DONE and result.formed and result.landed, kinds(result)
+    assert flight.control.ctrl.name == "mapf"
+    assert 60 < result.formed_at < 250  # S_max = 0.1: the paper's ~110 time units

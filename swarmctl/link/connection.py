@@ -320,8 +320,10 @@ class Connection(asyncio.DatagramProtocol):
         elif address is not None:
             self.transport.sendto(buf, address)
         else:
-            for ch in self.channels.values():
-                self.transport.sendto(buf, ch.address)
+            # Once per address: vehicles sharing one (a SITL or a router) would otherwise
+            # get the same frame twice, and a signed copy would be a replay.
+            for addr in dict.fromkeys(ch.address for ch in self.channels.values()):
+                self.transport.sendto(buf, addr)
         self.counters.sent += 1
 
     def _send_stream(self, msg: mavlink.MAVLink_message) -> None:
