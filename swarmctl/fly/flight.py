@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import time
 import traceback
 from collections.abc import Awaitable
@@ -111,6 +112,10 @@ class Flight(OperatorCommands, FlightRecording):
         self.t0 = 0.0
         self.ticks = 0
         self.late_ticks = 0
+        # Wall seconds between rebuilds of the per-vehicle status (view: 4 Hz, MQTT).
+        mqtt_rate = mission.mqtt.telemetry_rate if mission.mqtt is not None else 0.0
+        self.status_period = 1.0 / max(4.0, mqtt_rate)
+        self._status_at = 0.0
         self._last_tick_wall = 0.0
         self._paused_at: float | None = None
         self._requested: str | None = None
@@ -367,6 +372,9 @@ class Flight(OperatorCommands, FlightRecording):
 
     # --- the control loop ---------------------------------------------------------------
     async def _control_loop(self) -> str:
+        # Everything built so far lives for the whole flight: keep it out of the garbage
+        # collector's generations, so its passes stay short and rare (tick latency tail).
+        gc.freeze()
         period = 1.0 / self.mission.flight.rate
         t_next = self.mission_time()
         while True:
@@ -419,6 +427,8 @@ class Flight(OperatorCommands, FlightRecording):
         if not self.commanded:
             return NO_VEHICLES
         idx = np.array(self.commanded)
+        commanded = np.zeros(self.n, dtype=bool)
+        commanded[idx] = True
         ne, up = ned[:, :2], -ned[:, 2]
 
         stale = (pos_age[idx] > fs.stale_after) | ~has_fix[idx]
@@ -452,7 +462,7 @@ class Flight(OperatorCommands, FlightRecording):
         foreign = [
             k
             for k in range(self.n)
-            if k not in self.commanded and self._visible(k, pos_age, hb_age)
+            if not commanded[k] and self._visible(k, pos_age, hb_age)
         ]
         step = self.control.step(t, ne[idx], ne[foreign] if foreign else None)
         alt_target = self.plan.altitudes[idx]
@@ -472,14 +482,16 @@ class Flight(OperatorCommands, FlightRecording):
                 )
                 self._record(t, wall, step, idx, ned, "failsafe-hold")
                 return FAILSAFE_HOLD
+        separation = None
         if fs.min_separation > 0:
             seen = [
-                k for k in range(self.n) if k in self.commanded or self._visible(k, pos_age, hb_age)
+                k for k in range(self.n) if commanded[k] or self._visible(k, pos_age, hb_age)
             ]
             if len(seen) > 1:
                 p = np.column_stack([ne[seen], up[seen]])
                 d = np.linalg.norm(p[:, None] - p[None], axis=-1)
                 d[np.diag_indices(len(seen))] = np.inf
+                separation = float(d.min())
                 if d.min() < fs.min_separation:
                     a, b = np.unravel_index(d.argmin(), d.shape)
                     pair = [self.vehicles[seen[a]].sysid, self.vehicles[seen[b]].sysid]
@@ -495,10 +507,11 @@ class Flight(OperatorCommands, FlightRecording):
 
         for j, k in enumerate(idx):
             self.vehicles[k].send_velocity(step.v[j, 0], step.v[j, 1], -v_up[j])
+        sent = time.monotonic()
         self._phase(step.phase)
         if step.reached and self.control.formed_at == t:
             self.emit("formed", f"formation reached at t = {t:.1f} s", formed_at=t)
-        self._record(t, wall, step, idx, ned, step.phase, v_up)
+        self._record(t, wall, step, idx, ned, step.phase, sent, separation)
         if step.done:
             return DONE
         if t > fl.max_time:

@@ -55,7 +55,19 @@ class FlightRecording:
             self.log.event(ev.kind, ev.message, t=ev.t, sysid=ev.sysid, level=ev.level, **ev.data)
         self._pending_events.clear()
 
-    def _record(self, t, wall, step: Step | None, idx, ned, phase: str, v_up=None) -> None:
+    def _record(
+        self,
+        t,
+        wall,
+        step: Step | None,
+        idx,
+        ned,
+        phase: str,
+        sent: float | None = None,
+        separation: float | None = None,
+    ) -> None:
+        """Log the tick; ``sent``: when its last setpoint went out (for the latency)."""
+        latency = ((time.monotonic() if sent is None else sent) - wall) * 1000.0
         self.ticks += 1
         n = self.n
         x = [None if np.isnan(p).any() else [p[0], p[1], -p[2]] for p in ned]
@@ -66,19 +78,23 @@ class FlightRecording:
             v[k] = list(vel)
             if step is not None and j < len(step.errors):
                 errors[k] = float(step.errors[j])
-        active = [k in self.commanded for k in range(n)]
-        sep = None
-        pts = ned[~np.isnan(ned).any(axis=1)]
-        if len(pts) > 1:
-            sep = float(min_separation(pts * [1, 1, -1]))
+        active = [False] * n
+        for k in self.commanded:
+            active[k] = True
+        sep = separation
+        if sep is None:
+            pts = ned[~np.isnan(ned).any(axis=1)]
+            sep = float(min_separation(pts * [1, 1, -1])) if len(pts) > 1 else None
         st = self.status
         st.t, st.ticks = t, self.ticks
         if step is not None:
             st.formation_error = step.formation_error
             st.leader = (float(step.leader[0]), float(step.leader[1]))
         st.min_separation = sep
-        self._update_vehicle_status(ned, v, errors)
-        latency = (time.monotonic() - wall) * 1000.0
+        # The views read the status a few times a second: no need to rebuild it per tick.
+        if wall - self._status_at >= self.status_period:
+            self._status_at = wall
+            self._update_vehicle_status(ned, v, errors)
         if self.log is not None:
             self.log.tick(
                 t=t,

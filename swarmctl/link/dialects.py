@@ -27,12 +27,16 @@ class Dialect(ABC):
     hold_mode: ClassVar[str]
     #: Re-send velocity setpoints at least this often (simulated seconds).
     setpoint_period: ClassVar[float]
-    #: Streams to request on connect: message id → rate (Hz).
+    #: Streams to request on connect: message id → rate (Hz; 0 turns a stream off).
+    #: PX4 streams ATTITUDE and LOCAL_POSITION_NED on its API link by default; the
+    #: bridge uses neither, and with 100 vehicles they are half of all it would parse.
     streams: ClassVar[dict[int, float]] = {
         M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 10.0,
         M.MAVLINK_MSG_ID_SYS_STATUS: 1.0,
         M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 1.0,
         M.MAVLINK_MSG_ID_HOME_POSITION: 0.5,
+        M.MAVLINK_MSG_ID_ATTITUDE: 0.0,
+        M.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 0.0,
     }
 
     @abstractmethod

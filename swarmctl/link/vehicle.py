@@ -89,8 +89,9 @@ class Vehicle:
         if position_rate is not None:
             streams[M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT] = position_rate
         for msg_id, rate in streams.items():
+            interval = 1e6 / rate if rate > 0 else -1.0  # -1: stop sending it
             await self.command(
-                M.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / rate, what=f"stream {msg_id}"
+                M.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, interval, what=f"stream {msg_id}"
             )
 
     async def set_mode(self, name: str, timeout: float = 5.0) -> None:
