@@ -214,7 +214,7 @@ def draw_trajectories(
         p = x[k][:, [i, j]]
         far = int(np.linalg.norm(p - p.mean(axis=0), axis=1).argmax())
         ax.annotate(
-            f"switch t={t[k]:.1f}",
+            f"switch t={t[k]:.4g}",
             (x[k, far, i], x[k, far, j]),
             xytext=(8, 8),
             textcoords="offset points",
@@ -289,7 +289,7 @@ def draw_errors(
     ax.axhline(tolerance, color="k", ls="--", lw=1, label=f"ε = {tolerance:g}")
     k = _switch_index(t, switch_time)
     if k is not None:
-        ax.axvline(t[k], color="0.3", ls="-.", lw=1, label=f"switch t={t[k]:.1f}")
+        ax.axvline(t[k], color="0.3", ls="-.", lw=1, label=f"switch t={t[k]:.4g}")
     within = np.flatnonzero((err < tolerance).all(axis=1))
     if within.size:
         ax.axvline(

@@ -126,7 +126,7 @@ def test_trajectory_axes_show_switch_slots_and_leader(paper):
     ax = Figure().subplots()
     plots.draw_trajectories(ax, hist, sc.formation, [], out.switch_time[0])
     texts = [t.get_text() for t in ax.texts]
-    assert texts == [f"switch t={out.switch_time[0]:.1f}"]
+    assert texts == [f"switch t={out.switch_time[0]:.4g}"]
     assert ax.get_aspect() == 1.0
     # Black crosses exactly on the final slots.
     crosses = [ln for ln in ax.lines if ln.get_marker() == "x"]
