@@ -50,7 +50,6 @@ import platform
 import queue
 import shlex
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -61,6 +60,7 @@ from pathlib import Path
 
 import numpy as np
 import yaml
+from bench_sitl import free_port_range
 
 ROOT = Path(__file__).resolve().parent.parent
 PEER = Path(__file__).resolve().parent / "mavsdk_peer.py"
@@ -192,25 +192,6 @@ class Proc:
         return self.p.returncode
 
 
-def free_ports(n: int, start: int) -> int:
-    """A base with ``n`` consecutive free UDP ports on 127.0.0.1 (checked by binding)."""
-    base = start
-    while base + n < 60000:
-        socks = []
-        try:
-            for i in range(n):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", base + i))
-            return base
-        except OSError:
-            base += n + 7
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free port range")
-
-
 # --- the mission -------------------------------------------------------------------------
 def grid_shape(n: int) -> tuple[int, int]:
     rows = math.isqrt(n)
@@ -320,15 +301,15 @@ def start_sitl(a: argparse.Namespace, n: int, log_dir: Path) -> tuple[Proc, list
         "0",
     ]
     if a.layout == "shared":
-        port = free_ports(1, 24550)
+        port = free_port_range(1, 24550)
         argv += ["--layout", "shared", "--shared-port", str(port)]
         bridge = [f"udpin:127.0.0.1:{port}"]
         mavsdk = [f"udpin://127.0.0.1:{port}"]
     else:
         # The SITL binds 14580 + i for the API links (PX4's layout); they must be free.
-        if free_ports(n, 14580) != 14580:
+        if free_port_range(n, 14580) != 14580:
             raise RuntimeError("UDP 14580 .. 14580 + N - 1 (the SITL's API links) are in use")
-        base = free_ports(n, 24000)
+        base = free_port_range(n, 24000)
         argv += ["--api-port", str(base)]
         bridge = [f"udpin:127.0.0.1:{base + i}" for i in range(n)]
         mavsdk = [f"udpin://127.0.0.1:{base + i}" for i in range(n)]

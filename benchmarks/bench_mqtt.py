@@ -43,7 +43,12 @@ def mission(n: int, port: int, mqtt_port: int | None, rate: float) -> dict:
     side = int(np.ceil(np.sqrt(n)))
     data = {
         "name": "bench-mqtt",
-        "formation": {"shape": "grid", "rows": side, "cols": int(np.ceil(n / side)), "spacing": 5.0},
+        "formation": {
+            "shape": "grid",
+            "rows": side,
+            "cols": int(np.ceil(n / side)),
+            "spacing": 5.0,
+        },
         "method": "mapf-assigned",
         "limits": {"s_max": 3.0},
         "tolerance": 0.5,
@@ -62,7 +67,12 @@ def mission(n: int, port: int, mqtt_port: int | None, rate: float) -> dict:
     if side * int(np.ceil(n / side)) != n:
         raise SystemExit("--vehicles must fill a grid (e.g. 100, 64, 36)")
     if mqtt_port is not None:
-        data["mqtt"] = {"host": "127.0.0.1", "port": mqtt_port, "prefix": PREFIX, "telemetry_rate": rate}
+        data["mqtt"] = {
+            "host": "127.0.0.1",
+            "port": mqtt_port,
+            "prefix": PREFIX,
+            "telemetry_rate": rate,
+        }
     return data
 
 
@@ -172,7 +182,9 @@ def main() -> None:
         tmp = Path(d)
         rows = [run_once(args.vehicles, args.seconds, args.rate, m, tmp) for m in (False, True)]
     print(f"bridge flying {args.vehicles} SITL vehicles at 20 Hz, {args.seconds:g} s window")
-    print(f"{'':>14}{'ticks/s':>9}{'p50 ms':>9}{'p99 ms':>9}{'max ms':>9}{'CPU %':>8}{'MQTT msg/s':>12}")
+    print(
+        f"{'':>14}{'ticks/s':>9}{'p50 ms':>9}{'p99 ms':>9}{'max ms':>9}{'CPU %':>8}{'MQTT msg/s':>12}"
+    )
     for r in rows:
         print(
             f"{'with MQTT' if r['mqtt'] else 'without MQTT':>14}{r['ticks_per_s']:>9.1f}"

@@ -193,7 +193,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
     try:
         signing_key(mission, Path(args.mission))
     except PlanError as exc:
-        raise MissionError(args.mission, [(exc.field, str(exc).split(": ", 1)[1])]) from None
+        raise MissionError(args.mission, [(exc.field, exc.message)]) from None
     if mission.mqtt is not None:
         try:
             mission.mqtt.password(Path(args.mission).parent)

@@ -49,7 +49,7 @@ from swarmctl.fly.preflight import not_ready, preflight_problems
 from swarmctl.fly.recording import FlightRecording
 from swarmctl.link.connection import Connection
 from swarmctl.link.endpoint import Endpoint
-from swarmctl.link.frames import SharedFrame
+from swarmctl.link.frames import SharedFrame, has_fix
 from swarmctl.link.streamer import SetpointStreamer
 from swarmctl.link.vehicle import Vehicle
 from swarmctl.mission.schema import Mission
@@ -107,7 +107,8 @@ class Flight(OperatorCommands, FlightRecording):
         self._abort_count = 0
         self._stale_since: float | None = None
         self._last_ref_msg: Any = None
-        self._counts_at: list[tuple[float, int]] = []
+        #: (wall time, position messages received per vehicle) at the last link-quality count.
+        self._counts_at: tuple[float, list[int]] | None = None
         self._pending_events: list[Event] = []
         self.t0 = 0.0
         self.ticks = 0
@@ -418,8 +419,7 @@ class Flight(OperatorCommands, FlightRecording):
         self._last_tick_wall = wall
         if late:
             self.late_ticks += 1
-            for k in self.commanded:
-                self.vehicles[k].send_velocity(0.0, 0.0, 0.0)
+            self._stop(self.commanded)
             return None
         outcome = self._check_links(ned, pos_age, hb_age, fs)
         if outcome is not None:
@@ -435,23 +435,19 @@ class Flight(OperatorCommands, FlightRecording):
         if stale.any():
             if self._stale_since is None:
                 self._stale_since = t
-                late = [self.vehicles[k].sysid for k in idx[stale]]
+                old = [self.vehicles[k].sysid for k in idx[stale]]
                 self.emit(
-                    "stale", f"stale position from {late}: holding", level="warning", sysids=late
+                    "stale", f"stale position from {old}: holding", level="warning", sysids=old
                 )
-            for k in idx:
-                self.vehicles[k].send_velocity(0.0, 0.0, 0.0)
+            self._stop(idx)
             self._record(t, wall, None, idx, ned, "stale-hold")
             return None
         if self._stale_since is not None:
             self.emit("fresh", "positions fresh again: control resumes")
             self._stale_since = None
 
+        v_up = self._altitude_hold(idx, up[idx])
         if self._paused_at is not None:
-            fl = self.mission.flight
-            v_up = np.clip(
-                fl.altitude_gain * (self.plan.altitudes[idx] - up[idx]), -fl.max_climb, fl.max_climb
-            )
             for j, k in enumerate(idx):
                 self.vehicles[k].send_velocity(0.0, 0.0, -v_up[j])
             self.control.t_prev = t
@@ -459,15 +455,12 @@ class Flight(OperatorCommands, FlightRecording):
             self._record(t, wall, None, idx, ned, "paused")
             return None
 
-        foreign = [
-            k
-            for k in range(self.n)
-            if not commanded[k] and self._visible(k, pos_age, hb_age)
-        ]
-        step = self.control.step(t, ne[idx], ne[foreign] if foreign else None)
-        alt_target = self.plan.altitudes[idx]
-        fl = self.mission.flight
-        v_up = np.clip(fl.altitude_gain * (alt_target - up[idx]), -fl.max_climb, fl.max_climb)
+        # Vehicles we see flying but do not command: obstacles, and in the separation check.
+        visible = np.array(
+            [not commanded[k] and self._visible(k, pos_age, hb_age) for k in range(self.n)]
+        )
+        foreign = np.flatnonzero(visible)
+        step = self.control.step(t, ne[idx], ne[foreign] if len(foreign) else None)
 
         if self.plan.geofence is not None:
             breach = self.plan.geofence.predicted(ne[idx], up[idx], step.v, v_up)
@@ -484,9 +477,7 @@ class Flight(OperatorCommands, FlightRecording):
                 return FAILSAFE_HOLD
         separation = None
         if fs.min_separation > 0:
-            seen = [
-                k for k in range(self.n) if commanded[k] or self._visible(k, pos_age, hb_age)
-            ]
+            seen = np.flatnonzero(commanded | visible)
             if len(seen) > 1:
                 p = np.column_stack([ne[seen], up[seen]])
                 d = np.linalg.norm(p[:, None] - p[None], axis=-1)
@@ -514,12 +505,22 @@ class Flight(OperatorCommands, FlightRecording):
         self._record(t, wall, step, idx, ned, step.phase, sent, separation)
         if step.done:
             return DONE
-        if t > fl.max_time:
-            self.emit(
-                "max-time", f"formation control ran {fl.max_time:g} s: ending", level="warning"
-            )
+        max_time = self.mission.flight.max_time
+        if t > max_time:
+            self.emit("max-time", f"formation control ran {max_time:g} s: ending", level="warning")
             return MAX_TIME
         return None
+
+    def _altitude_hold(self, idx: np.ndarray, up: np.ndarray) -> np.ndarray:
+        """Climb rate (m/s, up) that brings each commanded vehicle to its layer."""
+        fl = self.mission.flight
+        error = self.plan.altitudes[idx] - up
+        return np.clip(fl.altitude_gain * error, -fl.max_climb, fl.max_climb)
+
+    def _stop(self, ks) -> None:
+        """Zero velocity for these vehicles (they stay in OFFBOARD/GUIDED)."""
+        for k in ks:
+            self.vehicles[k].send_velocity(0.0, 0.0, 0.0)
 
     def _observe_clock(self) -> None:
         for k in self.commanded or range(len(self.vehicles)):
@@ -601,7 +602,7 @@ class Flight(OperatorCommands, FlightRecording):
         lon, alt = lat.copy(), lat.copy()
         for k, v in enumerate(self.vehicles):
             m = v.ch.latest.get("GLOBAL_POSITION_INT")
-            if m is not None and not (m.lat == 0 and m.lon == 0):
+            if has_fix(m):
                 lat[k], lon[k], alt[k] = m.lat / 1e7, m.lon / 1e7, m.alt / 1e3
         ok = ~np.isnan(lat)
         ned = np.full((len(self.vehicles), 3), np.nan)

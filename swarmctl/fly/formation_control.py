@@ -54,21 +54,25 @@ class FormationControl:
         self.held_since: float | None = None
         self.t_prev: float | None = None
 
+    def _fly_slots(self, slots: np.ndarray, lam: float | None, phase2: bool) -> None:
+        """Fly the formation's ``slots`` (indices into ``sc.formation``) with a new controller."""
+        self.slots = slots
+        self.formation = Formation(self.sc.formation.offsets[slots])
+        control = self.sc.control if lam is None else replace(self.sc.control, lam=lam)
+        self.ctrl = make_controller(self.sc.method, self.formation, control)
+        if phase2:
+            self.ctrl.phase = np.full((), 2, dtype=np.int8)
+
     def retire(self, index: int, x: Array) -> None:
         """Drop the ``index``-th commanded vehicle; ``x`` are all commanded positions now."""
         keep = np.delete(np.arange(len(x)), index)
-        slots = self.formation.slots(self.leader.position)
-        chosen = optimal_assignment(x[keep], slots) if len(keep) else np.array([], int)
-        self.slots = self.slots[np.sort(chosen)]
-        phase = int(self.ctrl.phase)
         if len(keep) == 0:
+            self.slots = self.slots[:0]
             return
-        self.formation = Formation(self.sc.formation.offsets[self.slots])
+        chosen = optimal_assignment(x[keep], self.formation.slots(self.leader.position))
         # λ stays the full formation's: a subset (one slot, at worst) may have none.
-        control = replace(self.sc.control, lam=self.ctrl.lam)
-        self.ctrl = make_controller(self.sc.method, self.formation, control)
-        if phase == 2 and len(keep) > 1:
-            self.ctrl.phase = np.full((), 2, dtype=np.int8)
+        phase2 = int(self.ctrl.phase) == 2 and len(keep) > 1
+        self._fly_slots(self.slots[np.sort(chosen)], self.ctrl.lam, phase2)
 
     # --- operator commands ---------------------------------------------------------------
     def pause_for(self, duration: float) -> None:
@@ -95,17 +99,11 @@ class FormationControl:
     def set_formation(self, formation: Formation, x: Array) -> None:
         """A new formation of as many slots; the commanded vehicles are assigned to it."""
         self.sc = replace(self.sc, formation=formation)
-        slots = formation.slots(self.leader.position)
-        self.slots = (
-            np.sort(optimal_assignment(x, slots))
-            if len(x) < formation.n
-            else np.arange(formation.n)
-        )
-        self.formation = (
-            Formation(formation.offsets[self.slots]) if len(x) < formation.n else formation
-        )
-        self.ctrl = make_controller(self.sc.method, self.formation, self.sc.control)
-        self.ctrl.phase = np.full((), 2, dtype=np.int8)  # reassign and go: no new gathering
+        if len(x) < formation.n:  # some vehicles were lost: fly the slots nearest the rest
+            slots = np.sort(optimal_assignment(x, formation.slots(self.leader.position)))
+        else:
+            slots = np.arange(formation.n)
+        self._fly_slots(slots, None, phase2=True)  # reassign and go: no new gathering
         self.leader.lam = self.ctrl.lam
         self.held_since = None
 

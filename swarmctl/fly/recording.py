@@ -13,7 +13,7 @@ import numpy as np
 
 from swarmctl.control.metrics import min_separation
 from swarmctl.fly.formation_control import Step
-from swarmctl.link.frames import SharedFrame
+from swarmctl.link.frames import SharedFrame, has_fix
 
 
 class FlightRecording:
@@ -24,7 +24,7 @@ class FlightRecording:
         if not self.status.vehicles:
             return
         frame = self.plan.frame if self.plan is not None else None
-        if frame is None and all("HOME_POSITION" in v.ch.latest for v in self.vehicles[:1]):
+        if frame is None and "HOME_POSITION" in self.vehicles[0].ch.latest:
             frame = self._frame()
         if frame is None:
             return
@@ -70,7 +70,8 @@ class FlightRecording:
         latency = ((time.monotonic() if sent is None else sent) - wall) * 1000.0
         self.ticks += 1
         n = self.n
-        x = [None if np.isnan(p).any() else [p[0], p[1], -p[2]] for p in ned]
+        unknown = np.isnan(ned).any(axis=1)
+        x = [None if u else p for u, p in zip(unknown, (ned * [1, 1, -1]).tolist(), strict=True)]
         v: list = [None] * n
         errors: list = [None] * n
         for j, k in enumerate(idx):
@@ -119,14 +120,15 @@ class FlightRecording:
         wall = time.monotonic()
         window = 1.0
         expected = (self.mission.flight.telemetry_rate or self.mission.flight.rate) * window
-        if not self._counts_at or wall - self._counts_at[0][0] >= window:
+        if self._counts_at is None or wall - self._counts_at[0] >= window:
             counts = [veh.ch.counts.get("GLOBAL_POSITION_INT", 0) for veh in self.vehicles]
-            if self._counts_at:
-                span = (wall - self._counts_at[0][0]) * self.clock.rate
+            if self._counts_at is not None:
+                then, before = self._counts_at
+                span = (wall - then) * self.clock.rate
                 for k, s in enumerate(self.status.vehicles):
-                    got = counts[k] - self._counts_at[0][1][k]
+                    got = counts[k] - before[k]
                     s.link_quality = min(1.0, got / max(expected * span / window, 1e-9))
-            self._counts_at = [(wall, counts)]
+            self._counts_at = (wall, counts)
         for k, s in enumerate(self.status.vehicles):
             veh = self.vehicles[k]
             s.state = self.state[k]
@@ -137,7 +139,7 @@ class FlightRecording:
             s.setpoint = v[k] if v[k] is None else tuple(v[k])
             s.error = errors[k]
             m = veh.ch.latest.get("GLOBAL_POSITION_INT")
-            if m is not None and not (m.lat == 0 and m.lon == 0):
+            if has_fix(m):
                 s.geodetic = (m.lat / 1e7, m.lon / 1e7, m.alt / 1e3)
                 s.velocity = (m.vx / 100.0, m.vy / 100.0, m.vz / 100.0)
             st = veh.ch.latest.get("SYS_STATUS")

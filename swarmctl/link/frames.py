@@ -17,6 +17,11 @@ import pymap3d
 from pymavlink.dialects.v20 import common as mavlink
 
 
+def has_fix(m: mavlink.MAVLink_message | None) -> bool:
+    """Whether a GLOBAL_POSITION_INT holds a position (ArduCopter sends zeros before its fix)."""
+    return m is not None and not (m.lat == 0 and m.lon == 0)
+
+
 @dataclass(frozen=True)
 class SharedFrame:
     """NED about ``origin`` = (latitude°, longitude°, altitude m AMSL)."""
@@ -40,8 +45,8 @@ class SharedFrame:
 
     def position(self, m: mavlink.MAVLink_message) -> np.ndarray | None:
         """NED position from a GLOBAL_POSITION_INT; None for the all-zero "no fix" message."""
-        if m.lat == 0 and m.lon == 0:
-            return None  # ArduCopter sends zeros before its fix
+        if not has_fix(m):
+            return None
         return self.to_ned(m.lat / 1e7, m.lon / 1e7, m.alt / 1000.0)
 
     @staticmethod

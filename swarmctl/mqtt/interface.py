@@ -53,7 +53,6 @@ class MqttInterface:
         self._event_ready = asyncio.Event()
         self._closing = asyncio.Event()
         self._closed = asyncio.Event()
-        self._client: aiomqtt.Client | None = None
         flight.bus.subscribe(self._on_event)
 
     # --- lifecycle ----------------------------------------------------------------------
@@ -131,7 +130,6 @@ class MqttInterface:
         while True:
             try:
                 async with aiomqtt.Client(**self._client_args()) as client:
-                    self._client = client
                     await client.subscribe(self.topics.command, qos=1)
                     await client.publish(
                         self.topics.status,
@@ -157,7 +155,6 @@ class MqttInterface:
                     )
             finally:
                 self.connected = False
-                self._client = None
             down_since = asyncio.get_running_loop().time()
             await asyncio.sleep(backoff)
             if self.counters["connects"]:
