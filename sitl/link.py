@@ -7,9 +7,9 @@ SITL process per vehicle); with a shared link every vehicle talks through one so
 as over a swarm radio, and incoming messages are told apart by their target system.
 
 Receiving does not use pymavlink's stream parser: a UDP datagram is split into frames
-here, resynchronising one byte after anything that is not a valid frame (pymavlink's
+by the codec the bridge uses too (:mod:`swarmctl.link.codec`), resynchronising one byte after anything that is not a valid frame (pymavlink's
 robust parser skips a whole claimed frame length and so loses a valid frame that
-follows garbage in the same datagram), and signatures are checked here too, because
+follows garbage in the same datagram), and signatures are checked there too, because
 pymavlink's ``check_signature`` records a stream's timestamp *before* it verifies the
 signature: one forged packet with a far-future timestamp would lock out every genuine
 packet of that stream. pymavlink still decodes each frame (CRC, payload). A TCP
@@ -23,7 +23,7 @@ Replay state is shared by all links of one vehicle (as ArduPilot does), so a com
 captured on one port cannot be replayed on the vehicle's other port either. The TCP
 link serves every vehicle and keeps a replay state of its own.
 
-Sending packs frames here too (byte for byte what ``msg.pack(mavlink.MAVLink(...))``
+Sending packs frames with the codec too (byte for byte what ``msg.pack(mavlink.MAVLink(...))``
 gives, at about a third of the cost), and keeps the signing clock at least wall time,
 so a client that connects late does not take the vehicle for a stale stream.
 """
@@ -31,58 +31,23 @@ so a client that connects late does not take the vehicle for a stale stream.
 from __future__ import annotations
 
 import asyncio
-import hashlib
-import hmac
 import re
-import struct
-import time
 import weakref
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from operator import attrgetter
 from typing import ClassVar
 
 from pymavlink.dialects.v20 import common as mavlink
 
-try:
-    from fastcrc.crc16 import mcrf4xx as _crc16
-except ImportError:  # pragma: no cover - fastcrc is a dependency
-    _crc16 = None
+from swarmctl.link import codec
+from swarmctl.link.codec import Rejection, SigningState, signing_timestamp
 
 Address = tuple[str, int]
 
-STX_V1 = mavlink.PROTOCOL_MARKER_V1  # 0xFE
-STX_V2 = mavlink.PROTOCOL_MARKER_V2  # 0xFD
-SIGNED = mavlink.MAVLINK_IFLAG_SIGNED
-SIGNATURE_LEN = mavlink.MAVLINK_SIGNATURE_BLOCK_LEN  # 13: link id, 6-byte time, 6-byte sig
-#: Unix time of the MAVLink signing epoch (2015-01-01) and the clock unit (10 µs).
-SIGNING_EPOCH = 1420070400
-#: A new stream may be this much older than our clock (MAVLink: one minute, 10 µs units).
-NEW_STREAM_WINDOW = 6_000_000
-
-_HEADER_V2 = struct.Struct("<BBBBBBBHB")
 #: Coalesced datagrams stay under a typical MTU (PX4 batches up to about this much).
 MAX_DATAGRAM = 1400
 #: Bytes waiting for a TCP client beyond which frames to it are dropped (whole frames).
 MAX_BACKLOG = 256 * 1024
-_SIGN_PREFIX = struct.Struct("<BQ")
-#: Largest payload of each known message (extensions included).
-_MAX_PAYLOAD = {msg_id: cls.unpacker.size for msg_id, cls in mavlink.mavlink_map.items()}
-
-
-def _plausible(data: bytes, i: int) -> bool:
-    """A whole header at ``i`` names a known message with a payload length it can have."""
-    if data[i] == STX_V2:
-        msg_id = data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16
-    else:
-        msg_id = data[i + 5]
-    most = _MAX_PAYLOAD.get(msg_id)
-    return most is not None and data[i + 1] <= most
-
-
-def signing_timestamp(now: float | None = None) -> int:
-    """MAVLink signing time: 10 µs units since 2015-01-01."""
-    return int(((time.time() if now is None else now) - SIGNING_EPOCH) * 100_000)
 
 
 @dataclass
@@ -104,15 +69,6 @@ class LinkCounters:
     handler_errors: int = 0
 
 
-@dataclass
-class SigningState:
-    """Replay protection of one vehicle: last accepted timestamp of each stream."""
-
-    streams: dict[tuple[int, int, int], int] = field(default_factory=dict)
-    #: The newest accepted timestamp (the vehicle's clock is the max of this and wall time).
-    timestamp: int = 0
-
-
 #: Links of one owner (the ``on_message`` target, i.e. one Sitl) and one vehicle group
 #: share a SigningState; see :func:`_shared_signing_state`.
 _SIGNING_STATES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
@@ -128,61 +84,6 @@ def _shared_signing_state(owner: object, name: str) -> SigningState:
     except TypeError:  # not weak-referenceable: a state of this link alone
         return SigningState()
     return states.setdefault(group, SigningState())
-
-
-@dataclass
-class _Spec:
-    """How one message class is packed (cached per class)."""
-
-    msg_id: int
-    crc_extra: bytes
-    packer: struct.Struct
-    values: Callable[[mavlink.MAVLink_message], tuple]
-
-
-_SPECS: dict[type, _Spec] = {}
-
-
-def _spec(cls: type) -> _Spec:
-    spec = _SPECS.get(cls)
-    if spec is None:
-        names = list(cls.ordered_fieldnames)
-        lengths = list(cls.array_lengths)
-        # Char arrays are one "Ns" struct item, packed from the raw bytes pymavlink keeps
-        # as ``_<name>_raw`` (the public attribute is a decoded str); numeric arrays are
-        # flattened.
-        chars = {n for n, t in zip(cls.fieldnames, cls.fieldtypes, strict=True) if t == "char"}
-        if chars or any(lengths):
-            items = [
-                (n, 0 if n in chars else L, n in chars) for n, L in zip(names, lengths, strict=True)
-            ]
-
-            def values(msg: mavlink.MAVLink_message, items=items) -> tuple:
-                out: list = []
-                for n, L, char in items:
-                    if char:
-                        v = getattr(msg, f"_{n}_raw", None)
-                        if v is None:
-                            v = getattr(msg, n)
-                        out.append(v.encode() if isinstance(v, str) else v)
-                    elif L:
-                        out.extend(getattr(msg, n)[:L])
-                    else:
-                        out.append(getattr(msg, n))
-                return tuple(out)
-
-        elif len(names) == 1:
-            getter = attrgetter(names[0])
-
-            def values(msg: mavlink.MAVLink_message, getter=getter) -> tuple:
-                return (getter(msg),)
-
-        else:
-            values = attrgetter(*names)
-        fmt = cls.unpacker.format
-        spec = _Spec(cls.id, bytes([cls.crc_extra]), struct.Struct(fmt), values)
-        _SPECS[cls] = spec
-    return spec
 
 
 @dataclass
@@ -284,94 +185,31 @@ class Link(asyncio.DatagramProtocol):
         (``data[used:]`` starts the next read), and ``junk`` carries a stretch of
         garbage from one read to the next so that it counts once. On a stream a frame
         start must also be plausible (a known message id, a payload no longer than
-        that message's) before the rest of the frame is waited for.
+        that message's) before the rest of the frame is waited for. See
+        :func:`swarmctl.link.codec.split`; a message id we cannot check is garbage.
         """
         c = self.counters
+        frames, used, junk, garbage = codec.split(data, self._decode, stream, junk)
+        c.garbage += garbage
+        key = self.signing_key
+        if key is None:
+            return [m for _frame, m in frames], used, junk
         out: list[mavlink.MAVLink_message] = []
-        n = len(data)
-        i = 0
-        while i < n:
-            b = data[i]
-            if b != STX_V2 and b != STX_V1:
-                j2, j1 = data.find(b"\xfd", i), data.find(b"\xfe", i)
-                j = min(j2, j1) if j2 >= 0 and j1 >= 0 else max(j2, j1)
-                junk = True
-                if j < 0:
-                    i = n
-                    break
-                i = j
+        for frame, m in frames:
+            why = codec.verify(frame, key, self.signing_state)
+            if why is None:
+                codec.mark_signed(m, frame)
+                out.append(m)
                 continue
-            if stream and n - i < (10 if b == STX_V2 else 6):
-                break  # the rest of the header is still to come
-            length = self._frame_length(data, i, n)
-            if stream and length > 0 and _plausible(data, i):
-                if i + length > n:
-                    break  # the rest of the frame is still to come
-            elif length <= 0 or i + length > n:  # bad header or truncated: resync
-                junk = True
-                i += 1
-                continue
-            frame = data[i : i + length]
-            try:
-                m = self.parser.decode(bytearray(frame))
-            except Exception:  # pymavlink raises MAVError (and worse) on corrupt frames
-                m = None
-            if m is None or isinstance(m, mavlink.MAVLink_unknown):
-                junk = True  # bad CRC/payload, or an id we cannot check: resync
-                i += 1
-                continue
-            if junk:
-                c.garbage += 1
-                junk = False
-            i += length
-            if self.signing_key is not None and not self._verify(frame, m):
-                continue
-            out.append(m)
-        if junk and not stream:
-            c.garbage += 1
-            junk = False
-        return out, i, junk
+            c.rejected_signature += 1  # unsigned, other key or tampered with, or stale
+            if why is Rejection.REPLAYED:
+                c.replayed += 1
+        return out, used, junk
 
-    @staticmethod
-    def _frame_length(data: bytes, i: int, n: int) -> int:
-        """Length of the frame starting at ``i`` from its header (0: not a frame header)."""
-        if data[i] == STX_V2:
-            if n - i < 3:
-                return 0
-            flags = data[i + 2]
-            if flags & ~SIGNED:
-                return 0  # an incompatibility flag we do not know: not for us
-            return 12 + data[i + 1] + (SIGNATURE_LEN if flags & SIGNED else 0)
-        return 8 + data[i + 1] if n - i >= 2 else 0
-
-    def _verify(self, frame: bytes, m: mavlink.MAVLink_message) -> bool:
-        """MAVLink 2 signature and replay check of a decoded frame (counts rejections)."""
-        c = self.counters
-        if frame[0] != STX_V2 or not frame[2] & SIGNED:
-            c.rejected_signature += 1  # unsigned (or MAVLink 1, which cannot be signed)
-            return False
-        digest = hashlib.sha256(self.signing_key + frame[:-6]).digest()[:6]
-        if not hmac.compare_digest(digest, frame[-6:]):
-            c.rejected_signature += 1  # other key, or tampered with
-            return False
-        st = self.signing_state
-        stamp = int.from_bytes(frame[-12:-6], "little")
-        stream = (frame[-13], frame[5], frame[6])  # link id, system, component
-        last = st.streams.get(stream)
-        if last is not None:
-            fresh = stamp > last
-        else:
-            fresh = stamp + NEW_STREAM_WINDOW >= max(st.timestamp, signing_timestamp())
-        if not fresh:
-            c.rejected_signature += 1
-            c.replayed += 1
-            return False
-        st.streams[stream] = stamp
-        if stamp > st.timestamp:
-            st.timestamp = stamp
-        m._signed = True
-        m._link_id = frame[-13]
-        return True
+    def _decode(self, frame: bytes) -> mavlink.MAVLink_message | None:
+        """The message of one frame (CRC, payload); None for an id we cannot check."""
+        m = self.parser.decode(bytearray(frame))
+        return None if isinstance(m, mavlink.MAVLink_unknown) else m
 
     # --- sending ----------------------------------------------------------------------
     def encoder(self, sysid: int) -> mavlink.MAVLink:
@@ -389,40 +227,7 @@ class Link(asyncio.DatagramProtocol):
 
     def pack(self, sysid: int, msg: mavlink.MAVLink_message) -> bytes:
         """One MAVLink 2 frame of ``msg`` from ``sysid`` (signed with a key); bumps seq."""
-        enc = self._encoders.get(sysid) or self.encoder(sysid)
-        if _crc16 is None:  # pragma: no cover
-            buf = msg.pack(enc)
-            enc.seq = (enc.seq + 1) % 256
-            return buf
-        spec = _SPECS.get(type(msg)) or _spec(type(msg))
-        payload = spec.packer.pack(*spec.values(msg))
-        # MAVLink 2 strips trailing zero bytes of the payload (keeping at least one).
-        payload = payload.rstrip(b"\0") or payload[:1]
-        key = self.signing_key
-        msg_id = spec.msg_id
-        header = _HEADER_V2.pack(
-            STX_V2,
-            len(payload),
-            SIGNED if key is not None else 0,
-            0,
-            enc.seq,
-            sysid,
-            enc.srcComponent,
-            msg_id & 0xFFFF,
-            msg_id >> 16,
-        )
-        enc.seq = (enc.seq + 1) & 0xFF
-        body = header + payload
-        crc = _crc16(body[1:] + spec.crc_extra)
-        frame = body + crc.to_bytes(2, "little")
-        if key is None:
-            return frame
-        sig = enc.signing
-        # Strictly increasing, and never behind wall time (MAVLink: "time since 2015").
-        stamp = max(sig.timestamp, signing_timestamp())
-        sig.timestamp = stamp + 1
-        frame += _SIGN_PREFIX.pack(sig.link_id, stamp)[:7]
-        return frame + hashlib.sha256(key + frame).digest()[:6]
+        return codec.pack(msg, self._encoders.get(sysid) or self.encoder(sysid))
 
     def send_bytes(self, buf: bytes) -> None:
         """Send one frame to every peer (``sent`` counts frames × peers)."""

@@ -1,10 +1,17 @@
 """One MAVLink connection carrying one or many vehicles, told apart by system id.
 
 The connection owns the socket (UDP), or the byte stream (TCP, serial: see
-:mod:`swarmctl.link.transport`), the pymavlink codec (MAVLink 2, optionally signed),
-the GCS heartbeat, the counters and optionally a :class:`~swarmctl.link.tlog.Tlog`;
-each vehicle seen on it gets a :class:`~swarmctl.link.channel.Channel` that collects
-its messages.
+:mod:`swarmctl.link.transport`), the MAVLink 2 framing and signing (optional) of
+:mod:`swarmctl.link.codec`, the GCS heartbeat, the counters and optionally a
+:class:`~swarmctl.link.tlog.Tlog`; each vehicle seen on it gets a
+:class:`~swarmctl.link.channel.Channel` that collects its messages.
+
+Incoming signatures are checked by the codec, not by pymavlink: pymavlink's
+``check_signature`` stores a stream's timestamp before it verifies the HMAC, so one
+forged frame with a far-future timestamp would lock the bridge out of a signed
+vehicle. Frames are split by the codec, decoded (CRC, payload) by a pymavlink
+MAVLink that has no signing configured, and verified by the codec (with a key) before
+anything else sees them; a refused frame changes no state.
 """
 
 from __future__ import annotations
@@ -16,11 +23,12 @@ from dataclasses import dataclass, field
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from swarmctl.link import codec
 from swarmctl.link.channel import Channel
 from swarmctl.link.endpoint import Endpoint
-from swarmctl.link.errors import DuplicateSystemId
+from swarmctl.link.errors import DuplicateSystemId, LinkOpenError
 from swarmctl.link.tlog import Tlog
-from swarmctl.link.transport import REJECTED, FrameSplitter, StreamTransport, open_stream
+from swarmctl.link.transport import FrameSplitter, StreamTransport, open_stream
 
 M = mavlink
 Address = tuple[str, int]
@@ -28,6 +36,8 @@ Address = tuple[str, int]
 #: Our identity on the link: a ground station (255 is what ArduPilot's SYSID_MYGCS expects).
 GCS_SYSID = 255
 GCS_COMPID = M.MAV_COMP_ID_MISSIONPLANNER
+#: MAVLink 2 signing link id of what we send (the vehicles sign with their own).
+GCS_LINK_ID = 2
 #: A HEARTBEAT from another address with a known sysid within this many seconds of the
 #: last one from the first address means two vehicles share the id.
 DUPLICATE_WINDOW = 3.0
@@ -57,8 +67,17 @@ class _Sequence:
 class Counters:
     received: int = 0
     sent: int = 0
+    #: Stretches of bytes that were no frame (junk, truncated, bad CRC, bad header).
     garbage: int = 0
+    #: Well-formed frames refused by signing (a key is set): the sum of the three below.
     rejected_signature: int = 0
+    #: Of those: without a signature (or MAVLink 1, which cannot be signed),
+    unsigned: int = 0
+    #: with a signature that does not match (another key, forged, tampered with),
+    bad_signature: int = 0
+    #: correctly signed but not newer than its stream's last frame (a replay), or a
+    #: new stream more than a minute older than our clock.
+    replayed: int = 0
     #: TCP/serial: times the stream came back after it was lost.
     reconnects: int = 0
     #: TCP/serial: frames not sent because the stream was down or its backlog full.
@@ -70,8 +89,15 @@ class Connection(asyncio.DatagramProtocol):
 
     Over ``udpin``/``udpout`` it is the datagram protocol of its socket. Over ``tcp`` and
     ``serial`` it reads a byte stream that reconnects by itself (``counters.reconnects``):
-    ``open()`` returns after the first attempt whether it worked or not, and
-    :meth:`vehicles` names the last connection error when it times out.
+    ``open()`` returns after the first attempt whether it worked or not (unless
+    ``open(must_connect=True)``), and :meth:`vehicles` names the last connection error
+    when it times out. A link that cannot be opened raises
+    :class:`~swarmctl.link.errors.LinkOpenError`.
+
+    With a ``signing_key`` (32 bytes) everything sent is signed (link id 2) and every
+    frame received must be signed with it and newer than its stream's last one; the
+    refused are counted (``unsigned``, ``bad_signature``, ``replayed``, and their sum
+    ``rejected_signature``) and dropped.
 
     With a ``tlog``, every well-formed frame received (signing accepted, our own echo
     excepted) and every frame sent is logged; the caller flushes the log.
@@ -89,7 +115,7 @@ class Connection(asyncio.DatagramProtocol):
         self.heartbeat_period = heartbeat_period
         self.tlog = tlog
         self.stream: StreamTransport | None = None
-        self._splitter = FrameSplitter(self._decode_frame)
+        self._splitter = FrameSplitter(self._decode)
         self._ever_up = False
         #: On a stream: sequence numbers per (sysid, compid), evidence times per sysid.
         self._sequences: dict[tuple[int, int], _Sequence] = {}
@@ -100,16 +126,22 @@ class Connection(asyncio.DatagramProtocol):
         self.transport: asyncio.DatagramTransport | None = None
         self._tasks: list[asyncio.Task] = []
         self._new_vehicle = asyncio.Event()
+        #: Our sequence number and signing clock (packed by :func:`codec.pack`).
         self.codec = mavlink.MAVLink(None, GCS_SYSID, GCS_COMPID)
+        #: Decodes frames (CRC, payload) only: it never has signing configured.
         self.parser = mavlink.MAVLink(None, 0, 0)
-        self.parser.robust_parsing = True
+        #: Replay state of the signed streams received (advances only on a valid HMAC).
+        self.signing_state = codec.SigningState()
         if signing_key is not None:
-            for m in (self.codec, self.parser):
-                m.signing.secret_key = signing_key
-                m.signing.link_id = 2
-                m.signing.timestamp = int((time.time() - 1420070400) * 100_000)
-                m.signing.allow_unsigned_callback = lambda _mav, _msg_id: False
-            self.codec.signing.sign_outgoing = True
+            signing_key = bytes(signing_key)
+            if len(signing_key) != 32:
+                raise ValueError("a MAVLink 2 signing key is 32 bytes")
+            self.signing_key = signing_key
+            sig = self.codec.signing
+            sig.secret_key = signing_key
+            sig.link_id = GCS_LINK_ID
+            sig.timestamp = codec.signing_timestamp()
+            sig.sign_outgoing = True
 
     # --- lifecycle ----------------------------------------------------------------------
     async def __aenter__(self) -> Connection:
@@ -119,16 +151,37 @@ class Connection(asyncio.DatagramProtocol):
     async def __aexit__(self, *exc: object) -> None:
         await self.close()
 
-    async def open(self) -> None:
+    async def open(self, must_connect: bool = False) -> None:
+        """Open the socket or start the stream; :class:`LinkOpenError` if it cannot be.
+
+        UDP: a host that does not resolve, a port in use, any socket error raises.
+        TCP/serial: by default this returns after the first attempt whether it worked
+        or not (the transport goes on reconnecting); with ``must_connect`` a failed
+        first attempt closes the transport and raises with the reason.
+        """
         loop = asyncio.get_running_loop()
         ep = self.endpoint
         if ep.is_stream:
-            self.stream = open_stream(ep, self._stream_received, self._stream_state)
-            await self.stream.open()
-        elif ep.kind == "udpin":
-            await loop.create_datagram_endpoint(lambda: self, local_addr=(ep.host, ep.port))
+            self.stream = stream = open_stream(ep, self._stream_received, self._stream_state)
+            try:
+                await stream.open()
+            except ImportError as exc:  # pyserial missing
+                await stream.close()
+                self.stream = None
+                raise LinkOpenError.because(ep, exc) from exc
+            if must_connect and not stream.connected:
+                err = stream.last_error
+                await stream.close()
+                self.stream = None
+                if err is None:
+                    raise LinkOpenError(ep, "not connected")
+                raise LinkOpenError.because(ep, err) from err
         else:
-            await loop.create_datagram_endpoint(lambda: self, remote_addr=(ep.host, ep.port))
+            where = "local_addr" if ep.kind == "udpin" else "remote_addr"
+            try:
+                await loop.create_datagram_endpoint(lambda: self, **{where: (ep.host, ep.port)})
+            except OSError as exc:  # socket.gaierror is one too
+                raise LinkOpenError.because(ep, exc) from exc
         self._tasks.append(asyncio.create_task(self._heartbeat(), name=f"gcs-heartbeat {ep}"))
 
     async def close(self) -> None:
@@ -165,41 +218,37 @@ class Connection(asyncio.DatagramProtocol):
         pass
 
     def datagram_received(self, data: bytes, addr: Address) -> None:
-        p = self.parser
-        before = p.signing.reject_count + p.signing.badsig_count
-        try:
-            messages = p.parse_buffer(data) or []
-        except Exception:  # pymavlink raises on some corrupt frames even when robust
-            messages = []
-            self.counters.garbage += 1
-        if p.buf_len() > 0:  # truncated frame: never let it swallow the next datagram
-            self.counters.garbage += 1
-            p.buf, p.buf_index = bytearray(), 0
-            p.expected_length = mavlink.HEADER_LEN_V1 + 2
-        rejected = p.signing.reject_count + p.signing.badsig_count - before
-        self.counters.rejected_signature += rejected
+        frames, _used, _junk, garbage = codec.split(data, self._decode, unknown_ids=True)
+        c = self.counters
+        c.garbage += garbage
+        if not frames:
+            return
         tlog = self.tlog
         when = time.time() if tlog is not None else 0.0
-        for m in messages:
-            if m.get_type() == "BAD_DATA":
-                if not rejected:
-                    self.counters.garbage += 1
+        for frame, m in frames:
+            if self.signing_key is not None and not self._accept(frame, m):
                 continue
-            self.counters.received += 1
+            c.received += 1
             if tlog is not None and not _is_own(m):
-                tlog.write(bytes(m.get_msgbuf()), when)
+                tlog.write(frame, when)
             self._route(m, addr)
 
-    # --- receiving on a byte stream (TCP, serial) --------------------------------------------
-    def _decode_frame(self, frame: bytes):
-        """A message, REJECTED (well-formed, refused by signing) or None (not a frame)."""
-        p = self.parser
-        before = p.signing.reject_count + p.signing.badsig_count
-        try:
-            return p.decode(bytearray(frame))
-        except Exception:  # MAVError for CRC, length, signature; worse for corrupt payloads
-            return REJECTED if p.signing.reject_count + p.signing.badsig_count != before else None
+    def _decode(self, frame: bytes) -> mavlink.MAVLink_message:
+        """The message of one frame (CRC, payload; no signing); raises if it is none."""
+        return self.parser.decode(bytearray(frame))
 
+    def _accept(self, frame: bytes, m: mavlink.MAVLink_message) -> bool:
+        """Whether a frame's signature and timestamp are good; counts the refused."""
+        why = codec.verify(frame, self.signing_key, self.signing_state)
+        if why is None:
+            codec.mark_signed(m, frame)
+            return True
+        c = self.counters
+        c.rejected_signature += 1
+        setattr(c, why.value, getattr(c, why.value) + 1)
+        return False
+
+    # --- receiving on a byte stream (TCP, serial) --------------------------------------------
     def _stream_received(self, data: bytes) -> None:
         sp, c = self._splitter, self.counters
         before = sp.garbage
@@ -211,8 +260,7 @@ class Connection(asyncio.DatagramProtocol):
         tlog = self.tlog
         when = time.time()
         for frame, m in frames:
-            if m is REJECTED:
-                c.rejected_signature += 1
+            if self.signing_key is not None and not self._accept(frame, m):
                 continue
             c.received += 1
             if _is_own(m):
@@ -311,8 +359,7 @@ class Connection(asyncio.DatagramProtocol):
             return
         if self.transport is None:
             return
-        buf = msg.pack(self.codec)
-        self.codec.seq = (self.codec.seq + 1) % 256
+        buf = codec.pack(msg, self.codec)
         if self.tlog is not None:
             self.tlog.write(buf)
         if self.endpoint.kind == "udpout":
@@ -330,8 +377,7 @@ class Connection(asyncio.DatagramProtocol):
         if not self.stream.connected:
             self.counters.unsent += 1
             return
-        buf = msg.pack(self.codec)
-        self.codec.seq = (self.codec.seq + 1) % 256
+        buf = codec.pack(msg, self.codec)
         if not self.stream.write(buf):
             self.counters.unsent += 1
             return

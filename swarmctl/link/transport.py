@@ -3,9 +3,10 @@
 UDP hands the connection whole datagrams; TCP and serial hand it a stream of bytes in
 which frames may be split across reads and garbage (line noise, a half frame from
 before a reconnect) may sit between frames. :class:`FrameSplitter` cuts such a stream
-into frames: it reads the length from each header, waits for the rest of the frame,
-lets the caller decode it (CRC, payload, signature) and, when that fails, moves on
-by one byte, so that a valid frame hidden behind a false start byte is not lost.
+into frames with :func:`swarmctl.link.codec.split` (as the SITL stand-in does): it
+reads the length from each header, waits for the rest of the frame, lets the caller
+decode it (CRC, payload) and, when that fails, moves on by one byte, so that a valid
+frame hidden behind a false start byte is not lost.
 
 Both transports reconnect by themselves with a growing delay (TCP when the peer closes
 or cannot be reached, serial when the device reports an error, e.g. a USB adapter
@@ -21,16 +22,9 @@ import contextlib
 import os
 from collections.abc import Callable
 
-from pymavlink.dialects.v20 import common as mavlink
-
+from swarmctl.link import codec
 from swarmctl.link.endpoint import Endpoint
 
-STX_V1 = mavlink.PROTOCOL_MARKER_V1  # 0xFE
-STX_V2 = mavlink.PROTOCOL_MARKER_V2  # 0xFD
-SIGNED = mavlink.MAVLINK_IFLAG_SIGNED
-SIGNATURE_LEN = mavlink.MAVLINK_SIGNATURE_BLOCK_LEN
-#: Largest payload each known message can have (extensions included).
-MAX_PAYLOAD = {msg_id: cls.unpacker.size for msg_id, cls in mavlink.mavlink_map.items()}
 #: Bytes waiting to be written beyond which further frames are dropped (whole frames).
 MAX_BACKLOG = 64 * 1024
 #: Reconnection delays (s): the first retry, doubling up to the last.
@@ -39,7 +33,7 @@ RECONNECT_MAX = 2.0
 #: A link that stayed up this long (s) resets the delay to RECONNECT_FIRST.
 STABLE_AFTER = 5.0
 
-#: What a decode callback returns for a well-formed frame refused by signing.
+#: What a decode callback may return for a well-formed frame refused by signing.
 REJECTED = object()
 Decoded = object  # a MAVLink message, REJECTED, or None (not a frame)
 
@@ -61,7 +55,7 @@ class FrameSplitter:
 
     def __init__(self, decode: Callable[[bytes], Decoded]) -> None:
         self.decode = decode
-        self.buf = bytearray()
+        self.buf = b""
         self.garbage = 0
         self._junk = False
 
@@ -69,70 +63,17 @@ class FrameSplitter:
         """Forget a partial frame (the stream was re-established); it counts as garbage."""
         if self.buf or self._junk:
             self.garbage += 1
-        self.buf = bytearray()
+        self.buf = b""
         self._junk = False
 
     def feed(self, data: bytes) -> list[tuple[bytes, Decoded]]:
-        buf = self.buf
-        buf += data
-        out: list[tuple[bytes, Decoded]] = []
-        n = len(buf)
-        i = 0
-        while i < n:
-            b = buf[i]
-            if b != STX_V2 and b != STX_V1:
-                j2, j1 = buf.find(b"\xfd", i), buf.find(b"\xfe", i)
-                j = min(j2, j1) if j2 >= 0 and j1 >= 0 else max(j2, j1)
-                self._junk = True
-                i = n if j < 0 else j
-                continue
-            length = self._frame_length(buf, i, n)
-            if length == 0:
-                break  # the rest of the frame (or of its header) is still to come
-            if length < 0:
-                self._junk = True
-                i += 1
-                continue
-            frame = bytes(buf[i : i + length])
-            decoded = self.decode(frame)
-            if decoded is None:
-                self._junk = True
-                i += 1
-                continue
-            if self._junk:
-                self.garbage += 1
-                self._junk = False
-            out.append((frame, decoded))
-            i += length
-        del buf[:i]
+        buf = self.buf + data if self.buf else bytes(data)
+        out, used, self._junk, garbage = codec.split(
+            buf, self.decode, stream=True, junk=self._junk, unknown_ids=True
+        )
+        self.garbage += garbage
+        self.buf = buf[used:]
         return out
-
-    @staticmethod
-    def _frame_length(buf: bytearray, i: int, n: int) -> int:
-        """Length of the frame at ``i``: > 0 when all of it is here, 0 when more bytes are
-        needed, -1 when this is no plausible frame start."""
-        if buf[i] == STX_V2:
-            if n - i < 10:
-                return 0
-            flags = buf[i + 2]
-            if flags & ~SIGNED:
-                return -1
-            length = 12 + buf[i + 1] + (SIGNATURE_LEN if flags & SIGNED else 0)
-            msg_id = buf[i + 7] | buf[i + 8] << 8 | buf[i + 9] << 16
-        else:
-            if n - i < 6:
-                return 0
-            length = 8 + buf[i + 1]
-            msg_id = buf[i + 5]
-        most = MAX_PAYLOAD.get(msg_id)
-        if most is not None:
-            if buf[i + 1] > most:
-                return -1
-            return length if i + length <= n else 0
-        # Unknown id: trust the length only if another frame starts right after it.
-        if i + length >= n:
-            return 0
-        return length if buf[i + length] in (STX_V1, STX_V2) else -1
 
 
 class StreamTransport:
