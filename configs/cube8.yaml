@@ -1,4 +1,5 @@
-# 3D: a cube of eight (NOTES: the paper's sphere phase reaches 0 % on a cube).
+# 3D: a cube of eight (the paper's sphere phase reaches 0 % on a cube: paper notes,
+# docs/paper-notes.md#limits).
 name: cube8
 description: 2 × 2 × 2 cube of eight agents in 3D (paper units), mapf-assigned
 units: paper

@@ -1,5 +1,6 @@
 # A 4 × 4 grid: interior slots the paper's method cannot reach from its ring
-# (NOTES: 0 %); mapf-assigned forms it with gains derived from the geometry.
+# (paper notes: 0 %, docs/paper-notes.md#limits); mapf-assigned forms it with gains
+# derived from the geometry.
 name: grid16
 description: 4 × 4 grid of 16 agents (paper units), mapf-assigned
 units: paper

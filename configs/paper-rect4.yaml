@@ -1,4 +1,5 @@
-# The paper's section-4 setup, verbatim (abstract units), read as in NOTES.md:
+# The paper's section-4 setup, verbatim (abstract units), read as in the paper notes
+# (docs/paper-notes.md):
 # four LTI agents (eq. 37) form a 4 × 4 square from random starts.
 # `swarmctl fly` flies it on the bundled SITL (the sitl: section at the end): the
 # paper's plant F, G is the SITL's, one abstract unit is a metre, one time unit a second.
@@ -13,10 +14,11 @@ gains:
   k_r1: 2.97        # (4) 6 λ² k_a1 with the paper's λ = √2/2
   k_a2: 0.99        # (5)
   k_r2: 2.30        # (6) k_a2 / 0.43
-  k_g: 0.99         # FPF (model) global attraction (NOTES item 9)
+  k_g: 0.99         # FPF (model) global attraction (paper notes, item 9:
+                    # docs/paper-notes.md#item-9)
 switch:
-  sigma0: 0.01      # not given by the paper; NOTES item 6
-  # lambda: defaults to max |Δ_j| = 2√2 (NOTES item 5)
+  sigma0: 0.01      # the paper gives none; paper notes, item 6 (docs/paper-notes.md#item-6)
+  # lambda: defaults to max |Δ_j| = 2√2 (paper notes, item 5: docs/paper-notes.md#item-5)
 limits:
   s_max: 0.1        # (7)
 tolerance: 0.059    # (8)

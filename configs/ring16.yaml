@@ -1,5 +1,5 @@
 # Sixteen agents on a ring of radius 8 (paper units): with the paper's gains the
-# paper's method forms two shells and never switches (NOTES: 0 %).
+# paper's method forms two shells and never switches (paper notes: 0 %, docs/paper-notes.md#limits).
 name: ring16
 description: 16-slot ring (paper units), mapf-assigned
 units: paper

@@ -66,9 +66,6 @@ class Autopilot:
         """The mode a DO_SET_MODE asks for, or None if it is not one of ours."""
         raise NotImplementedError
 
-    def sysid_param(self) -> str:
-        raise NotImplementedError
-
     def takeoff_altitude(
         self, p7: float, home_amsl: float, params: dict[str, float]
     ) -> float | None:
@@ -144,9 +141,6 @@ class Px4(Autopilot):
             sub = 3  # AUTO without a sub mode: PX4 picks LOITER
         return PX4_MODES.get((main, sub))
 
-    def sysid_param(self) -> str:
-        return "MAV_SYS_ID"
-
     def takeoff_altitude(
         self, p7: float, home_amsl: float, params: dict[str, float]
     ) -> float | None:
@@ -208,9 +202,6 @@ class ArduCopter(Autopilot):
     def custom_mode_flag(p1: float) -> bool:
         """ArduPilot honours DO_SET_MODE only with MAV_MODE_FLAG_CUSTOM_MODE_ENABLED in p1."""
         return bool(int(p1) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED)
-
-    def sysid_param(self) -> str:
-        return "SYSID_THISMAV"
 
     def takeoff_altitude(
         self, p7: float, home_amsl: float, params: dict[str, float]

@@ -173,7 +173,7 @@ def test_phase1_force_is_minus_gradient(d: int, kind: str) -> None:
     x = x[np.linalg.norm(x - leader, axis=1) > 0.5]
     n = len(x)
 
-    def pot(i, y):  # U¹ with the inter-agent term of NOTES item 3
+    def pot(i, y):  # U¹ + inter-agent term, paper notes, item 3 (docs/paper-notes.md#item-3)
         return (
             K_A1 * u_ga(y[i], leader, K)
             + K_R1 * u_lr(y[i], leader, K)
@@ -291,7 +291,8 @@ def assert_regular_square(x: np.ndarray, centre: np.ndarray, radius: float, tol:
 
 
 def test_phase1_equilibrium_ring_radius_with_inter_agent_term() -> None:
-    """NOTES item 4: a regular n-gon settles where k_a1 r⁴ = k_r1 + k_r2 (n² − 1)/24."""
+    """Paper notes, item 4 (docs/paper-notes.md#item-4): a regular n-gon settles where
+    k_a1 r⁴ = k_r1 + k_r2 (n² − 1)/24."""
     n = 4
     r_expected = ((K_R1 + K_R2 * (n**2 - 1) / 24) / K_A1) ** 0.25
     assert r_expected == pytest.approx(1.45, abs=0.005)
@@ -305,7 +306,8 @@ def test_phase1_equilibrium_ring_radius_with_inter_agent_term() -> None:
 
 
 def test_phase1_equilibrium_radius_without_inter_agent_term() -> None:
-    """NOTES item 4: without eq. 13 in Phase 1, r = (k_r1/k_a1)^¼, not √(k_r1/k_a1)."""
+    """Paper notes, item 4 (docs/paper-notes.md#item-4): without eq. 13 in Phase 1,
+    r = (k_r1/k_a1)^¼, not √(k_r1/k_a1)."""
     r_expected = (K_R1 / K_A1) ** 0.25
     leader = np.zeros(2)
     x = gradient_flow(
@@ -316,7 +318,8 @@ def test_phase1_equilibrium_radius_without_inter_agent_term() -> None:
 
 
 def test_phase2_equilibrium_offset_is_below_tolerance() -> None:
-    """NOTES item 2: with the plain gradient the settled offset is ≈ 0.0588 < ε = 0.059."""
+    """Paper notes, item 2 (docs/paper-notes.md#item-2): with the plain gradient the settled
+    offset is ≈ 0.0588 < ε = 0.059."""
     centre = np.array([3.0, -1.0])
     slots = centre + PAPER_SLOTS
     x = gradient_flow(lambda y: force_phase2(y, slots, K_A2, K_R2), slots.copy(), 0.05, 2000)

@@ -1,4 +1,5 @@
-"""The Phase-1 → Phase-2 switch (eqs. 15–17, NOTES item 6)."""
+"""The Phase-1 → Phase-2 switch (eqs. 15–17; paper notes, item 6:
+docs/paper-notes.md#item-6)."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ import pytest
 
 from swarmctl.control.switch import SwitchRule, mean_leader_distance, nearest_neighbour_spread
 
-LAM = 2 * np.sqrt(2)  # paper square, NOTES item 5
+LAM = 2 * np.sqrt(2)  # paper square, paper notes, item 5 (docs/paper-notes.md#item-5)
 EPS = 0.059
 
 

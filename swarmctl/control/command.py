@@ -1,4 +1,5 @@
-"""From virtual force to vehicle command (eqs. 25 and 36, NOTES item 1).
+"""From virtual force to vehicle command (eqs. 25 and 36; paper notes, item 1:
+docs/paper-notes.md#item-1).
 
 The commanded velocity is ``v_i = F_i^for + ẋ^r*``, scaled down by its norm (not per
 component, which would turn it) to ``|v_i| ≤ S_max``. The LTI plant ``ẋ = F + G u``

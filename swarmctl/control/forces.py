@@ -2,8 +2,9 @@
 
 Each force is the negative gradient of one potential term and is named after it.
 Eqs. 27 and 28 carry a factor 2 that contradicts "= -∇U" on the same line; we use the
-plain gradient (NOTES item 2). Phase 1 also gets the inter-agent repulsion of eq. 13
-(NOTES item 3): without it motion is purely radial and agents collide.
+plain gradient (paper notes, item 2: docs/paper-notes.md#item-2). Phase 1 also gets the
+inter-agent repulsion of eq. 13 (paper notes, item 3: docs/paper-notes.md#item-3): without it
+motion is purely radial and agents collide.
 
 Positions are ``(..., n, d)``. Pairwise sums are dense by default (fine for tens of
 agents and for batches of Monte Carlo trials); for one large swarm pass index pairs
@@ -125,7 +126,8 @@ def force_phase1(
     pairs: IndexPairs | None = None,
     q_cut: float | None = None,
 ) -> Array:
-    """F¹ = -∇U¹, eq. 27 (plain gradient) plus inter-agent repulsion (NOTES item 3)."""
+    """F¹ = -∇U¹, eq. 27 (plain gradient) plus inter-agent repulsion (paper notes, item 3:
+    docs/paper-notes.md#item-3)."""
     return (
         force_global_attraction(x, leader, k_a1, K)
         + force_centre_repulsion(x, leader, k_r1, K)
@@ -142,14 +144,15 @@ def force_phase2(
     pairs: IndexPairs | None = None,
     slot_pairs: IndexPairs | None = None,
 ) -> Array:
-    """F² = -∇U², eq. 28 (plain gradient, NOTES item 2)."""
+    """F² = -∇U², eq. 28 (plain gradient; paper notes, item 2: docs/paper-notes.md#item-2)."""
     return force_local_attraction(x, slots, k_a2, K, slot_pairs) + force_agent_repulsion(
         x, k_r2, K, pairs
     )
 
 
 def force_nearest_slot(x: Array, slots: Array, k_g: float) -> Array:
-    """FPF (model) global attraction: ``-k_g (x - x^d_nearest)`` (NOTES item 9).
+    """FPF (model) global attraction: ``-k_g (x - x^d_nearest)`` (paper notes, item 9:
+    docs/paper-notes.md#item-9).
 
     Non-smooth on the Voronoi boundaries between slots, which is the discontinuity the
     paper's Figure 1 blames for FPF's abrupt accelerations.

@@ -2,8 +2,9 @@
 
 Slots are ``x^d_j = x^r* + Δ_j``. Eq. 2 makes the centre the mean of the slots, so
 offsets are re-centred to zero mean. λ is the radius of the smallest ball centred on
-the formation centre that covers every slot, ``max_j |Δ_j|`` (NOTES item 5: the
-paper's λ = √2/2 belongs to slots at (±½, ±½), not to its own (±2, ±2)).
+the formation centre that covers every slot, ``max_j |Δ_j|`` (paper notes, item 5,
+docs/paper-notes.md#item-5: the paper's λ = √2/2 belongs to slots at (±½, ±½), not to its
+own (±2, ±2)).
 """
 
 from __future__ import annotations
@@ -39,7 +40,8 @@ class Formation:
 
     @cached_property
     def covering_radius(self) -> float:
-        """λ: radius of the ball about the centre covering all slots (NOTES item 5)."""
+        """λ: radius of the ball about the centre covering all slots (paper notes, item 5:
+        docs/paper-notes.md#item-5)."""
         return float(np.linalg.norm(self.offsets, axis=1).max())
 
     @cached_property

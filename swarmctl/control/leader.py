@@ -5,8 +5,9 @@ the *modified* leader ``x^r*``, which is pulled back to ``x^r`` by ``k_t`` (eq. 
 
     ẋ^r* = ẋ^r + F^c(x^r*) - k_t (x^r* - x^r)
 
-F^c is evaluated at ``x^r*``, not at ``x^r`` as eq. 32 says (NOTES item 8), and the
-leader's speed is capped below S_max so the agents can keep up.
+F^c is evaluated at ``x^r*``, not at ``x^r`` as eq. 32 says (paper notes, item 8:
+docs/paper-notes.md#item-8), and the leader's speed is capped below S_max so the agents can
+keep up.
 """
 
 from __future__ import annotations

@@ -1,9 +1,10 @@
 """The three formation methods behind one interface.
 
 * ``mapf``: the paper's Modified Artificial Potential Field, faithful to it as read in
-  NOTES.md (two phases, nearest-slot local wells in Phase 2).
+  the paper notes, docs/paper-notes.md (two phases, nearest-slot local wells in Phase 2).
 * ``fpf``: the baseline it improves on, modelled as Phase-2 forces plus a global
-  attraction to the nearest slot, with no Phase 1 (NOTES item 9).
+  attraction to the nearest slot, with no Phase 1 (paper notes, item 9:
+  docs/paper-notes.md#item-9).
 * ``mapf-assigned``: ours. The paper's Phase 1, then in Phase 2 each agent is drawn
   to the slot an optimal assignment gives it, with gains derived from the formation's
   geometry. Works for interior slots, many agents and 3D, where ``mapf`` does not.
@@ -111,7 +112,8 @@ class FormationController(ABC):
 
 
 class Mapf(FormationController):
-    """The paper's method (eqs. 9–18, 25–28, 36) as read in NOTES.md."""
+    """The paper's method (eqs. 9–18, 25–28, 36) as read in the paper notes
+    (docs/paper-notes.md)."""
 
     name = "mapf"
 
@@ -186,11 +188,12 @@ class MapfAssigned(FormationController):
     """Ours: Phase 1 of the paper, then attraction to an optimally assigned slot.
 
     Gains come from the formation's geometry: the Phase-1 ring radius is
-    ``ring_ratio · λ`` (so ``k_r1 = k_a1 (ring_ratio λ)⁴``, NOTES item 4, no hand
-    scaling), and the inter-agent repulsion is the truncated eq. 8 with a range of
-    ``repulsion_range_ratio`` times the smallest slot spacing and a gain at which it
-    matches S_max at half that range. The repulsion is therefore exactly zero in the
-    formed formation (no equilibrium offset) and is a safety net, not a shaping force.
+    ``ring_ratio · λ`` (so ``k_r1 = k_a1 (ring_ratio λ)⁴``, paper notes, item 4:
+    docs/paper-notes.md#item-4; no hand scaling), and the inter-agent repulsion is the
+    truncated eq. 8 with a range of ``repulsion_range_ratio`` times the smallest slot
+    spacing and a gain at which it matches S_max at half that range. The repulsion is
+    therefore exactly zero in the formed formation (no equilibrium offset) and is a
+    safety net, not a shaping force.
     """
 
     name = "mapf-assigned"

@@ -1,8 +1,9 @@
 """Measures of a formation shared by the simulator and the live bridge.
 
 The paper's goal (eq. 3) bounds the *sum* of tracking errors by ε, which no method can
-hold (the equilibrium sum is ≈ 0.235 on the paper setup, NOTES item 7), so success is
-judged per agent: every tracking error ≤ ε and every slot held by exactly one agent.
+hold (the equilibrium sum is ≈ 0.235 on the paper setup: paper notes, item 7,
+docs/paper-notes.md#item-7), so success is judged per agent: every tracking error ≤ ε and
+every slot held by exactly one agent.
 """
 
 from __future__ import annotations
@@ -38,8 +39,8 @@ def slots_uniquely_held(x: Array, slots: Array) -> Array:
 def formation_status(x: Array, slots: Array, eps: float) -> tuple[Array, Array]:
     """``(tracking errors, reached)`` from one distance computation.
 
-    Reached is the per-agent success of NOTES item 7: every error ≤ ε and every slot
-    held by exactly one agent.
+    Reached is the per-agent success of paper notes, item 7 (docs/paper-notes.md#item-7):
+    every error ≤ ε and every slot held by exactly one agent.
     """
     dist = slot_distances(x, slots)
     errors = dist.min(axis=-1)
@@ -49,7 +50,8 @@ def formation_status(x: Array, slots: Array, eps: float) -> tuple[Array, Array]:
 
 
 def formation_reached(x: Array, slots: Array, eps: float) -> Array:
-    """Per-agent success (NOTES item 7): all errors ≤ ε and one agent per slot."""
+    """Per-agent success (paper notes, item 7: docs/paper-notes.md#item-7): all errors ≤ ε and
+    one agent per slot."""
     return formation_status(x, slots, eps)[1]
 
 
@@ -61,8 +63,3 @@ def formation_error(x: Array, slots: Array) -> Array:
 def min_separation(x: Array) -> Array:
     """Smallest distance between any two agents; shape ``x.shape[:-2]``."""
     return nearest_neighbour_distance(x).min(axis=-1)
-
-
-def centroid(x: Array) -> Array:
-    """Eq. 5: the agents' centre, ``x_0``."""
-    return x.mean(axis=-2)

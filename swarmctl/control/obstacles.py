@@ -1,9 +1,10 @@
 """Obstacles and their nearest boundary points.
 
 Eqs. 21–23 and 29–34 integrate a Dirac delta along each obstacle's edge; the integral
-picks out the boundary point ``s`` nearest to the evaluated position (NOTES item 8),
-so each shape only has to give that point and the outward normal there. Any shape may
-move with a constant velocity: its geometry is evaluated at time ``t``.
+picks out the boundary point ``s`` nearest to the evaluated position (paper notes,
+item 8: docs/paper-notes.md#item-8), so each shape only has to give that point and the
+outward normal there. Any shape may move with a constant velocity: its geometry is
+evaluated at time ``t``.
 """
 
 from __future__ import annotations
@@ -195,7 +196,8 @@ def obstacle_force(
     lam: float,
     psi_floor: float = 1e-3,
 ) -> Array:
-    """F^c, eqs. 32–34, evaluated at the modified leader (NOTES item 8).
+    """F^c, eqs. 32–34, evaluated at the modified leader (paper notes, item 8:
+    docs/paper-notes.md#item-8).
 
     ``k_c (1/Ψ² - 1/ρ0²) n`` for ``Ψ = |p - s| - s0 - λ < ρ0``, summed over obstacles:
     the clearance left once the formation's radius λ and the safety margin s0 are

@@ -1,4 +1,5 @@
-"""The switch from Phase 1 to Phase 2 (eqs. 15–17, NOTES item 6).
+"""The switch from Phase 1 to Phase 2 (eqs. 15–17; paper notes, item 6:
+docs/paper-notes.md#item-6).
 
 Eq. 15 and the pseudo-code disagree and neither literal reading works (one never
 switches, the other switches at t = 0). The reading we use: switch once

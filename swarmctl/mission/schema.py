@@ -1,10 +1,10 @@
 """The mission schema.
 
 One YAML document describes a flight or a simulation: the formation, the method and
-its gains, the plant, the leader's trajectory, obstacles and the starts. Sections are
-separate models so later work (vehicles, links, geofence, failsafes, MQTT) adds
-sections without touching these. Unknown keys are errors: a misspelt gain must not
-silently fall back to its default.
+its gains, the plant, the leader's trajectory, obstacles and the starts; a flight adds
+the vehicles and their links, the geofence, the failsafes, the log and MQTT, sections
+of their own (``swarmctl.mission.flight``, ``swarmctl.mission.mqtt``). Unknown keys
+are errors: a misspelt gain must not silently fall back to its default.
 """
 
 from __future__ import annotations
@@ -107,7 +107,7 @@ class GainsSpec(Section):
 
 
 class SwitchSpec(Section):
-    """Phase 1 → 2 switch (NOTES item 6)."""
+    """Phase 1 → 2 switch (paper notes, item 6: docs/paper-notes.md#item-6)."""
 
     sigma0: PositiveFloat = 0.01
     relative: bool = False
@@ -128,7 +128,8 @@ class AssignedSpec(Section):
 
 class LimitsSpec(Section):
     s_max: PositiveFloat = 0.1
-    #: Cap on the modified leader's speed; defaults to 0.9 S_max (NOTES item 8).
+    #: Cap on the modified leader's speed; defaults to 0.9 S_max (paper notes, item 8:
+    #: docs/paper-notes.md#item-8).
     leader_speed_cap: PositiveFloat | None = None
 
     @model_validator(mode="after")
