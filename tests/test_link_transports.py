@@ -108,6 +108,7 @@ def test_sitl_cli_takes_a_tcp_port() -> None:
 # --- flying over TCP ---------------------------------------------------------------------
 
 
+@pytest.mark.integration
 @pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
 def test_fly_two_vehicles_over_the_sitl_tcp_port(autopilot: str) -> None:
     async def main() -> None:
@@ -143,6 +144,7 @@ def test_fly_two_vehicles_over_the_sitl_tcp_port(autopilot: str) -> None:
     asyncio.run(main())
 
 
+@pytest.mark.integration
 def test_tcp_reconnects_after_the_server_closes_the_socket() -> None:
     async def main() -> None:
         async with _sitl("px4", count=1, tcp_port=0) as sitl, Connection(_tcp(sitl)) as link:
@@ -164,6 +166,7 @@ def test_tcp_reconnects_after_the_server_closes_the_socket() -> None:
     asyncio.run(main())
 
 
+@pytest.mark.integration
 def test_signed_tcp_link_flies_and_an_unsigned_one_is_ignored() -> None:
     async def main() -> None:
         key = os.urandom(32)
@@ -299,6 +302,7 @@ async def _relay_server(port_udp: int):
     return server, udp, handlers
 
 
+@pytest.mark.integration
 @pytest.mark.parametrize("ahead", [0, 150])
 def test_duplicate_system_ids_on_one_tcp_stream_are_detected(ahead: int) -> None:
     """Twins whose sequence numbers are close (a number comes twice) or far apart."""
@@ -326,6 +330,7 @@ def test_duplicate_system_ids_on_one_tcp_stream_are_detected(ahead: int) -> None
 # --- serial through a pseudo-terminal ----------------------------------------------------
 
 
+@pytest.mark.integration
 def test_fly_one_vehicle_over_a_serial_pseudo_terminal() -> None:
     """The test copies bytes between the pty's master side and the SITL's UDP link, as a
     telemetry radio would; the connection opens the pty's device with pyserial."""
@@ -448,6 +453,7 @@ def test_tlog_frames_are_stamped_in_big_endian_microseconds(tmp_path) -> None:
     assert [m._timestamp for m in got[:2]] == pytest.approx([1_700_000_000.25, 1_700_000_001.5])
 
 
+@pytest.mark.integration
 def test_tlog_of_a_flight_is_read_back_by_pymavlink(tmp_path) -> None:
     """One log shared by a UDP and a TCP connection to the same SITL."""
     path = tmp_path / "flight.tlog"

@@ -146,6 +146,7 @@ def _isolated_copy(autopilot: str, tmp_path: Path) -> tuple[Path, str]:
     return path, link
 
 
+@pytest.mark.integration
 @pytest.mark.parametrize("autopilot", AUTOPILOTS)
 def test_fly_with_no_vehicles_names_them_and_exits_4(autopilot: str, tmp_path: Path) -> None:
     path, link = _isolated_copy(autopilot, tmp_path)

@@ -10,10 +10,13 @@ from __future__ import annotations
 import asyncio
 import math
 
+import pytest
 from pymavlink.dialects.v20 import common as mavlink
 from sitl_client import Harness, run_sitl, velocity_ned
 
 from sitl.modes import Mode
+
+pytestmark = pytest.mark.integration
 
 M = mavlink
 ACCEPTED = M.MAV_RESULT_ACCEPTED

@@ -153,6 +153,7 @@ def seqs(g: Gcs) -> list[int]:
 
 
 # --- loss -------------------------------------------------------------------------------
+@pytest.mark.integration
 def test_loss_half_of_the_telemetry_arrives() -> None:
     async def main() -> None:
         async with running(2) as (sitl, (g0, g1)):
@@ -181,6 +182,7 @@ def test_loss_half_of_the_telemetry_arrives() -> None:
     asyncio.run(main())
 
 
+@pytest.mark.integration
 def test_total_loss_nothing_arrives_and_commands_are_not_acted_on() -> None:
     async def main() -> None:
         async with running(2) as (sitl, (g0, g1)):
@@ -205,6 +207,7 @@ def test_total_loss_nothing_arrives_and_commands_are_not_acted_on() -> None:
 
 
 # --- latency and jitter -------------------------------------------------------------------
+@pytest.mark.integration
 def test_latency_delays_both_directions_and_jitter_spreads_it() -> None:
     speedup = 5.0
 
@@ -252,6 +255,7 @@ def test_latency_delays_both_directions_and_jitter_spreads_it() -> None:
 
 
 # --- duplication and reordering -----------------------------------------------------------
+@pytest.mark.integration
 def test_duplicates_and_reordering_show_in_sequence_numbers() -> None:
     async def main() -> None:
         async with running(3) as (sitl, gcs):
@@ -278,6 +282,7 @@ def test_duplicates_and_reordering_show_in_sequence_numbers() -> None:
 
 
 # --- link cut -----------------------------------------------------------------------------
+@pytest.mark.integration
 def test_link_cut_window_silences_both_directions() -> None:
     async def main() -> None:
         async with running(1) as (sitl, (g,)):
@@ -310,6 +315,7 @@ def ned_of(m: mavlink.MAVLink_message, home) -> tuple[float, float, float]:
     return pymap3d.geodetic2ned(m.lat / 1e7, m.lon / 1e7, m.alt / 1000, *home)
 
 
+@pytest.mark.integration
 def test_gps_noise_scatters_positions_around_truth() -> None:
     async def main() -> None:
         async with running(2) as (sitl, gcs):
@@ -334,6 +340,7 @@ def test_gps_noise_scatters_positions_around_truth() -> None:
     asyncio.run(main())
 
 
+@pytest.mark.integration
 @pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
 def test_gps_loss_no_fix_no_health_no_arming(autopilot: str) -> None:
     async def main() -> None:
@@ -378,6 +385,7 @@ def test_gps_loss_no_fix_no_health_no_arming(autopilot: str) -> None:
 
 
 # --- vehicle failures -----------------------------------------------------------------------
+@pytest.mark.integration
 def test_silent_vehicle_stops_sending_and_responding() -> None:
     async def main() -> None:
         async with running(2) as (sitl, (g0, g1)):
@@ -408,6 +416,7 @@ async def take_off(sitl: Sitl, g: Gcs, alt: float) -> None:
     assert ack is not None and ack.result == M.MAV_RESULT_ACCEPTED
 
 
+@pytest.mark.integration
 def test_falls_descends_at_free_fall_rate_to_the_ground() -> None:
     async def main() -> None:
         async with running(2) as (sitl, gcs):
@@ -438,6 +447,7 @@ def test_falls_descends_at_free_fall_rate_to_the_ground() -> None:
     asyncio.run(main())
 
 
+@pytest.mark.integration
 def test_fallen_vehicle_stays_on_the_ground() -> None:
     async def main() -> None:
         async with running(1) as (sitl, (g,)):
@@ -458,6 +468,7 @@ def test_fallen_vehicle_stays_on_the_ground() -> None:
 
 
 # --- scripted faults ------------------------------------------------------------------------
+@pytest.mark.integration
 def test_schedule_applies_faults_at_simulated_times() -> None:
     async def main() -> None:
         async with running(2) as (sitl, (g0, g1)):

@@ -13,6 +13,8 @@ from pathlib import Path
 import pytest
 from udp_ports import free_udp_base
 
+pytestmark = pytest.mark.integration
+
 ROOT = Path(__file__).resolve().parent.parent
 MAVPROXY = shutil.which("mavproxy.py") or str(Path(sys.executable).parent / "mavproxy.py")
 

@@ -49,6 +49,8 @@ from sitl.config import SitlConfig
 from sitl.modes import Mode
 from sitl.server import Sitl
 
+pytestmark = pytest.mark.integration
+
 COUNT = 3
 SPEEDUP = 5.0
 READY_AFTER = 1.0  # simulated seconds until the vehicles are armable

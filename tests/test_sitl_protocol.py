@@ -12,8 +12,11 @@ import math
 import time
 
 import pymap3d
+import pytest
 from pymavlink.dialects.v20 import common as mavlink
 from sitl_client import Harness, px4_mode, run_sitl
+
+pytestmark = pytest.mark.integration
 
 M = mavlink
 ACCEPTED = M.MAV_RESULT_ACCEPTED

@@ -10,6 +10,7 @@ import asyncio
 import itertools
 import math
 
+import pytest
 from pymavlink.dialects.v20 import common as mavlink
 from sitl_client import (
     Harness,
@@ -21,6 +22,8 @@ from sitl_client import (
 )
 
 from sitl.modes import Mode
+
+pytestmark = pytest.mark.integration
 
 M = mavlink
 ACCEPTED = M.MAV_RESULT_ACCEPTED

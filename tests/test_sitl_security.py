@@ -156,6 +156,7 @@ def counters(sitl: Sitl, link: int = 0, vehicle: int = 0):
 
 
 # --- signing ------------------------------------------------------------------------------
+@pytest.mark.integration
 def test_vehicle_signs_everything_it_sends() -> None:
     async def main() -> None:
         async with running() as (sitl, (g,)):
@@ -179,6 +180,7 @@ def test_vehicle_signs_everything_it_sends() -> None:
     asyncio.run(main())
 
 
+@pytest.mark.integration
 def test_unsigned_and_wrongly_signed_commands_are_rejected() -> None:
     async def main() -> None:
         async with running() as (sitl, (g,)):
@@ -209,6 +211,7 @@ def test_unsigned_and_wrongly_signed_commands_are_rejected() -> None:
     asyncio.run(main())
 
 
+@pytest.mark.integration
 def test_replayed_signed_command_is_rejected_on_every_port() -> None:
     async def main() -> None:
         async with running(gcs_link=True) as (sitl, (g, gcs_port)):
@@ -244,6 +247,7 @@ def test_replayed_signed_command_is_rejected_on_every_port() -> None:
     asyncio.run(main())
 
 
+@pytest.mark.integration
 def test_forged_future_timestamp_does_not_lock_out_the_real_stream() -> None:
     """pymavlink records a stream's timestamp before checking its signature; we must not."""
 
@@ -260,6 +264,7 @@ def test_forged_future_timestamp_does_not_lock_out_the_real_stream() -> None:
     asyncio.run(main())
 
 
+@pytest.mark.integration
 def test_rejected_senders_do_not_become_peers() -> None:
     """Only authentic frames make the vehicle reply to (and stream to) a new address."""
 
@@ -296,6 +301,7 @@ def test_rejected_senders_do_not_become_peers() -> None:
 
 
 # --- garbage ------------------------------------------------------------------------------
+@pytest.mark.integration
 @pytest.mark.parametrize("key", [KEY, None], ids=["signed", "unsigned"])
 def test_garbage_is_counted_and_the_vehicle_flies_on(key: bytes | None) -> None:
     async def main() -> None:
@@ -448,6 +454,7 @@ def test_link_pack_is_byte_identical_to_pymavlink() -> None:
     assert checked > 300
 
 
+@pytest.mark.integration
 def test_coalesced_datagrams_carry_every_signed_frame() -> None:
     """``Link.coalesce``: several signed frames per datagram, all of them verifiable."""
 
@@ -502,6 +509,7 @@ def test_a_raising_handler_does_not_close_the_link() -> None:
     asyncio.run(main())
 
 
+@pytest.mark.integration
 def test_hostile_well_formed_messages_do_not_break_the_swarm() -> None:
     async def main() -> None:
         async with running(count=2, key=None) as (sitl, (g0, g1)):
