@@ -20,6 +20,7 @@ import scipy
 from swarmctl.control.formations import Formation
 from swarmctl.control.leader import ConstantVelocity, LeaderParams
 from swarmctl.control.methods import METHODS, ControlConfig
+from swarmctl.control.setup import FormationSetup
 from swarmctl.sim.engine import run
 from swarmctl.sim.scenario import Plant, Scenario, StartBox
 from swarmctl.sim.starts import random_starts
@@ -28,11 +29,13 @@ from swarmctl.sim.starts import random_starts
 def paper_scenario() -> Scenario:
     form = Formation(np.array([[-2, -2], [-2, 2], [2, -2], [2, 2]], float))
     return Scenario(
-        formation=form,
-        control=ControlConfig(),
+        FormationSetup(
+            formation=form,
+            control=ControlConfig(),
+            trajectory=ConstantVelocity(np.zeros(2), np.zeros(2)),
+            leader=LeaderParams(),
+        ),
         plant=Plant(np.array([2.0, 4.0]), 2 * np.eye(2)),
-        trajectory=ConstantVelocity(np.zeros(2), np.zeros(2)),
-        leader=LeaderParams(),
     )
 
 

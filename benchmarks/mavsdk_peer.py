@@ -203,9 +203,7 @@ async def run(a: argparse.Namespace) -> None:
     await sw.send(np.zeros((n, 3)))
     await asyncio.sleep(1.0 / a.speedup)
     await asyncio.gather(*(o.start() for o in sw.off))
-    ctrl = FormationControl(
-        plan.scenario, fl.hold_at_end, max(mission.failsafe.min_separation, 1.0)
-    )
+    ctrl = FormationControl(plan.setup, fl.hold_at_end, max(mission.failsafe.min_separation, 1.0))
     emit("control", "OFFBOARD: formation control starts")
 
     ticks: list[tuple] = []  # wall, latency ms, phase, error, vehicle t, age ms

@@ -167,8 +167,8 @@ def _read_schedule(path: str) -> list:
     return data
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m sitl", description="Simulated PX4/ArduPilot swarm")
+def main(argv: Sequence[str] | None = None, prog: str = "python -m sitl") -> int:
+    p = argparse.ArgumentParser(prog=prog, description="Simulated PX4/ArduPilot swarm")
     add_arguments(p)
     a = p.parse_args(argv)
     asyncio.run(serve(config_from_args(a), a.loss, a.latency, a.jitter, a.faults))

@@ -174,6 +174,34 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 EXIT_ABORTED = 3
 EXIT_NO_VEHICLES = 4
+#: A link could not be opened (host, port in use, device, refused): nothing was commanded.
+EXIT_LINK = 5
+
+
+def plug_interfaces(flight, mission: Mission, mission_path: Path | None) -> list:
+    """The interfaces a mission asks for, plugged into the flight's port (MQTT today)."""
+    plugged = []
+    if mission.mqtt is not None:
+        from swarmctl.mqtt.interface import MqttInterface
+
+        base = None if mission_path is None else mission_path.parent
+        plugged.append(MqttInterface(flight.port, mission.mqtt, base))
+    for interface in plugged:
+        flight.plug(interface)
+    return plugged
+
+
+def freeze_gc_at_control(port) -> None:
+    """When formation control starts, move everything built so far (it lives for the
+    whole flight) out of the garbage collector's generations, so its passes stay short
+    and rare: a long pass stalls the event loop, and with it the setpoint stream."""
+    import gc
+
+    def on_event(event) -> None:
+        if event.kind == "control":
+            gc.freeze()
+
+    port.subscribe(on_event)
 
 
 def cmd_fly(args: argparse.Namespace) -> int:
@@ -181,53 +209,52 @@ def cmd_fly(args: argparse.Namespace) -> int:
     import signal
 
     from swarmctl.fly.errors import FlightError, MissingVehicles
-    from swarmctl.fly.events import EventBus
-    from swarmctl.fly.flight import ABORT, Flight
-    from swarmctl.fly.plan import PlanError, flight_problems, signing_key
-    from swarmctl.fly.view import JsonEvents, TerminalView
+    from swarmctl.fly.flight import Flight, Outcome
+    from swarmctl.fly.plan import prepare_flight
+    from swarmctl.link.errors import LinkOpenError
+    from swarmctl.view import JsonEvents, TerminalView
 
     mission = _load(args.mission)
-    problems = flight_problems(mission)
+    problems = prepare_flight(mission, Path(args.mission))
     if problems:
         raise MissionError(args.mission, problems)
-    try:
-        signing_key(mission, Path(args.mission))
-    except PlanError as exc:
-        raise MissionError(args.mission, [(exc.field, exc.message)]) from None
-    if mission.mqtt is not None:
-        try:
-            mission.mqtt.password(Path(args.mission).parent)
-        except ValueError as exc:
-            raise MissionError(args.mission, [("mqtt", str(exc))]) from None
     if args.out or mission.log.dir:
         out = Path(args.out or mission.log.dir)
     else:  # one folder per flight: a flight's records are never overwritten by the next
         stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime())
         out = Path("runs") / mission.name / f"flight-{stamp}"
-    bus = EventBus()
     flight = Flight(
         mission,
         Path(args.mission),
         use_sitl=not args.no_sitl,
         out_dir=out,
-        bus=bus,
         links=args.link or None,
     )
+    plug_interfaces(flight, mission, Path(args.mission))
+    freeze_gc_at_control(flight.port)
+    port = flight.port
+
+    def on_signal() -> None:
+        if flight.request_abort() > 1:  # the second Ctrl-C: holds were sent; go now
+            raise SystemExit(130)
 
     async def main():
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):
-            loop.add_signal_handler(sig, flight.request_abort)
+            loop.add_signal_handler(sig, on_signal)
         return await flight.run()
 
     if args.json:
-        bus.subscribe(JsonEvents())
+        port.subscribe(JsonEvents())
         view = contextlib.nullcontext()
     else:
-        view = TerminalView(flight.status, bus.history)
+        view = TerminalView(port.status, port.events)
     try:
         with view:
             result = asyncio.run(main())
+    except LinkOpenError as exc:
+        print(f"swarmctl fly: link {exc}; nothing was commanded", file=sys.stderr)
+        return EXIT_LINK
     except MissingVehicles as exc:
         print(f"swarmctl fly: {exc}", file=sys.stderr)
         return EXIT_NO_VEHICLES
@@ -249,6 +276,9 @@ def cmd_fly(args: argparse.Namespace) -> int:
         "formed": result.formed,
         "formed_at": result.formed_at,
         "landed": result.landed,
+        "late_ticks": result.late_ticks,
+        "vehicles": [e.to_dict() for e in result.vehicles],
+        "link": result.link,
         "log": str(out / "flight.jsonl"),
         "plots": [str(p) for p in written],
     }
@@ -258,11 +288,15 @@ def cmd_fly(args: argparse.Namespace) -> int:
         formed = (
             f"formed at t = {result.formed_at:.1f} s" if result.formed else "formation NOT reached"
         )
-        print(
-            f"{mission.name}: {result.outcome}, {formed}, {'landed' if result.landed else 'NOT all landed'}"
+        down = (
+            "landed"
+            if result.landed
+            else "NOT all landed: "
+            + ", ".join(f"{e.sysid} {e.where}" for e in result.vehicles if not e.landed)
         )
+        print(f"{mission.name}: {result.outcome}, {formed}, {down}")
         print("wrote " + ", ".join([str(out / "flight.jsonl"), *map(str, written)]))
-    if result.outcome == ABORT:
+    if result.outcome == Outcome.ABORT:
         return EXIT_ABORTED
     return 0 if result.success else EXIT_FAILED
 
@@ -283,8 +317,8 @@ def cmd_monitor(args: argparse.Namespace) -> int:
 
     import aiomqtt
 
-    from swarmctl.fly.view import TerminalView
     from swarmctl.mqtt.monitor import MonitorState, run_monitor
+    from swarmctl.view import TerminalView
 
     prefix = args.prefix
     if args.mission:
@@ -333,13 +367,11 @@ def cmd_monitor(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_sitl(args: argparse.Namespace) -> int:
-    import asyncio
+def cmd_sitl(argv: Sequence[str]) -> int:
+    """The stand-in's own command line (imported only when this command runs)."""
+    from sitl.cli import main as sitl_main
 
-    from sitl.cli import config_from_args, serve
-
-    asyncio.run(serve(config_from_args(args), args.loss, args.latency, args.jitter, args.faults))
-    return 0
+    return sitl_main(list(argv), prog="swarmctl sitl")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -407,15 +439,16 @@ def build_parser() -> argparse.ArgumentParser:
     )
     mo.set_defaults(func=cmd_monitor)
 
-    from sitl.cli import add_arguments
-
-    t = sub.add_parser("sitl", help="run the bundled SITL stand-in (simulated PX4/ArduPilot swarm)")
-    add_arguments(t)
-    t.set_defaults(func=cmd_sitl)
+    # Listed here; its arguments are the stand-in's own (main() hands them over), so the
+    # SITL is imported only when this command runs.
+    sub.add_parser("sitl", help="run the bundled SITL stand-in (simulated PX4/ArduPilot swarm)")
     return p
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["sitl"]:
+        return cmd_sitl(argv[1:])
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)

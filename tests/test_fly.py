@@ -8,6 +8,9 @@ from __future__ import annotations
 
 import asyncio
 import copy
+import json
+import socket
+import time
 from pathlib import Path
 from typing import Any
 
@@ -16,10 +19,20 @@ import pytest
 import yaml
 
 from sitl.modes import Mode
+from swarmctl.cli import freeze_gc_at_control
 from swarmctl.control.obstacles import Ball
 from swarmctl.fly.errors import MissingVehicles
-from swarmctl.fly.flight import ABORT, DONE, FAILSAFE_HOLD, LAND_ALL, Flight, FlightResult
+from swarmctl.fly.flight import Flight, FlightResult, Outcome
 from swarmctl.mission.load import parse_mission
+
+ABORT, DONE, FAILSAFE_HOLD, LAND_ALL = (
+    Outcome.ABORT,
+    Outcome.DONE,
+    Outcome.FAILSAFE_HOLD,
+    Outcome.LAND_ALL,
+)
+
+pytestmark = pytest.mark.integration
 
 SPEEDUP = 10.0
 
@@ -69,6 +82,7 @@ def fly(m, tmp_path: Path, during=None) -> tuple[FlightResult, Flight, dict]:
 
     async def main() -> FlightResult:
         flight = Flight(m, out_dir=tmp_path)
+        freeze_gc_at_control(flight.port)  # as swarmctl fly does
         truth["flight"] = flight
         task = asyncio.create_task(flight.run())
         spy = asyncio.create_task(_watch(flight, truth))
@@ -178,7 +192,7 @@ def test_link_loss_continue_flies_on_with_three_and_does_not_reuse_the_vehicle(t
     assert [e.sysid for e in lost] == [2]
     assert [e.sysid for e in events(result, "vehicle-back")] == [2]
     assert result.outcome == DONE and result.landed
-    assert 1 not in flight.commanded and len(flight.commanded) == 3
+    assert 1 not in flight.supervisor.commanded and len(flight.supervisor.commanded) == 3
     # Vehicle 2 was not flown in formation again, only landed with the others at the end.
     back = next(i for i, e in enumerate(result.events) if e.kind == "vehicle-back")
     assert not any(e.kind == "control" for e in result.events[back:])
@@ -211,11 +225,17 @@ def test_pilot_takeover_stops_commanding_that_vehicle_and_the_rest_fly_on(
     result, flight, truth = fly(m, tmp_path, take_over)
     (ev,) = events(result, "takeover")
     assert ev.sysid == 3 and "no longer commanded" in ev.message
-    assert flight.state[2] == "taken-over" and 2 not in flight.commanded
-    assert result.outcome == DONE and result.landed
-    # We never landed the pilot's vehicle: it is still in the air, holding.
+    assert flight.supervisor.states[2] == "taken-over" and 2 not in flight.supervisor.commanded
+    # We never landed the pilot's vehicle: it is still in the air, holding, and the
+    # flight says so: not all landed, vehicle 3 named at warning level.
     assert truth["in_air"][2] and truth["armed"][2]
     assert not truth["armed"][[0, 1, 3]].any()
+    assert result.outcome == DONE and not result.landed and not result.success
+    (up,) = events(result, "not-landed")
+    assert up.sysid == 3 and up.level == "warning" and "in the air" in up.message
+    assert [e.sysid for e in result.vehicles if not e.landed] == [3]
+    (end,) = events(result, "end")
+    assert end.level == "error" and "NOT down: 3" in end.message
 
 
 def test_predicted_geofence_breach_holds_then_lands(tmp_path) -> None:
@@ -325,6 +345,54 @@ def test_a_signed_flight_flies_with_the_key_from_the_environment(tmp_path, monke
     counters = flight.sitl.counters()
     assert counters["rejected_signature"] == 0 and counters["received"] > 0, counters
     assert key.hex() not in (tmp_path / "flight.jsonl").read_text()
+
+
+def _forged_heartbeat(day_ahead: bool = True) -> bytes:
+    """A HEARTBEAT claiming vehicle 1, signed with the wrong key on link 1, a day ahead."""
+    from pymavlink.dialects.v20 import common as mavlink
+
+    mav = mavlink.MAVLink(None, 1, 1)
+    mav.signing.secret_key = bytes(32 * [0xAA])
+    mav.signing.link_id = 1
+    mav.signing.sign_outgoing = True
+    ahead = 86400 if day_ahead else 0
+    mav.signing.timestamp = int((time.time() + ahead - 1420070400) * 100_000)
+    hb = mavlink.MAVLink_heartbeat_message(
+        mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, 0, 0, 0, 3
+    )
+    return hb.pack(mav)
+
+
+def test_a_signed_flight_flies_through_forged_far_future_frames(tmp_path, monkeypatch) -> None:
+    """Issue 9, bug 2: one forged frame a second at the bridge's port locked it out."""
+    key = bytes(range(32))
+    monkeypatch.setenv("SWARMCTL_TEST_KEY", key.hex())
+    m = mission(vehicles={**BASE["vehicles"], "signing": {"key_env": "SWARMCTL_TEST_KEY"}})
+    sent = {"n": 0}
+
+    async def forge(flight: Flight) -> None:
+        while not flight.connections:
+            await asyncio.sleep(0.01)
+        port = flight.connections[0].local_address[1]
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            while True:
+                sock.sendto(_forged_heartbeat(), ("127.0.0.1", port))
+                sent["n"] += 1
+                await asyncio.sleep(1.0 / SPEEDUP)  # one a second of vehicle time
+        finally:
+            sock.close()
+
+    result, _flight, truth = fly(m, tmp_path, forge)
+    assert sent["n"] >= 20
+    assert result.outcome == DONE and result.formed and result.landed, kinds(result)
+    assert all_down(truth)
+    assert not events(result, "vehicle-lost") and not events(result, "stream-gap")
+    # Every forged frame was counted as a bad signature, and none was taken for a vehicle.
+    assert result.link["bad_signature"] >= sent["n"] - 1, result.link
+    assert result.link["replayed"] == 0 and result.link["unsigned"] == 0
+    summary = [json.loads(x) for x in (tmp_path / "flight.jsonl").read_text().splitlines()][-1]
+    assert summary["link"]["bad_signature"] == result.link["bad_signature"]
 
 
 def test_the_paper_mission_flies_on_the_sitl(tmp_path) -> None:

@@ -8,10 +8,13 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import yaml
 from test_fly import BASE
 
 from swarmctl.record.flightlog import read_flight_log
+
+pytestmark = pytest.mark.integration
 
 
 def _start(tmp_path: Path, **flight) -> subprocess.Popen:
@@ -104,3 +107,47 @@ def test_plot_makes_the_figures_of_a_flight(tmp_path: Path) -> None:
     assert done.returncode == 0, done.stderr
     for name in ("trajectories.png", "errors.png"):
         assert (figures / name).stat().st_size > 10_000
+
+
+def _fly_links(tmp_path: Path, links: list[str]) -> subprocess.CompletedProcess:
+    data = {k: v for k, v in BASE.items() if k != "sitl"}
+    data["vehicles"] = {**BASE["vehicles"], "links": links, "connect_timeout": 2.0}
+    path = tmp_path / "mission.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return subprocess.run(
+        [sys.executable, "-m", "swarmctl", "fly", "--mission", str(path), "--json"]
+        + ["--out", str(tmp_path / "out")],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+
+
+@pytest.mark.parametrize(
+    ("link", "reason"),
+    [
+        ("udpin:999.1.1.1:14550", "does not resolve"),
+        ("udpin:127.0.0.1:{busy}", "in use"),
+        ("serial:/dev/swarmctl-no-such-tty:57600", "no such device"),
+        ("tcp:127.0.0.1:{closed}", "refused"),
+    ],
+)
+def test_a_link_that_cannot_be_opened_is_one_line_and_exit_5(tmp_path: Path, link, reason):
+    import socket
+
+    busy = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    busy.bind(("127.0.0.1", 0))
+    closed = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    closed.bind(("127.0.0.1", 0))  # bound, never listening: a connect is refused
+    try:
+        url = link.format(busy=busy.getsockname()[1], closed=closed.getsockname()[1])
+        proc = _fly_links(tmp_path, [url])
+    finally:
+        busy.close()
+        closed.close()
+    assert proc.returncode == 5, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
+    assert url in lines[0] and reason in lines[0] and "nothing was commanded" in lines[0]
+    # Nothing was commanded: no event beyond the link itself, no summary.
+    assert all(json.loads(x)["kind"] in ("link",) for x in proc.stdout.splitlines())

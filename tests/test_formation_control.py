@@ -9,14 +9,14 @@ from test_fly import mission
 from swarmctl.control.formations import line
 from swarmctl.fly.formation_control import FormationControl
 from swarmctl.fly.geofence import Geofence, inside_polygon
-from swarmctl.sim.scenario import scenario_from_mission
+from swarmctl.mission.setup import setup_from_mission
 
 X = np.array([[-4.0, -3.0], [-4.0, 3.0], [4.0, -3.0], [4.0, 3.0]])
 
 
 @pytest.mark.parametrize("method", ["mapf", "mapf-assigned"])
 def test_retiring_down_to_one_vehicle_keeps_a_finite_command(method: str) -> None:
-    fc = FormationControl(scenario_from_mission(mission(method=method)), 1.0, 1.0)
+    fc = FormationControl(setup_from_mission(mission(method=method)), 1.0, 1.0)
     x = X.copy()
     for t in np.arange(0, 1, 0.05):
         fc.step(t, x)
@@ -29,7 +29,7 @@ def test_retiring_down_to_one_vehicle_keeps_a_finite_command(method: str) -> Non
 
 
 def test_retired_vehicle_frees_its_slot_and_the_rest_keep_theirs() -> None:
-    fc = FormationControl(scenario_from_mission(mission()), 1.0, 1.0)
+    fc = FormationControl(setup_from_mission(mission()), 1.0, 1.0)
     slots = fc.formation.slots(fc.leader.position)
     fc.retire(0, slots.copy())  # formed, then vehicle 0 drops out
     kept = fc.sc.formation.offsets[fc.slots]
@@ -38,7 +38,7 @@ def test_retired_vehicle_frees_its_slot_and_the_rest_keep_theirs() -> None:
 
 
 def test_a_new_route_starts_where_the_formation_centre_is() -> None:
-    fc = FormationControl(scenario_from_mission(mission()), 1.0, 1.0)
+    fc = FormationControl(setup_from_mission(mission()), 1.0, 1.0)
     fc.step(0.0, X)
     here = fc.leader.position.copy()
     fc.set_route(5.0, [[10.0, 0.0]], None, 2.0)
@@ -48,7 +48,7 @@ def test_a_new_route_starts_where_the_formation_centre_is() -> None:
 
 
 def test_a_new_formation_is_reassigned_in_phase_two() -> None:
-    fc = FormationControl(scenario_from_mission(mission()), 1.0, 1.0)
+    fc = FormationControl(setup_from_mission(mission()), 1.0, 1.0)
     fc.set_formation(line(4, 5.0), X)
     assert int(fc.ctrl.phase) == 2
     assert np.sort(fc.formation.offsets[:, 0]) == pytest.approx([-7.5, -2.5, 2.5, 7.5])
@@ -65,4 +65,4 @@ def test_geofence_polygon_any_shape_and_predicted_breach() -> None:
     ahead = g.predicted(
         np.array([[4.0, 1.0]]), np.array([19.0]), np.array([[0.0, -1.0]]), np.array([1.0])
     )
-    assert ahead == [["outside the fence polygon", "above 20 m"]]
+    assert [[str(b) for b in w] for w in ahead] == [["outside the fence polygon", "above 20 m"]]

@@ -33,6 +33,7 @@ def _sitl(autopilot: str, port: int, count: int = 2, **kw) -> Sitl:
     )
 
 
+@pytest.mark.integration
 @pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
 def test_fly_two_vehicles_on_one_shared_link(autopilot: str) -> None:
     async def main() -> None:
@@ -71,6 +72,7 @@ def test_fly_two_vehicles_on_one_shared_link(autopilot: str) -> None:
     asyncio.run(main())
 
 
+@pytest.mark.integration
 def test_duplicate_system_ids_are_detected_and_refused() -> None:
     async def main() -> None:
         port = free_udp_base(1)
@@ -88,6 +90,7 @@ def test_duplicate_system_ids_are_detected_and_refused() -> None:
     asyncio.run(main())
 
 
+@pytest.mark.integration
 def test_garbage_is_counted_and_dropped() -> None:
     async def main() -> None:
         port = free_udp_base(1)
@@ -115,6 +118,7 @@ def test_garbage_is_counted_and_dropped() -> None:
     asyncio.run(main())
 
 
+@pytest.mark.integration
 def test_signed_link_flies_and_an_unsigned_one_is_ignored() -> None:
     async def main() -> None:
         key = os.urandom(32)
@@ -144,6 +148,7 @@ def test_signed_link_flies_and_an_unsigned_one_is_ignored() -> None:
     asyncio.run(main())
 
 
+@pytest.mark.integration
 def test_commands_time_out_clearly_when_the_vehicle_stops_answering() -> None:
     async def main() -> None:
         port = free_udp_base(1)
@@ -165,6 +170,7 @@ def test_bad_endpoints_are_named(text: str) -> None:
         Endpoint.parse(text)
 
 
+@pytest.mark.integration
 def test_positions_of_all_vehicles_share_one_ned_frame() -> None:
     from swarmctl.link.frames import SharedFrame
 
@@ -178,9 +184,9 @@ def test_positions_of_all_vehicles_share_one_ned_frame() -> None:
             for v in vehicles:
                 await v.request_streams()
             await asyncio.gather(*(v.wait_ready(10.0) for v in vehicles))
-            frame = SharedFrame.at_home(vehicles[0].ch.latest["HOME_POSITION"])
+            frame = SharedFrame.at_home(vehicles[0].telemetry.home)
             await asyncio.sleep(0.2)
-            pos = np.array([frame.position(v.ch.latest["GLOBAL_POSITION_INT"]) for v in vehicles])
+            pos = np.array([frame.to_ned(*v.telemetry.geodetic) for v in vehicles])
             # Homes on a 2 × 2 grid 3 m apart (vehicle k: north 3·(k // 2), east 3·(k % 2)),
             # each vehicle's own local origin at its home: the shared frame puts them apart.
             expected = np.array([[0, 0, 0], [0, 3, 0], [3, 0, 0], [3, 3, 0]], dtype=float)

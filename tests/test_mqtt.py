@@ -17,9 +17,14 @@ import yaml
 from mqtt_broker import USERS, Broker
 from test_fly import BASE, mission
 
-from swarmctl.fly.flight import DONE, LAND_ALL, RTL_ALL, Flight
+from swarmctl.cli import freeze_gc_at_control, plug_interfaces
+from swarmctl.fly.flight import Flight, Outcome
 from swarmctl.mqtt.monitor import MonitorState
 from swarmctl.mqtt.payloads import VEHICLE_FIELDS
+
+DONE, LAND_ALL, RTL_ALL = Outcome.DONE, Outcome.LAND_ALL, Outcome.RTL_ALL
+
+pytestmark = pytest.mark.integration
 
 PREFIX = "swarmctl/test"
 LONG_ROUTE = {"waypoints": [[300, 0]], "speed": 2.0}
@@ -88,6 +93,8 @@ def fly_with(m, tmp_path: Path, collector: Collector, during=None):
         listen = asyncio.create_task(collector.run())
         await asyncio.wait_for(collector.ready.wait(), 10)
         flight = Flight(m, out_dir=tmp_path / "out")
+        plug_interfaces(flight, m, None)
+        freeze_gc_at_control(flight.port)  # as swarmctl fly does
         run = asyncio.create_task(flight.run())
         extra = asyncio.create_task(during(flight)) if during else None
         try:
@@ -144,7 +151,7 @@ def test_a_flight_publishes_the_documented_topics_at_the_configured_rate(broker,
     kinds = [e["kind"] for e in c.on("events")]
     for k in ("connected", "airborne", "control", "formed", "end"):
         assert k in kinds
-    assert flight.mqtt.counters["dropped"] == 0
+    assert flight.interfaces[0].counters["dropped"] == 0
 
 
 def test_every_command_works_end_to_end_and_is_acknowledged(broker, tmp_path):
@@ -276,7 +283,7 @@ def test_a_retained_command_from_before_is_never_replayed(broker, tmp_path):
     c = Collector(broker.port)
     result, flight = fly_with(m, tmp_path, c)
     assert result.outcome == DONE
-    assert flight.mqtt.counters["ignored_retained"] == 1
+    assert flight.interfaces[0].counters["ignored_retained"] == 1
     assert not c.on("ack")
 
 
@@ -321,7 +328,7 @@ def test_acl_refuses_a_client_without_command_rights(tmp_path):
     assert results["seen_telemetry"]
     assert results["operator"]["accepted"]
     assert result.outcome == LAND_ALL
-    assert flight.mqtt.counters["commands"] == 1
+    assert flight.interfaces[0].counters["commands"] == 1
 
 
 def test_broker_restart_mid_flight_the_flight_goes_on_and_telemetry_resumes(broker, tmp_path):
@@ -352,7 +359,7 @@ def test_broker_restart_mid_flight_the_flight_goes_on_and_telemetry_resumes(brok
     result, flight = fly_with(m, tmp_path, c, restart)
     assert result.outcome == DONE and result.landed
     assert seen["resumed"]
-    cnt = flight.mqtt.counters
+    cnt = flight.interfaces[0].counters
     assert cnt["disconnects"] >= 1 and cnt["connects"] >= 2
     assert cnt["dropped"] > 0  # telemetry events dropped while down, counted
 
@@ -435,4 +442,4 @@ def test_tls_broker_carries_the_telemetry(tmp_path):
         result, flight = fly_with(m, tmp_path, c)
     assert result.outcome == DONE
     assert c.on("vehicles/1") and c.events("formed")
-    assert flight.mqtt.counters["connects"] == 1
+    assert flight.interfaces[0].counters["connects"] == 1

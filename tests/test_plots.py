@@ -14,6 +14,7 @@ from swarmctl.control.formations import Formation, cube
 from swarmctl.control.leader import ConstantVelocity, LeaderParams, Waypoints
 from swarmctl.control.methods import ControlConfig
 from swarmctl.control.obstacles import Ball, Box, Polygon
+from swarmctl.control.setup import FormationSetup
 from swarmctl.sim.engine import Outcome, run
 from swarmctl.sim.scenario import Plant, Scenario
 
@@ -37,17 +38,16 @@ CUBE_STARTS = np.array(
 )
 
 
-def _scenario(**kw) -> Scenario:
+def _scenario(plant: Plant | None = None, horizon: float = 150, **kw) -> Scenario:
     base = dict(
         formation=SQUARE,
         control=ControlConfig(),
-        plant=Plant(np.array([2.0, 4.0]), 2 * np.eye(2)),
         trajectory=ConstantVelocity(np.zeros(2), np.zeros(2)),
         leader=LeaderParams(),
-        horizon=150,
     )
     base.update(kw)
-    return Scenario(**base)
+    plant = plant or Plant(np.array([2.0, 4.0]), 2 * np.eye(2))
+    return Scenario(FormationSetup(**base), plant=plant, horizon=horizon)
 
 
 @pytest.fixture(scope="module")

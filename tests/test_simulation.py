@@ -12,6 +12,7 @@ from swarmctl.control.leader import ConstantVelocity, LeaderParams, Waypoints
 from swarmctl.control.methods import ControlConfig
 from swarmctl.control.metrics import formation_reached, tracking_error
 from swarmctl.control.obstacles import Ball
+from swarmctl.control.setup import FormationSetup
 from swarmctl.sim.engine import run
 from swarmctl.sim.scenario import Plant, Scenario, StartBox
 from swarmctl.sim.starts import random_starts
@@ -32,7 +33,8 @@ def test_fpf_stalls_where_both_mapf_methods_succeed(paper: Scenario) -> None:
 
 
 def test_mapf_settles_at_the_paper_equilibrium_offset(paper: Scenario) -> None:
-    """NOTES item 2: with the plain gradient each agent settles 0.0588 off its slot."""
+    """Paper notes, item 2 (docs/paper-notes.md#item-2): with the plain gradient each agent
+    settles 0.0588 off its slot."""
     out = run(paper, FIGURE7_START, "mapf", settle=30.0)
     assert out.success[0]
     np.testing.assert_allclose(out.final_errors[0], 0.0588, atol=5e-4)
@@ -72,11 +74,13 @@ def test_stall_rule_does_not_change_outcomes(paper: Scenario) -> None:
 def _still(form: fm.Formation, horizon: float) -> Scenario:
     d = form.dim
     return Scenario(
-        formation=form,
-        control=ControlConfig(),
+        FormationSetup(
+            formation=form,
+            control=ControlConfig(),
+            trajectory=ConstantVelocity(np.zeros(d), np.zeros(d)),
+            leader=LeaderParams(),
+        ),
         plant=Plant(np.array([2.0, 4.0, 1.0])[:d], 2 * np.eye(d)),
-        trajectory=ConstantVelocity(np.zeros(d), np.zeros(d)),
-        leader=LeaderParams(),
         horizon=horizon,
     )
 
@@ -105,16 +109,22 @@ def test_mapf_assigned_succeeds_where_mapf_fails(name: str, formation: fm.Format
 def _obstacle_scenario(k_c: float) -> Scenario:
     form = fm.rectangle(2, 2, 4.0)
     return Scenario(
-        formation=form,
-        control=ControlConfig(),
+        FormationSetup(
+            formation=form,
+            control=ControlConfig(),
+            trajectory=Waypoints(np.array([[0.0, 0.0], [0.0, 30.0]]), speed=0.05),
+            leader=LeaderParams(k_c=k_c, speed_cap=0.09),
+            # Beside the path: the centre line is 3 from the ball's centre, 1.5 from its
+            # surface, but the slots at x = 2 would fly through it.
+            obstacles=[Ball(np.array([3.0, 15.0]), 1.5)],
+        ),
         plant=Plant(np.array([2.0, 4.0]), 2 * np.eye(2)),
-        trajectory=Waypoints(np.array([[0.0, 0.0], [0.0, 30.0]]), speed=0.05),
-        leader=LeaderParams(k_c=k_c, speed_cap=0.09),
-        # Beside the path: the centre line is 3 from the ball's centre, 1.5 from its
-        # surface, but the slots at x = 2 would fly through it.
-        obstacles=[Ball(np.array([3.0, 15.0]), 1.5)],
         horizon=1500.0,
     )
+
+
+def _with_obstacles(sc: Scenario, obstacles: list[Ball], **sim) -> Scenario:
+    return dataclasses.replace(sc, setup=dataclasses.replace(sc.setup, obstacles=obstacles), **sim)
 
 
 @pytest.mark.parametrize("method", ["mapf", "mapf-assigned"])
@@ -141,9 +151,7 @@ def test_leader_passes_an_obstacle_beside_its_path(method: str) -> None:
 
 
 def test_leader_deadlock_on_an_obstacle_across_the_path() -> None:
-    sc = dataclasses.replace(
-        _obstacle_scenario(1.0), obstacles=[Ball(np.array([0.0, 15.0]), 2.0)], horizon=800.0
-    )
+    sc = _with_obstacles(_obstacle_scenario(1.0), [Ball(np.array([0.0, 15.0]), 2.0)], horizon=800.0)
     start = np.array([[[-6.0, -5.0], [5.0, -6.0], [6.0, 4.0], [-5.0, 6.0]]])
     out = run(sc, start, "mapf-assigned")
     assert not out.success[0]
@@ -157,9 +165,9 @@ def test_formation_avoids_a_moving_obstacle(method: str) -> None:
     """A ball drifting west across the path: the leader swerves behind it (east)."""
 
     def scenario(k_c: float) -> Scenario:
-        return dataclasses.replace(
+        return _with_obstacles(
             _obstacle_scenario(k_c),
-            obstacles=[Ball(np.array([8.0, 20.0]), 1.5, velocity=np.array([-0.02, 0.0]))],
+            [Ball(np.array([8.0, 20.0]), 1.5, velocity=np.array([-0.02, 0.0]))],
         )
 
     start = np.array([[[-6.0, -5.0], [5.0, -6.0], [6.0, 4.0], [-5.0, 6.0]]])

@@ -48,8 +48,5 @@ class VehicleClock:
                 self.rate = min(max(rate, 0.01), 1000.0)
                 self.calibrated = True
 
-    def reset_reference(self) -> None:
-        self._samples.clear()
-
     def wall_seconds(self, vehicle_seconds: float) -> float:
         return vehicle_seconds / self.rate

@@ -19,8 +19,8 @@ class PreflightFailed(FlightError):
     """Pre-flight checks failed; ``problems`` lists ``(sysid, what)``. Nothing was armed."""
 
     def __init__(self, problems: list[tuple[int, str]]) -> None:
-        self.problems = problems
-        lines = [f"vehicle {sysid}: {what}" for sysid, what in problems]
+        self.problems = problems or [(0, "unknown (no check named a reason)")]
+        lines = [f"vehicle {sysid}: {what}" for sysid, what in self.problems]
         super().__init__("pre-flight checks failed:\n  " + "\n  ".join(lines))
 
 

@@ -1,7 +1,8 @@
 """What happens in a flight, as events and a status snapshot that every view reads.
 
-The terminal view, the ``--json`` printer, the flight log (and later MQTT) all
-subscribe to the same stream, so they can never disagree about what happened.
+The terminal view, the ``--json`` printer, the flight log and MQTT all follow the
+same stream (through :class:`~swarmctl.fly.port.FlightPort`), so they can never
+disagree about what happened.
 """
 
 from __future__ import annotations
@@ -36,8 +37,7 @@ class VehicleStatus:
     sysid: int
     slot: int
     autopilot: str = ""
-    #: connected, ready, airborne, controlled, holding, landing, returning, landed, lost,
-    #: back (lost, heard again, not re-used), taken-over
+    #: A :class:`~swarmctl.fly.states.VehicleState` value.
     state: str = "connecting"
     mode: str = ""
     armed: bool = False
@@ -79,6 +79,3 @@ class EventBus:
             with contextlib.suppress(Exception):  # a broken view must never stop the flight
                 listener(event)
         return event
-
-    def kinds(self) -> list[str]:
-        return [e.kind for e in self.history]

@@ -1,18 +1,23 @@
-"""A whole flight, as a state machine for the swarm and for each vehicle.
+"""A whole flight: the async shell around the supervisor's decisions.
 
 connect and identify → pre-flight checks → arm and take off (layered) → setpoint stream
 → OFFBOARD / GUIDED → formation control (gather, form, trajectory, hold) → end action →
-disarmed on the ground. One ticker runs the controller for every vehicle at once, on
-vehicle time. Whatever ends the control loop (the mission is done, a failsafe, the
-operator, an exception) goes through :meth:`Flight._end`, which stops every commanded
-vehicle before anything else, so no vehicle is ever left flying on a stale velocity.
+disarmed on the ground. One ticker runs on vehicle time: each tick it gathers a typed
+:class:`~swarmctl.fly.supervisor.Snapshot` of the swarm, asks the
+:class:`~swarmctl.fly.supervisor.Supervisor` what to do and applies the decision. The
+judgement lives there; this module owns the clock, the links and the waiting.
+
+Whatever ends the control loop (the mission is done, a failsafe, the operator, an
+exception) goes through :meth:`Flight._end`, which stops every vehicle we fly before
+anything else, so no vehicle is left flying on a stale velocity, and then tells the
+truth about every vehicle that was armed during the flight.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
-import gc
+import dataclasses
 import time
 import traceback
 from collections.abc import Awaitable
@@ -32,45 +37,64 @@ from swarmctl.fly.errors import (
 )
 from swarmctl.fly.events import Event, EventBus, FlightStatus, Level, VehicleStatus
 from swarmctl.fly.formation_control import FormationControl
-from swarmctl.fly.operator import OperatorCommands
-from swarmctl.fly.outcomes import (
-    ABORT,
-    CONTROL_PHASES,
-    DONE,
-    FAILSAFE_HOLD,
-    LAND_ALL,
-    LATE_TICK,
-    MAX_TIME,
-    NO_VEHICLES,
-    RTL_ALL,
-)
 from swarmctl.fly.plan import FlightPlan, build_plan, signing_key
+from swarmctl.fly.port import FlightPort, Interface
 from swarmctl.fly.preflight import not_ready, preflight_problems
-from swarmctl.fly.recording import FlightRecording
+from swarmctl.fly.recording import FlightRecorder
+from swarmctl.fly.states import (
+    CONTROL_PHASES,
+    HOLD_FIRST,
+    MISSION_END,
+    Outcome,
+    Phase,
+    VehicleState,
+)
+from swarmctl.fly.supervisor import (
+    Policy,
+    Snapshot,
+    Supervisor,
+    VehicleEnd,
+    end_report,
+    to_bring_down,
+)
 from swarmctl.link.connection import Connection
 from swarmctl.link.endpoint import Endpoint
-from swarmctl.link.frames import SharedFrame, has_fix
+from swarmctl.link.frames import SharedFrame
 from swarmctl.link.streamer import SetpointStreamer
 from swarmctl.link.vehicle import Vehicle
 from swarmctl.mission.schema import Mission
 
+#: Vehicle seconds of setpoint history the supervisor sees (a vehicle's HEARTBEAT
+#: showing it left the velocity mode arrives up to a second or two after the gap).
+GAP_LOOKBACK = 5.0
+
 
 @dataclass
 class FlightResult:
-    outcome: str
+    outcome: Outcome
     formed: bool
     formed_at: float | None
+    #: Every vehicle armed during the flight is on the ground and disarmed.
     landed: bool
     out_dir: Path | None
     events: list[Event] = field(default_factory=list)
+    #: Each vehicle armed during the flight, at the end.
+    vehicles: list[VehicleEnd] = field(default_factory=list)
+    late_ticks: int = 0
+    #: Link counters summed over the flight's connections (frames, garbage, signing).
+    link: dict[str, int] = field(default_factory=dict)
 
     @property
     def success(self) -> bool:
-        return self.outcome == DONE and self.formed and self.landed
+        return self.outcome == Outcome.DONE and self.formed and self.landed
 
 
-class Flight(OperatorCommands, FlightRecording):
-    """``result = await Flight(mission).run()``; ``request_abort()`` from a signal handler."""
+class Flight:
+    """``result = await Flight(mission).run()``; ``request_abort()`` from a signal handler.
+
+    Interfaces (views, MQTT) see it through :attr:`port`; :meth:`plug` one to have it
+    started and stopped with the flight.
+    """
 
     def __init__(
         self,
@@ -90,37 +114,59 @@ class Flight(OperatorCommands, FlightRecording):
         self.link_urls = links or list(mission.vehicles.links)
         self.n = mission.formation.build().n
         self.status = FlightStatus(mission.name)
+        self.port = FlightPort(self)
         self.clock = VehicleClock()
         self.streamer = SetpointStreamer()
         self.connections: list[Connection] = []
         self.vehicles: list[Vehicle] = []
+        self.interfaces: list[Interface] = []
         self.sitl: Any = None
-        self.mqtt: Any = None
         self.plan: FlightPlan | None = None
         self.control: FormationControl | None = None
-        self.log: Any = None
+        self.supervisor = Supervisor(self._policy())
         self.tlog: Any = None
-        #: Vehicle index → state (see VehicleStatus.state).
-        self.state: list[str] = []
-        self.commanded: list[int] = []  # vehicle indices the controller flies, in its order
+        self.recorder = FlightRecorder(mission, self.status, out_dir)
+        self.t0 = 0.0
         self._abort = asyncio.Event()
         self._abort_count = 0
-        self._stale_since: float | None = None
-        self._last_ref_msg: Any = None
-        #: (wall time, position messages received per vehicle) at the last link-quality count.
-        self._counts_at: tuple[float, list[int]] | None = None
-        self._pending_events: list[Event] = []
-        self.t0 = 0.0
-        self.ticks = 0
-        self.late_ticks = 0
-        # Wall seconds between rebuilds of the per-vehicle status (view: 4 Hz, MQTT).
-        mqtt_rate = mission.mqtt.telemetry_rate if mission.mqtt is not None else 0.0
-        self.status_period = 1.0 / max(4.0, mqtt_rate)
-        self._status_at = 0.0
         self._last_tick_wall = 0.0
-        self._paused_at: float | None = None
-        self._requested: str | None = None
+        self._ref: tuple[int, int] | None = None  # (vehicle, position count) of the clock
         self._clock_task: asyncio.Task | None = None
+
+    # --- the port's side ----------------------------------------------------------------
+    def plug(self, interface: Interface) -> None:
+        """Start ``interface`` with the flight and stop it once the flight's end is known."""
+        self.interfaces.append(interface)
+
+    @property
+    def aborting(self) -> bool:
+        return self._abort.is_set()
+
+    def request_abort(self) -> int:
+        """First call: hold every vehicle, then land. Later calls: send every vehicle a
+        hold at once (without waiting for anything) for a caller that exits now.
+        Returns how many aborts were asked for."""
+        self._abort_count += 1
+        if self._abort_count == 1:
+            self.emit("abort", "operator abort: holding, then landing", level="warning")
+            self._abort.set()
+        else:
+            self.emit("abort", "second abort: hold sent, exiting now", level="error")
+            for v in self.vehicles:
+                v.hold_now()
+        return self._abort_count
+
+    @property
+    def leader_speed_cap(self) -> float:
+        return self.plan.setup.leader.speed_cap
+
+    @property
+    def late_ticks(self) -> int:
+        return self.supervisor.late_ticks
+
+    @property
+    def ticks(self) -> int:
+        return self.recorder.ticks
 
     # --- events -------------------------------------------------------------------------
     def emit(
@@ -128,15 +174,18 @@ class Flight(OperatorCommands, FlightRecording):
     ) -> Event:
         t = self.mission_time() if self.control is not None else None
         ev = Event(kind, message, t, sysid, level, data=data)
-        if self.log is not None:
-            self.log.event(kind, message, t=t, sysid=sysid, level=level, **data)
-        else:
-            self._pending_events.append(ev)
+        self.recorder.event(ev)
         return self.bus.emit(ev)
 
     def mission_time(self, wall: float | None = None) -> float:
         """Vehicle seconds since formation control started."""
         return self.clock.now(wall) - self.t0
+
+    def _phase(self, phase: Phase) -> None:
+        if self.status.phase != phase:
+            previous = self.status.phase
+            self.status.phase = phase
+            self.emit("phase", f"{previous} → {phase}", phase=phase, previous=previous)
 
     async def _watch_clock(self) -> None:
         """Learn the vehicles' clock rate from connect on, so control starts on it."""
@@ -149,11 +198,16 @@ class Flight(OperatorCommands, FlightRecording):
                 self._refresh_status()  # the control loop updates it itself
             await asyncio.sleep(0.05)
 
-    def _phase(self, phase: str) -> None:
-        if self.status.phase != phase:
-            previous = self.status.phase
-            self.status.phase = phase
-            self.emit("phase", f"{previous} → {phase}", phase=phase, previous=previous)
+    def _observe_clock(self) -> None:
+        """Feed the clock each new position timestamp of the reference vehicle."""
+        for k in self.supervisor.commanded or range(len(self.vehicles)):
+            tel = self.vehicles[k].telemetry
+            if tel.position_at is None:
+                continue
+            if self._ref != (k, tel.positions):
+                self._ref = (k, tel.positions)
+                self.clock.observe(tel.boot_time, tel.position_at)
+            return
 
     async def _guard(self, awaitable: Awaitable):
         """Await, unless the operator aborts first (then :class:`Aborted`)."""
@@ -172,8 +226,9 @@ class Flight(OperatorCommands, FlightRecording):
 
     # --- the whole flight ---------------------------------------------------------------
     async def run(self) -> FlightResult:
-        outcome = ABORT
-        landed = False
+        outcome = Outcome.ABORT
+        landed = True  # nothing armed yet
+        ends: list[VehicleEnd] = []
         try:
             await self._open()
             await self._guard(self._connect())
@@ -183,7 +238,7 @@ class Flight(OperatorCommands, FlightRecording):
                 await self._guard(self._start_control())
                 outcome = await self._control_loop()
             except Aborted:
-                outcome = ABORT
+                outcome = Outcome.ABORT
             except Exception as exc:  # anything airborne must be brought down
                 self.emit(
                     "error",
@@ -191,67 +246,88 @@ class Flight(OperatorCommands, FlightRecording):
                     level="error",
                     traceback=traceback.format_exc(),
                 )
-                outcome = ABORT
-            landed = await self._end(outcome)
+                outcome = Outcome.ABORT
+            landed, ends = await self._end(outcome)
         except Aborted:
             self.emit("end", "aborted before take-off: nothing was armed", level="warning")
         finally:
-            await self._close(outcome, landed)
+            await self._close(outcome, landed, ends)
         formed_at = None if self.control is None else self.control.formed_at
         return FlightResult(
-            outcome, formed_at is not None, formed_at, landed, self.out_dir, self.bus.history
+            outcome,
+            formed_at is not None,
+            formed_at,
+            landed,
+            self.out_dir,
+            self.bus.history,
+            ends,
+            self.late_ticks,
+            self.link_counters(),
         )
+
+    def link_counters(self) -> dict[str, int]:
+        """Each link counter summed over the flight's connections."""
+        total: dict[str, int] = {}
+        for conn in self.connections:
+            for name, value in dataclasses.asdict(conn.counters).items():
+                total[name] = total.get(name, 0) + value
+        return total
 
     async def _open(self) -> None:
         key = signing_key(self.mission, self.mission_path)
-        if self.mission.mqtt is not None:
-            from swarmctl.mqtt.interface import MqttInterface
-
-            base = None if self.mission_path is None else self.mission_path.parent
-            self.mqtt = MqttInterface(self, self.mission.mqtt, base)
-            self.mqtt.start()
+        for interface in self.interfaces:
+            interface.start()
         tlog = None
         if self.out_dir is not None and self.mission.log.tlog:
             from swarmctl.link.tlog import Tlog
 
             self.out_dir.mkdir(parents=True, exist_ok=True)
-            tlog = self.tlog = Tlog(self.out_dir / "flight.tlog")
+            tlog = self.tlog = self.recorder.tlog = Tlog(self.out_dir / "flight.tlog")
         if self.use_sitl:
-            from sitl.server import Sitl
-            from swarmctl.fly.sitl_launch import sitl_config
-
             conn = Connection(Endpoint("udpin", "127.0.0.1", 0), signing_key=key, tlog=tlog)
             await conn.open()
             self.connections.append(conn)
-            cfg = sitl_config(self.mission, conn.local_address[1])
-            if key is not None:
-                cfg.signing_key = key
-            self.sitl = Sitl(cfg)
-            await self.sitl.start()
-            self.emit(
-                "sitl",
-                f"bundled SITL: {cfg.count} {cfg.autopilot} vehicles, speedup {cfg.speedup:g}",
-            )
-        else:
-            for url in self.link_urls:
-                conn = Connection(Endpoint.parse(url), signing_key=key, tlog=tlog)
-                await conn.open()
-                self.connections.append(conn)
-                self.emit("link", f"listening on {url}" if url.startswith("udpin") else f"{url}")
+            await self._start_sitl(conn.local_address[1], key)
+            return
+        for url in self.link_urls:
+            conn = Connection(Endpoint.parse(url), signing_key=key, tlog=tlog)
+            await conn.open(must_connect=True)
+            self.connections.append(conn)
+            self.emit("link", f"listening on {url}" if url.startswith("udpin") else f"{url}")
 
-    async def _close(self, outcome: str, landed: bool) -> None:
+    async def _start_sitl(self, port: int, key: bytes | None) -> None:
+        """The bundled SITL in this process (imported only for a flight that uses it)."""
+        from sitl.server import Sitl
+        from swarmctl.fly.sitl_launch import sitl_config
+
+        cfg = sitl_config(self.mission, port)
+        if key is not None:
+            cfg.signing_key = key
+        self.sitl = Sitl(cfg)
+        await self.sitl.start()
+        self.emit(
+            "sitl", f"bundled SITL: {cfg.count} {cfg.autopilot} vehicles, speedup {cfg.speedup:g}"
+        )
+
+    async def _close(self, outcome: Outcome, landed: bool, ends: list[VehicleEnd]) -> None:
         if self._clock_task is not None:
             self._clock_task.cancel()
         with contextlib.suppress(Exception):
             self._refresh_status()  # the final states (landed) for every view
-        if self.mqtt is not None:
-            await self.mqtt.stop()
+        for interface in self.interfaces:
+            await interface.stop()
         await self.streamer.close()
-        if self.log is not None:
-            summary = {"outcome": outcome, "landed": landed, "ticks": self.ticks}
-            if self.control is not None:
-                summary["formed_at"] = self.control.formed_at
-            self.log.close(summary)
+        summary: dict[str, Any] = {
+            "outcome": outcome,
+            "landed": landed,
+            "ticks": self.ticks,
+            "late_ticks": self.late_ticks,
+            "vehicles": [e.to_dict() for e in ends],
+            "link": self.link_counters(),
+        }
+        if self.control is not None:
+            summary["formed_at"] = self.control.formed_at
+        self.recorder.close(summary)
         for conn in self.connections:
             await conn.close()
         if self.tlog is not None:
@@ -262,7 +338,7 @@ class Flight(OperatorCommands, FlightRecording):
     # --- connect and identify -----------------------------------------------------------
     async def _connect(self) -> None:
         spec = self.mission.vehicles
-        self._phase("connect")
+        self._phase(Phase.CONNECT)
         want = spec.sysids
         timeout = spec.connect_timeout
         loop = asyncio.get_running_loop()
@@ -279,27 +355,16 @@ class Flight(OperatorCommands, FlightRecording):
                 channels = [seen[s] for s in sorted(seen)[: self.n]]
                 break
             if loop.time() > deadline:
-                links = ", ".join(str(c.endpoint) for c in self.connections)
-                heard = ", ".join(map(str, sorted(seen))) or "none"
-                if want is not None:
-                    missing = ", ".join(str(s) for s in want if s not in seen)
-                    raise MissingVehicles(
-                        f"vehicle(s) {missing} not heard within {timeout:g} s on {links} "
-                        f"(heard: {heard}); nothing was commanded"
-                    )
-                raise MissingVehicles(
-                    f"{len(seen)} of {self.n} vehicles heard within {timeout:g} s on {links} "
-                    f"(heard: {heard}); nothing was commanded"
-                )
+                raise MissingVehicles(self._missing(seen, want, timeout))
             await asyncio.sleep(0.05)
         self.vehicles = [Vehicle(ch, self.streamer) for ch in channels]
-        self.state = ["connected"] * self.n
         expect = spec.autopilot
         for v in self.vehicles:
             if expect != "auto" and v.dialect.name != expect:
                 raise WrongAutopilot(
                     f"vehicle {v.sysid} is {v.dialect.name}, but vehicles.autopilot is {expect}"
                 )
+        self.supervisor = Supervisor(self._policy())
         self._clock_task = asyncio.create_task(self._watch_clock(), name="vehicle-clock")
         self.status.vehicles = [
             VehicleStatus(v.sysid, k, v.dialect.name) for k, v in enumerate(self.vehicles)
@@ -310,31 +375,87 @@ class Flight(OperatorCommands, FlightRecording):
             sysids=[v.sysid for v in self.vehicles],
         )
 
+    def _missing(self, seen: dict, want: list[int] | None, timeout: float) -> str:
+        links = ", ".join(str(c.endpoint) for c in self.connections)
+        heard = ", ".join(map(str, sorted(seen))) or "none"
+        if want is not None:
+            missing = ", ".join(str(s) for s in want if s not in seen)
+            return (
+                f"vehicle(s) {missing} not heard within {timeout:g} s on {links} "
+                f"(heard: {heard}); nothing was commanded"
+            )
+        return (
+            f"{len(seen)} of {self.n} vehicles heard within {timeout:g} s on {links} "
+            f"(heard: {heard}); nothing was commanded"
+        )
+
+    def _policy(self) -> Policy:
+        """The supervisor's policy for the vehicles known so far (and the plan, once made)."""
+        m, fl = self.mission, self.mission.flight
+        vs = self.vehicles
+        plan = self.plan
+        return Policy(
+            failsafe=m.failsafe,
+            sysids=tuple(v.sysid for v in vs),
+            velocity_mode=tuple(v.dialect.velocity_mode for v in vs),
+            setpoint_timeout=np.array([v.dialect.setpoint_timeout for v in vs], dtype=float),
+            altitudes=np.zeros(len(vs)) if plan is None else plan.altitudes,
+            rate=fl.rate,
+            max_time=fl.max_time,
+            altitude_gain=fl.altitude_gain,
+            max_climb=fl.max_climb,
+            geofence=None if plan is None else plan.geofence,
+        )
+
     # --- pre-flight ---------------------------------------------------------------------
     async def _preflight(self) -> None:
-        self._phase("preflight")
+        self._phase(Phase.PREFLIGHT)
         rate = self.mission.flight.telemetry_rate or self.mission.flight.rate
         await asyncio.gather(*(v.request_streams(position_rate=rate) for v in self.vehicles))
         timeout = self.mission.vehicles.ready_timeout
         loop = asyncio.get_running_loop()
         deadline = loop.time() + timeout
         while not self.clock.calibrated or not all(
-            v.ready and v.ch.latest.get("GLOBAL_POSITION_INT") for v in self.vehicles
+            v.ready and v.telemetry.has_fix for v in self.vehicles
         ):
             if loop.time() > deadline:
-                raise PreflightFailed(
-                    [(v.sysid, not_ready(v)) for v in self.vehicles if not v.ready]
-                )
+                problems = [
+                    (v.sysid, not_ready(v))
+                    for v in self.vehicles
+                    if not (v.ready and v.telemetry.has_fix)
+                ]
+                if not self.clock.calibrated:
+                    problems.append(
+                        (self.vehicles[0].sysid, "no position timestamps to learn its clock from")
+                    )
+                raise PreflightFailed(problems)
             await asyncio.sleep(0.05)
         frame = self._frame()
-        ned = self._positions(frame)[0]
+        ned = self.positions(frame)[0]
         self.plan = build_plan(self.mission, frame, ned[:, :2].mean(axis=0))
+        self.supervisor.policy = self._policy()
         problems = preflight_problems(self.vehicles, ned, frame, self.plan, self.mission.failsafe)
         if problems:
             raise PreflightFailed(problems)
-        self._open_log(frame)
-        self.state = ["ready"] * self.n
+        self.recorder.open_log(self._log_header(frame))
+        for k in range(self.n):
+            self.supervisor.set_state(k, VehicleState.READY)
         self.emit("preflight", "pre-flight checks passed")
+
+    def _log_header(self, frame: SharedFrame) -> dict[str, Any]:
+        m = self.mission
+        return {
+            "mission": m.name,
+            "method": m.method,
+            "units": m.units,
+            "sysids": [v.sysid for v in self.vehicles],
+            "autopilots": [v.dialect.name for v in self.vehicles],
+            "offsets": self.plan.setup.formation.offsets.tolist(),
+            "tolerance": m.tolerance,
+            "origin": [frame.lat, frame.lon, frame.alt],
+            "obstacles": [o.model_dump() for o in m.obstacles],
+            "rate": m.flight.rate,
+        }
 
     def _frame(self) -> SharedFrame:
         origin = self.mission.flight.origin
@@ -342,45 +463,38 @@ class Flight(OperatorCommands, FlightRecording):
             origin = self.mission.sitl.home
         if origin is not None:
             return SharedFrame(*origin)
-        return SharedFrame.at_home(self.vehicles[0].ch.latest["HOME_POSITION"])
+        return SharedFrame.at_home(self.vehicles[0].telemetry.home)
 
     # --- take-off and control start -----------------------------------------------------
     async def _take_off(self) -> None:
-        self._phase("takeoff")
+        self._phase(Phase.TAKEOFF)
         alts = self.plan.altitudes
         timeout = self.mission.flight.takeoff_timeout
 
         async def one(k: int, v: Vehicle) -> None:
             await v.takeoff(float(alts[k]), timeout)
-            self.state[k] = "airborne"
+            self.supervisor.set_state(k, VehicleState.AIRBORNE)
             self.emit("airborne", f"vehicle {v.sysid} at {alts[k]:.1f} m", sysid=v.sysid)
 
         await _all(one(k, v) for k, v in enumerate(self.vehicles))
 
     async def _start_control(self) -> None:
-        async def one(k: int, v: Vehicle) -> None:
-            await v.start_velocity_control()
-            self.state[k] = "controlled"
-
-        await _all(one(k, v) for k, v in enumerate(self.vehicles))
-        self.commanded = list(range(self.n))
+        await _all(v.start_velocity_control() for v in self.vehicles)
         fs = self.mission.failsafe
         self.control = FormationControl(
-            self.plan.scenario, self.mission.flight.hold_at_end, max(fs.min_separation, 1.0)
+            self.plan.setup, self.mission.flight.hold_at_end, max(fs.min_separation, 1.0)
         )
+        self.supervisor.start_control(self.control)
         self.t0 = self.clock.now()
         self.emit("control", f"{self.vehicles[0].dialect.velocity_mode}: formation control starts")
 
     # --- the control loop ---------------------------------------------------------------
-    async def _control_loop(self) -> str:
-        # Everything built so far lives for the whole flight: keep it out of the garbage
-        # collector's generations, so its passes stay short and rare (tick latency tail).
-        gc.freeze()
+    async def _control_loop(self) -> Outcome:
         period = 1.0 / self.mission.flight.rate
         t_next = self.mission_time()
         while True:
             if self._abort.is_set():
-                return ABORT
+                return Outcome.ABORT
             now = self.mission_time()
             if now < t_next:
                 await asyncio.sleep(self.clock.wall_seconds(t_next - now))
@@ -388,261 +502,124 @@ class Flight(OperatorCommands, FlightRecording):
             t_next += period
             if t_next < now:
                 t_next = now + period
-            if self._requested is not None:
-                return self._requested
             outcome = self.tick()
             if outcome is not None:
                 return outcome
 
-    def tick(self) -> str | None:
+    def tick(self) -> Outcome | None:
         """One control tick for the whole swarm; an outcome ends the loop."""
         wall = time.monotonic()
         self._observe_clock()
-        t = self.mission_time(wall)
-        fs = self.mission.failsafe
+        snap = self.snapshot(wall)
+        d = self.supervisor.decide(snap)
+        for k in d.retired:
+            self.streamer.remove(self.vehicles[k])
+        for j, k in enumerate(d.targets):
+            n, e, down = d.velocity[j]
+            self.vehicles[k].send_velocity(n, e, down)
+        sent = time.monotonic() if len(d.targets) else None
+        for note in d.notices:
+            self.emit(note.kind, note.message, note.sysid, note.level, **note.data)
+        if d.phase is not None:
+            self._phase(d.phase)
+        if d.log_phase is not None:
+            self.recorder.tick(
+                snap.t,
+                wall,
+                d.log_phase,
+                self.vehicles,
+                self.supervisor.states,
+                self.supervisor.commanded,
+                snap.ned,
+                d.step,
+                sent,
+                d.separation,
+                snap.rate,
+            )
+        return d.outcome
+
+    def snapshot(self, wall: float | None = None) -> Snapshot:
+        """The swarm now, for the supervisor (ages and gaps in vehicle seconds)."""
+        wall = time.monotonic() if wall is None else wall
         rate = self.clock.rate
-        ned, has_fix = self._positions(self.plan.frame)
-        pos_age = np.array(
-            [
-                (wall - v.ch.received_at.get("GLOBAL_POSITION_INT", -np.inf)) * rate
-                for v in self.vehicles
-            ]
-        )
-        hb_age = np.array([(wall - v.ch.last_heartbeat_wall) * rate for v in self.vehicles])
-
-        # Our own loop was late (a stalled process, a busy machine): what arrived meanwhile
-        # may not be read yet, so ages say nothing about the links. Hold for this tick
-        # and judge the links on the next one.
-        late = self._last_tick_wall and wall - self._last_tick_wall > max(
-            LATE_TICK, 5.0 / (self.mission.flight.rate * rate)
-        )
+        since = wall - self._last_tick_wall if self._last_tick_wall else 0.0
         self._last_tick_wall = wall
-        if late:
-            self.late_ticks += 1
-            self._stop(self.commanded)
-            return None
-        outcome = self._check_links(ned, pos_age, hb_age, fs)
-        if outcome is not None:
-            return outcome
-        if not self.commanded:
-            return NO_VEHICLES
-        idx = np.array(self.commanded)
-        commanded = np.zeros(self.n, dtype=bool)
-        commanded[idx] = True
-        ne, up = ned[:, :2], -ned[:, 2]
-
-        stale = (pos_age[idx] > fs.stale_after) | ~has_fix[idx]
-        if stale.any():
-            if self._stale_since is None:
-                self._stale_since = t
-                old = [self.vehicles[k].sysid for k in idx[stale]]
-                self.emit(
-                    "stale", f"stale position from {old}: holding", level="warning", sysids=old
-                )
-            self._stop(idx)
-            self._record(t, wall, None, idx, ned, "stale-hold")
-            return None
-        if self._stale_since is not None:
-            self.emit("fresh", "positions fresh again: control resumes")
-            self._stale_since = None
-
-        v_up = self._altitude_hold(idx, up[idx])
-        if self._paused_at is not None:
-            for j, k in enumerate(idx):
-                self.vehicles[k].send_velocity(0.0, 0.0, -v_up[j])
-            self.control.t_prev = t
-            self._phase("paused")
-            self._record(t, wall, None, idx, ned, "paused")
-            return None
-
-        # Vehicles we see flying but do not command: obstacles, and in the separation check.
-        visible = np.array(
-            [not commanded[k] and self._visible(k, pos_age, hb_age) for k in range(self.n)]
-        )
-        foreign = np.flatnonzero(visible)
-        step = self.control.step(t, ne[idx], ne[foreign] if len(foreign) else None)
-
-        if self.plan.geofence is not None:
-            breach = self.plan.geofence.predicted(ne[idx], up[idx], step.v, v_up)
-            bad = [(self.vehicles[k].sysid, w) for k, w in zip(idx, breach, strict=True) if w]
-            if bad:
-                text = "; ".join(f"vehicle {s} would be {', '.join(w)}" for s, w in bad)
-                self.emit(
-                    "geofence",
-                    f"predicted geofence breach: {text}",
-                    level="error",
-                    sysids=[s for s, _ in bad],
-                )
-                self._record(t, wall, step, idx, ned, "failsafe-hold")
-                return FAILSAFE_HOLD
-        separation = None
-        if fs.min_separation > 0:
-            seen = np.flatnonzero(commanded | visible)
-            if len(seen) > 1:
-                p = np.column_stack([ne[seen], up[seen]])
-                d = np.linalg.norm(p[:, None] - p[None], axis=-1)
-                d[np.diag_indices(len(seen))] = np.inf
-                separation = float(d.min())
-                if d.min() < fs.min_separation:
-                    a, b = np.unravel_index(d.argmin(), d.shape)
-                    pair = [self.vehicles[seen[a]].sysid, self.vehicles[seen[b]].sysid]
-                    self.emit(
-                        "separation",
-                        f"vehicles {pair[0]} and {pair[1]} are {d.min():.2f} m "
-                        f"apart (< {fs.min_separation:g} m)",
-                        level="error",
-                        sysids=pair,
-                    )
-                    self._record(t, wall, step, idx, ned, "failsafe-hold")
-                    return FAILSAFE_HOLD
-
-        for j, k in enumerate(idx):
-            self.vehicles[k].send_velocity(step.v[j, 0], step.v[j, 1], -v_up[j])
-        sent = time.monotonic()
-        self._phase(step.phase)
-        if step.reached and self.control.formed_at == t:
-            self.emit("formed", f"formation reached at t = {t:.1f} s", formed_at=t)
-        self._record(t, wall, step, idx, ned, step.phase, sent, separation)
-        if step.done:
-            return DONE
-        max_time = self.mission.flight.max_time
-        if t > max_time:
-            self.emit("max-time", f"formation control ran {max_time:g} s: ending", level="warning")
-            return MAX_TIME
-        return None
-
-    def _altitude_hold(self, idx: np.ndarray, up: np.ndarray) -> np.ndarray:
-        """Climb rate (m/s, up) that brings each commanded vehicle to its layer."""
-        fl = self.mission.flight
-        error = self.plan.altitudes[idx] - up
-        return np.clip(fl.altitude_gain * error, -fl.max_climb, fl.max_climb)
-
-    def _stop(self, ks) -> None:
-        """Zero velocity for these vehicles (they stay in OFFBOARD/GUIDED)."""
-        for k in ks:
-            self.vehicles[k].send_velocity(0.0, 0.0, 0.0)
-
-    def _observe_clock(self) -> None:
-        for k in self.commanded or range(len(self.vehicles)):
-            m = self.vehicles[k].ch.latest.get("GLOBAL_POSITION_INT")
-            if m is None:
-                continue
-            if m is not self._last_ref_msg:
-                self._last_ref_msg = m
-                self.clock.observe(
-                    m.time_boot_ms / 1000.0, self.vehicles[k].ch.received_at["GLOBAL_POSITION_INT"]
-                )
-            return
-
-    def _visible(self, k: int, pos_age: np.ndarray, hb_age: np.ndarray) -> bool:
-        """A vehicle we do not command but still see flying (an obstacle to the others)."""
-        fs = self.mission.failsafe
-        v = self.vehicles[k]
-        rel = v.relative_altitude
-        return (
-            pos_age[k] < fs.link_timeout
-            and hb_age[k] < fs.link_timeout
-            and rel is not None
-            and rel > 0.5
+        ned, has_fix = self.positions()
+        tels = [v.telemetry for v in self.vehicles]
+        lookback = wall - GAP_LOOKBACK / rate
+        return Snapshot(
+            t=self.mission_time(wall),
+            since_last_tick=since,
+            rate=rate,
+            ned=ned,
+            has_fix=has_fix,
+            position_age=np.array(
+                [np.inf if t.position_at is None else (wall - t.position_at) * rate for t in tels]
+            ),
+            heartbeat_age=np.array([(wall - t.heartbeat_at) * rate for t in tels]),
+            armed=np.array([t.armed for t in tels], dtype=bool),
+            in_velocity_mode=np.array(
+                [
+                    t.mode == v.dialect.velocity_mode
+                    for t, v in zip(tels, self.vehicles, strict=True)
+                ],
+                dtype=bool,
+            ),
+            mode=tuple(t.mode for t in tels),
+            relative_altitude=np.array(
+                [np.nan if t.relative_altitude is None else t.relative_altitude for t in tels]
+            ),
+            stream_gap=np.array([v.stream_gap(lookback, wall) * rate for v in self.vehicles]),
         )
 
-    def _check_links(self, ned, pos_age, hb_age, fs) -> str | None:
-        for k, v in enumerate(self.vehicles):
-            fresh = pos_age[k] < fs.stale_after and hb_age[k] < min(fs.link_timeout, 2.0)
-            if self.state[k] == "lost" and fresh:
-                self.state[k] = "back"
-                self.emit(
-                    "vehicle-back",
-                    f"vehicle {v.sysid} is heard again; it is not re-used",
-                    sysid=v.sysid,
-                    level="warning",
-                )
-        for k in list(self.commanded):
-            v = self.vehicles[k]
-            if hb_age[k] > fs.link_timeout or pos_age[k] > fs.link_timeout:
-                what = "heartbeat" if hb_age[k] > fs.link_timeout else "position"
-                self._retire(k, ned, "lost")
-                self.emit(
-                    "vehicle-lost",
-                    f"vehicle {v.sysid}: no {what} for {fs.link_timeout:g} s "
-                    f"(policy: {fs.on_link_loss})",
-                    sysid=v.sysid,
-                    level="error",
-                )
-                if fs.on_link_loss == "hold":
-                    return FAILSAFE_HOLD
-                if fs.on_link_loss == "land":
-                    return LAND_ALL
-                continue
-            if v.mode != v.dialect.velocity_mode or not v.armed:
-                self._retire(k, ned, "taken-over")
-                self.streamer.remove(v)
-                self.emit(
-                    "takeover",
-                    f"vehicle {v.sysid} left {v.dialect.velocity_mode} "
-                    f"(now {v.mode or 'unknown'}, {'armed' if v.armed else 'disarmed'}): "
-                    "no longer commanded, avoided as an obstacle",
-                    sysid=v.sysid,
-                    level="warning",
-                )
-        return None
-
-    def _retire(self, k: int, ned: np.ndarray, state: str) -> None:
-        j = self.commanded.index(k)
-        x = ned[self.commanded, :2]
-        self.commanded.remove(k)
-        self.state[k] = state
-        self.streamer.remove(self.vehicles[k])
-        if self.commanded:
-            self.control.retire(j, x)
-
-    def _positions(self, frame: SharedFrame) -> tuple[np.ndarray, np.ndarray]:
+    def positions(self, frame: SharedFrame | None = None) -> tuple[np.ndarray, np.ndarray]:
         """NED positions ``(n, 3)`` in the shared frame (NaN where unknown) and a has-fix mask."""
-        lat = np.full(len(self.vehicles), np.nan)
-        lon, alt = lat.copy(), lat.copy()
-        for k, v in enumerate(self.vehicles):
-            m = v.ch.latest.get("GLOBAL_POSITION_INT")
-            if has_fix(m):
-                lat[k], lon[k], alt[k] = m.lat / 1e7, m.lon / 1e7, m.alt / 1e3
-        ok = ~np.isnan(lat)
+        frame = frame or self.plan.frame
+        geo = [v.telemetry.geodetic for v in self.vehicles]
+        ok = np.array([g is not None for g in geo], dtype=bool)
         ned = np.full((len(self.vehicles), 3), np.nan)
         if ok.any():
-            ned[ok] = frame.to_ned(lat[ok], lon[ok], alt[ok])
+            lla = np.array([g for g in geo if g is not None])
+            ned[ok] = frame.to_ned(lla[:, 0], lla[:, 1], lla[:, 2])
         return ned, ok
 
+    def _refresh_status(self) -> None:
+        """Vehicle rows from the latest telemetry, outside the control loop."""
+        if not self.status.vehicles:
+            return
+        frame = self.plan.frame if self.plan is not None else None
+        if frame is None and (self.use_sitl or self.vehicles[0].telemetry.home is not None):
+            frame = self._frame()
+        ned = None if frame is None else self.positions(frame)[0]
+        self.recorder.vehicle_rows(self.vehicles, self.supervisor.states, ned, rate=self.clock.rate)
+
     # --- the end ------------------------------------------------------------------------
-    async def _end(self, outcome: str) -> bool:
-        """Stop every commanded vehicle, then the end action; True once all are down."""
-        flying = [
-            k
-            for k in range(self.n)
-            if self.state[k] in ("controlled", "airborne")
-            or (self.state[k] in ("ready", "connected") and self.vehicles[k].armed)
-        ]
-        # A lost vehicle that came back was never re-used; now that the flight ends it
-        # is landed with the others (its own failsafe had it holding or landing).
-        flying += [k for k in range(self.n) if self.state[k] == "back" and self.vehicles[k].armed]
+    async def _end(self, outcome: Outcome) -> tuple[bool, list[VehicleEnd]]:
+        """Stop every vehicle we fly, then the end action; judge every vehicle armed."""
+        sup = self.supervisor
+        armed = np.array([v.armed for v in self.vehicles], dtype=bool)
+        flying = to_bring_down(sup.states, armed)
         fs = self.mission.failsafe
-        if outcome in (FAILSAFE_HOLD, ABORT):
-            self._phase("failsafe-hold" if outcome == FAILSAFE_HOLD else "abort-hold")
+        if outcome in HOLD_FIRST:
+            self._phase(Phase.ABORT_HOLD if outcome == Outcome.ABORT else Phase.FAILSAFE_HOLD)
             for k in flying:
-                self.state[k] = "holding"
+                sup.set_state(k, VehicleState.HOLDING)
             await self._each(flying, "hold", lambda v: v.hold())
-            if outcome == FAILSAFE_HOLD:
+            if outcome != Outcome.ABORT:
                 self.emit("hold", f"holding (after_hold: {fs.after_hold})", level="warning")
-                wait = fs.hold_time if fs.after_hold == "land" else None
+                wait = self.clock.wall_seconds(fs.hold_time) if fs.after_hold == "land" else None
                 with contextlib.suppress(TimeoutError):
                     await asyncio.wait_for(self._abort.wait(), wait)
         else:
             for k in flying:
                 self.vehicles[k].send_velocity(0.0, 0.0, 0.0)
-        action = self.mission.flight.end if outcome in (DONE, MAX_TIME, NO_VEHICLES) else "land"
-        if outcome == RTL_ALL:
+        action = self.mission.flight.end if outcome in MISSION_END else "land"
+        if outcome == Outcome.RTL_ALL:
             action = "rtl"
-        self._phase("landing" if action == "land" else "rtl")
+        self._phase(Phase.LANDING if action == "land" else Phase.RTL)
         verb = (lambda v: v.land()) if action == "land" else (lambda v: v.return_to_launch())
         for k in flying:
-            self.state[k] = "landing" if action == "land" else "returning"
+            sup.set_state(k, VehicleState.LANDING if action == "land" else VehicleState.RETURNING)
         await self._each(flying, action, verb)
         for k in flying:
             await self.vehicles[k].stop_velocity_control()
@@ -650,19 +627,33 @@ class Flight(OperatorCommands, FlightRecording):
         down = await self._each(flying, "wait-disarmed", lambda v: v.wait_disarmed(timeout))
         for k in flying:
             if down.get(k):
-                self.state[k] = "landed"
-        self._phase("done")
-        landed = all(down.get(k) for k in flying)
-        level: Level = "info" if landed else "error"
-        self.emit(
-            "end",
-            f"{outcome}: {len([k for k in flying if down.get(k)])} of {len(flying)} "
-            f"vehicles down and disarmed",
-            level=level,
-            outcome=outcome,
-            landed=landed,
+                sup.set_state(k, VehicleState.LANDED)
+        self._phase(Phase.DONE)
+        return self._judge_end(outcome)
+
+    def _judge_end(self, outcome: Outcome) -> tuple[bool, list[VehicleEnd]]:
+        """The truth about every vehicle armed during the flight, from its telemetry."""
+        snap = self.snapshot()
+        tels = [v.telemetry for v in self.vehicles]
+        landed, ends, notices = end_report(
+            self.supervisor.policy.sysids,
+            self.supervisor.states,
+            np.array([t.ever_armed for t in tels], dtype=bool),
+            snap.armed,
+            snap.relative_altitude,
+            snap.heartbeat_age,
+            self.mission.failsafe.link_timeout,
         )
-        return landed
+        for note in notices:
+            self.emit(note.kind, note.message, note.sysid, note.level, **note.data)
+        down = sum(e.landed for e in ends)
+        text = f"{outcome}: {down} of {len(ends)} armed vehicles down and disarmed"
+        up = [e.sysid for e in ends if not e.landed]
+        if up:
+            text += f"; NOT down: {', '.join(map(str, up))}"
+        level: Level = "info" if landed else "error"
+        self.emit("end", text, level=level, outcome=outcome, landed=landed, not_landed=up)
+        return landed, ends
 
     async def _each(self, ks: list[int], what: str, verb) -> dict[int, bool]:
         async def one(k: int) -> bool:
@@ -691,4 +682,4 @@ async def _all(coros) -> None:
             raise r
 
 
-__all__ = ["Flight", "FlightError", "FlightResult"]
+__all__ = ["Flight", "FlightError", "FlightResult", "Outcome"]

@@ -19,8 +19,8 @@ from swarmctl.control.leader import ModifiedLeader
 from swarmctl.control.methods import FormationController, make_controller
 from swarmctl.control.metrics import formation_status
 from swarmctl.control.obstacles import Ball, Obstacle
+from swarmctl.control.setup import FormationSetup
 from swarmctl.control.tasks import Array
-from swarmctl.sim.scenario import Scenario
 
 
 @dataclass(frozen=True)
@@ -37,19 +37,19 @@ class Step:
 
 
 class FormationControl:
-    def __init__(self, scenario: Scenario, hold_at_end: float, foreign_radius: float) -> None:
-        self.sc = scenario
+    def __init__(self, setup: FormationSetup, hold_at_end: float, foreign_radius: float) -> None:
+        self.sc = setup
         self.hold_at_end = hold_at_end
         self.foreign_radius = foreign_radius
-        self.slots = np.arange(scenario.formation.n)  # slots still in the formation
-        self.formation = scenario.formation
+        self.slots = np.arange(setup.formation.n)  # slots still in the formation
+        self.formation = setup.formation
         self.ctrl: FormationController = make_controller(
-            scenario.method, self.formation, scenario.control
+            setup.method, self.formation, setup.control
         )
         self.leader = ModifiedLeader(
-            scenario.trajectory, list(scenario.obstacles), scenario.leader, self.ctrl.lam
+            setup.trajectory, list(setup.obstacles), setup.leader, self.ctrl.lam
         )
-        self.released_at: float | None = 0.0 if scenario.leader_start == "start" else None
+        self.released_at: float | None = 0.0 if setup.leader_start == "start" else None
         self.formed_at: float | None = None
         self.held_since: float | None = None
         self.t_prev: float | None = None

@@ -3,11 +3,16 @@
 Positions are (north, east) metres in the shared frame and altitudes metres above the
 origin. A breach is *predicted* when a vehicle's position plus its commanded velocity
 over the look-ahead leaves the fence, so the swarm holds before it crosses.
+
+A breach is a :class:`Breach`: its ``kind`` says which limit (``kind.horizontal`` for
+the polygon and the radius, the only limits that apply on the ground), ``str()`` the
+message for a person.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from enum import Enum
 
 import numpy as np
 
@@ -26,6 +31,35 @@ def inside_polygon(p: Array, vertices: Array) -> np.ndarray:
     return (crosses & (px < x_at)).sum(axis=-1) % 2 == 1
 
 
+class BreachKind(Enum):
+    POLYGON = "polygon"
+    RADIUS = "radius"
+    BELOW = "below"
+    ABOVE = "above"
+
+    @property
+    def horizontal(self) -> bool:
+        """A limit on the (north, east) position, not the altitude."""
+        return self in (BreachKind.POLYGON, BreachKind.RADIUS)
+
+
+@dataclass(frozen=True)
+class Breach:
+    """One limit a point is outside of; ``limit`` is the radius or altitude (m) crossed."""
+
+    kind: BreachKind
+    limit: float | None = None
+
+    def __str__(self) -> str:
+        if self.kind is BreachKind.POLYGON:
+            return "outside the fence polygon"
+        if self.kind is BreachKind.RADIUS:
+            return f"more than {self.limit:g} m from the origin"
+        if self.kind is BreachKind.BELOW:
+            return f"below {self.limit:g} m"
+        return f"above {self.limit:g} m"
+
+
 @dataclass(frozen=True)
 class Geofence:
     polygon: Array | None = None
@@ -34,27 +68,31 @@ class Geofence:
     max_altitude: float | None = None
     lookahead: float = 2.0
 
-    def violations(self, ne: Array, altitude: Array) -> list[list[str]]:
-        """For each vehicle, which limits the point ``(ne, altitude)`` is outside of."""
+    def violations(self, ne: Array, altitude: Array) -> list[list[Breach]]:
+        """For each vehicle, which limits the point ``(ne, altitude)`` is outside of, in
+        the order polygon, radius, below, above. A NaN altitude breaches neither
+        altitude limit (to check the horizontal ones only)."""
         ne = np.atleast_2d(np.asarray(ne, dtype=float))
         alt = np.atleast_1d(np.asarray(altitude, dtype=float))
-        out: list[list[str]] = [[] for _ in range(len(ne))]
-        checks: list[tuple[str, np.ndarray]] = []
+        out: list[list[Breach]] = [[] for _ in range(len(ne))]
+        checks: list[tuple[Breach, np.ndarray]] = []
         if self.polygon is not None:
-            checks.append(("outside the fence polygon", ~inside_polygon(ne, self.polygon)))
+            checks.append((Breach(BreachKind.POLYGON), ~inside_polygon(ne, self.polygon)))
         if self.radius is not None:
             far = np.linalg.norm(ne, axis=-1) > self.radius
-            checks.append((f"more than {self.radius:g} m from the origin", far))
+            checks.append((Breach(BreachKind.RADIUS, self.radius), far))
         if self.min_altitude is not None:
-            checks.append((f"below {self.min_altitude:g} m", alt < self.min_altitude))
+            low = alt < self.min_altitude
+            checks.append((Breach(BreachKind.BELOW, self.min_altitude), low))
         if self.max_altitude is not None:
-            checks.append((f"above {self.max_altitude:g} m", alt > self.max_altitude))
-        for what, bad in checks:
+            high = alt > self.max_altitude
+            checks.append((Breach(BreachKind.ABOVE, self.max_altitude), high))
+        for breach, bad in checks:
             for i in np.flatnonzero(bad):
-                out[i].append(what)
+                out[i].append(breach)
         return out
 
-    def predicted(self, ne: Array, altitude: Array, v_ne: Array, v_up: Array) -> list[list[str]]:
+    def predicted(self, ne: Array, altitude: Array, v_ne: Array, v_up: Array) -> list[list[Breach]]:
         """Violations of where each vehicle will be after ``lookahead`` at its command."""
         h = self.lookahead
         return self.violations(

@@ -7,11 +7,12 @@ from pathlib import Path
 
 import numpy as np
 
-from swarmctl.control.leader import Waypoints
+from swarmctl.control.leader import ConstantVelocity, Waypoints
+from swarmctl.control.setup import FormationSetup
 from swarmctl.fly.geofence import Geofence
 from swarmctl.link.frames import SharedFrame
 from swarmctl.mission.schema import Mission
-from swarmctl.sim.scenario import Scenario, scenario_from_mission
+from swarmctl.mission.setup import setup_from_mission
 
 
 class PlanError(ValueError):
@@ -24,7 +25,7 @@ class PlanError(ValueError):
 
 
 def flight_problems(mission: Mission) -> list[tuple[str, str]]:
-    """What ``fly`` needs beyond the schema."""
+    """What ``fly`` needs of the mission's content beyond the schema (no files read)."""
     problems = []
     if mission.formation.build().dim != 2:
         problems.append(
@@ -33,10 +34,31 @@ def flight_problems(mission: Mission) -> list[tuple[str, str]]:
     return problems
 
 
+def prepare_flight(mission: Mission, mission_path: str | Path) -> list[tuple[str, str]]:
+    """Every ``(field, problem)`` that stops the mission at ``mission_path`` from flying,
+    beyond the schema: :func:`flight_problems`, the signing key and the MQTT password
+    (files relative to the mission's folder, environment variables). All are collected;
+    none is raised. An empty list: the flight can start."""
+    problems = flight_problems(mission)
+    base = Path(mission_path).parent
+    try:
+        signing_key(mission, Path(mission_path))
+    except PlanError as exc:
+        problems.append((exc.field, exc.message))
+    m = mission.mqtt
+    if m is not None:
+        try:
+            m.password(base)
+        except ValueError as exc:
+            where = "mqtt.password_env" if m.password_env is not None else "mqtt.password_file"
+            problems.append((where, str(exc)))
+    return problems
+
+
 @dataclass(frozen=True)
 class FlightPlan:
     mission: Mission
-    scenario: Scenario
+    setup: FormationSetup
     frame: SharedFrame
     #: Target altitude (m above the origin) of each slot-ordered vehicle.
     altitudes: np.ndarray
@@ -44,7 +66,7 @@ class FlightPlan:
 
     @property
     def n(self) -> int:
-        return self.scenario.formation.n
+        return self.setup.formation.n
 
 
 def build_plan(
@@ -52,7 +74,7 @@ def build_plan(
 ) -> FlightPlan:
     """``centre``: where the formation forms when the mission gives no ``leader.start``
     (the vehicles' centroid at the start of control)."""
-    sc = scenario_from_mission(mission)
+    sc = setup_from_mission(mission)
     fl = mission.flight
     start = None if mission.leader.start is not None else centre
     if fl.geodetic_waypoints is not None:
@@ -67,9 +89,7 @@ def build_plan(
     return FlightPlan(mission, sc, frame, altitudes, _geofence(mission, frame))
 
 
-def _moved_start(sc: Scenario, start: np.ndarray) -> Scenario:
-    from swarmctl.control.leader import ConstantVelocity
-
+def _moved_start(sc: FormationSetup, start: np.ndarray) -> FormationSetup:
     tr = sc.trajectory
     if isinstance(tr, Waypoints):
         points = tr.points.copy()

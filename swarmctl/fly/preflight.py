@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import numpy as np
-from pymavlink.dialects.v20 import common as M
 
 from swarmctl.fly.plan import FlightPlan
 from swarmctl.link.frames import SharedFrame
@@ -17,36 +16,40 @@ def preflight_problems(
     """``(sysid, what)`` for every check a vehicle fails: battery, home, armed, geofence."""
     problems: list[tuple[int, str]] = []
     for k, v in enumerate(vehicles):
-        st = v.ch.latest.get("SYS_STATUS")
-        if fs.min_battery > 0 and st is not None and 0 <= st.battery_remaining < fs.min_battery:
-            problems.append((v.sysid, f"battery {st.battery_remaining} % < {fs.min_battery:g} %"))
-        home = v.ch.latest["HOME_POSITION"]
-        home_ned = frame.to_ned(home.latitude / 1e7, home.longitude / 1e7, home.altitude / 1e3)
+        tel = v.telemetry
+        if fs.min_battery > 0 and tel.battery is not None and tel.battery < fs.min_battery:
+            problems.append((v.sysid, f"battery {tel.battery:g} % < {fs.min_battery:g} %"))
+        home_ned = frame.to_ned(*tel.home)
         if np.linalg.norm(ned[k, :2] - home_ned[:2]) > fs.max_home_distance:
             problems.append((v.sysid, f"more than {fs.max_home_distance:g} m from its home"))
-        if v.armed:
+        if tel.armed:
             problems.append((v.sysid, "already armed (someone else is flying it?)"))
     if plan.geofence is not None:
         # On the ground only the horizontal limits apply (it is below min_altitude).
         flat = plan.geofence.violations(ned[:, :2], np.full(len(vehicles), np.nan))
-        for k, what in enumerate(flat):
-            for w in what:
-                if "m from" in w or "polygon" in w:
-                    problems.append((vehicles[k].sysid, f"starts {w}"))
+        for k, breaches in enumerate(flat):
+            for b in breaches:
+                if b.kind.horizontal:
+                    problems.append((vehicles[k].sysid, f"starts {b}"))
     return problems
 
 
 def not_ready(v: Vehicle) -> str:
-    st = v.ch.latest.get("SYS_STATUS")
-    if st is None:
+    """Why a vehicle is not ready to arm (never empty)."""
+    tel = v.telemetry
+    if tel.status_at is None:
         return "no SYS_STATUS (telemetry streams not arriving?)"
     problems = []
-    if not st.onboard_control_sensors_health & M.MAV_SYS_STATUS_SENSOR_GPS:
+    if not tel.gps_healthy:
         problems.append("GPS unhealthy")
-    if not st.onboard_control_sensors_health & M.MAV_SYS_STATUS_PREARM_CHECK:
+    if not tel.prearm_ok:
         problems.append("pre-arm checks failing")
-    if "HOME_POSITION" not in v.ch.latest:
+    if tel.home is None:
         problems.append("no home position")
-    if "GLOBAL_POSITION_INT" not in v.ch.latest:
+    if tel.position_at is None:
         problems.append("no position")
+    elif not tel.has_fix:
+        problems.append("no position fix")
+    if tel.last_text:
+        problems.append(f"last message: {tel.last_text!r}")
     return ", ".join(problems) or "not ready"

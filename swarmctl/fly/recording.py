@@ -1,6 +1,6 @@
 """What a flight shows and keeps: the status every view reads, and the flight log.
 
-The status is refreshed by every control tick (and, outside the control loop, from the
+The status is refreshed at the views' rate (and, outside the control loop, from the
 latest telemetry); the log gets one line per tick, flushed at once, and the MAVLink
 log is flushed with it, so a crash loses at most the last tick.
 """
@@ -8,83 +8,95 @@ log is flushed with it, so a crash loses at most the last tick.
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from swarmctl.control.metrics import min_separation
-from swarmctl.fly.formation_control import Step
-from swarmctl.link.frames import SharedFrame, has_fix
+from swarmctl.fly.events import Event, FlightStatus
+from swarmctl.fly.states import Phase, VehicleState
+from swarmctl.link.vehicle import Vehicle
+from swarmctl.mission.schema import Mission
+
+#: Wall seconds over which the link quality (share of expected positions) is counted.
+QUALITY_WINDOW = 1.0
 
 
-class FlightRecording:
-    """Mixed into :class:`~swarmctl.fly.flight.Flight`."""
+class FlightRecorder:
+    """The flight's status rows, its ``flight.jsonl`` and the ``flight.tlog`` flushes."""
 
-    def _refresh_status(self) -> None:
-        """Vehicle rows from the latest telemetry, outside the control loop."""
-        if not self.status.vehicles:
-            return
-        frame = self.plan.frame if self.plan is not None else None
-        if frame is None and "HOME_POSITION" in self.vehicles[0].ch.latest:
-            frame = self._frame()
-        if frame is None:
-            return
-        ned, _ = self._positions(frame)
-        keep = [s.setpoint for s in self.status.vehicles], [s.error for s in self.status.vehicles]
-        self._update_vehicle_status(ned, *keep)
+    def __init__(
+        self, mission: Mission, status: FlightStatus, out_dir: Path | None, tlog: Any = None
+    ) -> None:
+        self.mission = mission
+        self.status = status
+        self.out_dir = out_dir
+        self.tlog = tlog
+        self.log: Any = None
+        self.ticks = 0
+        #: Wall seconds between rebuilds of the per-vehicle status (view: 4 Hz, MQTT).
+        mqtt_rate = mission.mqtt.telemetry_rate if mission.mqtt is not None else 0.0
+        self.status_period = 1.0 / max(4.0, mqtt_rate)
+        self._status_at = 0.0
+        self._pending: list[Event] = []
+        #: (wall time, position messages received per vehicle) at the last count.
+        self._counts_at: tuple[float, list[int]] | None = None
 
-    def _open_log(self, frame: SharedFrame) -> None:
+    # --- the log ------------------------------------------------------------------------
+    def event(self, ev: Event) -> None:
+        """Into the log; events before it opens wait and go in first."""
+        if self.log is None:
+            self._pending.append(ev)
+        else:
+            self.log.event(ev.kind, ev.message, t=ev.t, sysid=ev.sysid, level=ev.level, **ev.data)
+
+    def open_log(self, header: dict[str, Any]) -> None:
         if self.out_dir is None:
             return
         from swarmctl.record.flightlog import FlightLog
 
-        m = self.mission
-        header = {
-            "mission": m.name,
-            "method": m.method,
-            "units": m.units,
-            "sysids": [v.sysid for v in self.vehicles],
-            "autopilots": [v.dialect.name for v in self.vehicles],
-            "offsets": self.plan.scenario.formation.offsets.tolist(),
-            "tolerance": m.tolerance,
-            "origin": [frame.lat, frame.lon, frame.alt],
-            "obstacles": [o.model_dump() for o in m.obstacles],
-            "rate": m.flight.rate,
-        }
         self.log = FlightLog(self.out_dir / "flight.jsonl", header)
-        for ev in self._pending_events:
-            self.log.event(ev.kind, ev.message, t=ev.t, sysid=ev.sysid, level=ev.level, **ev.data)
-        self._pending_events.clear()
+        pending, self._pending = self._pending, []
+        for ev in pending:
+            self.event(ev)
 
-    def _record(
+    def close(self, summary: dict[str, Any]) -> None:
+        if self.log is not None:
+            self.log.close(summary)
+
+    def tick(
         self,
-        t,
-        wall,
-        step: Step | None,
-        idx,
-        ned,
-        phase: str,
+        t: float,
+        wall: float,
+        phase: Phase,
+        vehicles: Sequence[Vehicle],
+        states: Sequence[VehicleState],
+        commanded: Sequence[int],
+        ned: np.ndarray,
+        step: Any = None,
         sent: float | None = None,
         separation: float | None = None,
+        rate: float = 1.0,
     ) -> None:
-        """Log the tick; ``sent``: when its last setpoint went out (for the latency)."""
+        """Log one tick; ``sent``: when its last setpoint went out (for the latency)."""
         latency = ((time.monotonic() if sent is None else sent) - wall) * 1000.0
         self.ticks += 1
-        n = self.n
+        n = len(vehicles)
         unknown = np.isnan(ned).any(axis=1)
         x = [None if u else p for u, p in zip(unknown, (ned * [1, 1, -1]).tolist(), strict=True)]
         v: list = [None] * n
         errors: list = [None] * n
-        for j, k in enumerate(idx):
-            vel = self.vehicles[k].velocity
-            v[k] = list(vel)
+        active = [False] * n
+        for j, k in enumerate(commanded):
+            v[k] = list(vehicles[k].velocity)
+            active[k] = True
             if step is not None and j < len(step.errors):
                 errors[k] = float(step.errors[j])
-        active = [False] * n
-        for k in self.commanded:
-            active[k] = True
         sep = separation
         if sep is None:
-            pts = ned[~np.isnan(ned).any(axis=1)]
+            pts = ned[~unknown]
             sep = float(min_separation(pts * [1, 1, -1])) if len(pts) > 1 else None
         st = self.status
         st.t, st.ticks = t, self.ticks
@@ -95,12 +107,12 @@ class FlightRecording:
         # The views read the status a few times a second: no need to rebuild it per tick.
         if wall - self._status_at >= self.status_period:
             self._status_at = wall
-            self._update_vehicle_status(ned, v, errors)
+            self.vehicle_rows(vehicles, states, ned, v, errors, rate)
         if self.log is not None:
             self.log.tick(
                 t=t,
                 wall=time.time(),
-                phase=phase,
+                phase=str(phase),
                 ctrl_phase=0 if step is None else step.ctrl_phase,
                 active=active,
                 x=x,
@@ -111,38 +123,55 @@ class FlightRecording:
                 formation_error=None if step is None else step.formation_error,
                 min_separation=sep,
                 latency_ms=latency,
-                modes=[veh.mode for veh in self.vehicles],
+                modes=[veh.mode for veh in vehicles],
             )
         if self.tlog is not None:
             self.tlog.flush()
 
-    def _update_vehicle_status(self, ned, v, errors) -> None:
-        wall = time.monotonic()
-        window = 1.0
-        expected = (self.mission.flight.telemetry_rate or self.mission.flight.rate) * window
-        if self._counts_at is None or wall - self._counts_at[0] >= window:
-            counts = [veh.ch.counts.get("GLOBAL_POSITION_INT", 0) for veh in self.vehicles]
-            if self._counts_at is not None:
-                then, before = self._counts_at
-                span = (wall - then) * self.clock.rate
-                for k, s in enumerate(self.status.vehicles):
-                    got = counts[k] - before[k]
-                    s.link_quality = min(1.0, got / max(expected * span / window, 1e-9))
-            self._counts_at = (wall, counts)
-        for k, s in enumerate(self.status.vehicles):
-            veh = self.vehicles[k]
-            s.state = self.state[k]
-            s.mode = veh.mode
-            s.armed = veh.armed
-            p = ned[k]
-            s.position = None if np.isnan(p).any() else (float(p[0]), float(p[1]), float(-p[2]))
-            s.setpoint = v[k] if v[k] is None else tuple(v[k])
-            s.error = errors[k]
-            m = veh.ch.latest.get("GLOBAL_POSITION_INT")
-            if has_fix(m):
-                s.geodetic = (m.lat / 1e7, m.lon / 1e7, m.alt / 1e3)
-                s.velocity = (m.vx / 100.0, m.vy / 100.0, m.vz / 100.0)
-            st = veh.ch.latest.get("SYS_STATUS")
-            s.battery = (
-                None if st is None or st.battery_remaining < 0 else float(st.battery_remaining)
+    # --- the status ---------------------------------------------------------------------
+    def vehicle_rows(
+        self,
+        vehicles: Sequence[Vehicle],
+        states: Sequence[VehicleState],
+        ned: np.ndarray | None,
+        v: Sequence | None = None,
+        errors: Sequence | None = None,
+        rate: float = 1.0,
+    ) -> None:
+        """Each vehicle's row from its telemetry; ``v``/``errors`` None keeps the last ones."""
+        rows = self.status.vehicles
+        if v is None:
+            v = [r.setpoint for r in rows]
+        if errors is None:
+            errors = [r.error for r in rows]
+        self._link_quality(vehicles, rate)
+        for k, r in enumerate(rows):
+            tel = vehicles[k].telemetry
+            r.state = str(states[k])
+            r.mode = tel.mode
+            r.armed = tel.armed
+            p = None if ned is None else ned[k]
+            r.position = (
+                None if p is None or np.isnan(p).any() else (float(p[0]), float(p[1]), float(-p[2]))
             )
+            r.setpoint = None if v[k] is None else tuple(v[k])
+            r.error = errors[k]
+            if tel.geodetic is not None:
+                r.geodetic = tel.geodetic
+                r.velocity = tel.velocity
+            r.battery = tel.battery
+
+    def _link_quality(self, vehicles: Sequence[Vehicle], rate: float) -> None:
+        wall = time.monotonic()
+        fl = self.mission.flight
+        expected = (fl.telemetry_rate or fl.rate) * QUALITY_WINDOW
+        if self._counts_at is not None and wall - self._counts_at[0] < QUALITY_WINDOW:
+            return
+        counts = [veh.telemetry.positions for veh in vehicles]
+        if self._counts_at is not None:
+            then, before = self._counts_at
+            span = (wall - then) * rate
+            for k, r in enumerate(self.status.vehicles):
+                got = counts[k] - before[k]
+                r.link_quality = min(1.0, got / max(expected * span / QUALITY_WINDOW, 1e-9))
+        self._counts_at = (wall, counts)

@@ -9,6 +9,8 @@ from typing import TYPE_CHECKING
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from swarmctl.link.telemetry import Telemetry
+
 if TYPE_CHECKING:
     from swarmctl.link.connection import Address, Connection
 
@@ -26,6 +28,8 @@ class Channel:
         #: Wall time (monotonic) each message type last arrived, and how many arrived.
         self.received_at: dict[str, float] = {}
         self.counts: dict[str, int] = {}
+        #: The messages the bridge uses, typed (converted here, once, on arrival).
+        self.telemetry = Telemetry()
         self.conflict: Exception | None = None
         self.last_heartbeat_wall = 0.0
         self._waiters: list[tuple[str, Predicate, asyncio.Future]] = []
@@ -33,8 +37,10 @@ class Channel:
 
     def deliver(self, m: mavlink.MAVLink_message) -> None:
         kind = m.get_type()
+        now = time.monotonic()
         self.latest[kind] = m
-        self.received_at[kind] = time.monotonic()
+        self.received_at[kind] = now
+        self.telemetry.update(m, now)
         self.counts[kind] = self.counts.get(kind, 0) + 1
         for entry in list(self._waiters):
             want, pred, fut = entry

@@ -1,7 +1,8 @@
 """Autopilot dialects: what differs between PX4 and ArduPilot, behind one interface.
 
 Chosen from the HEARTBEAT's autopilot field. A dialect knows its mode table, how to
-take off, how velocity control starts and how often setpoints must be re-sent.
+take off, how velocity control starts and how long the autopilot follows a setpoint
+that is not renewed.
 """
 
 from __future__ import annotations
@@ -25,8 +26,10 @@ class Dialect(ABC):
     #: The mode in which the vehicle follows our velocity setpoints.
     velocity_mode: ClassVar[str]
     hold_mode: ClassVar[str]
-    #: Re-send velocity setpoints at least this often (simulated seconds).
-    setpoint_period: ClassVar[float]
+    #: Vehicle seconds without a setpoint after which the autopilot stops following us
+    #: (PX4: COM_OF_LOSS_T, then it leaves OFFBOARD; ArduCopter: the GUIDED velocity
+    #: target expires and it stops, staying in GUIDED).
+    setpoint_timeout: ClassVar[float]
     #: Streams to request on connect: message id → rate (Hz; 0 turns a stream off).
     #: PX4 streams ATTITUDE and LOCAL_POSITION_NED on its API link by default; the
     #: bridge uses neither, and with 100 vehicles they are half of all it would parse.
@@ -73,7 +76,7 @@ class Px4(Dialect):
     }
     velocity_mode = "OFFBOARD"
     hold_mode = "HOLD"
-    setpoint_period = 0.1  # PX4 wants > 2 Hz; MAVSDK streams at 20 Hz
+    setpoint_timeout = 1.0  # COM_OF_LOSS_T default
     stream_before_velocity_mode = True
 
     def mode_name(self, custom_mode: int) -> str:
@@ -104,7 +107,7 @@ class ArduCopter(Dialect):
     }
     velocity_mode = "GUIDED"
     hold_mode = "LOITER"
-    setpoint_period = 0.5  # GUIDED velocity targets expire after 3 s: re-send well inside
+    setpoint_timeout = 3.0  # GUIDED velocity targets expire after 3 s
     takeoff_in_velocity_mode = True
     streams = {**Dialect.streams, M.MAVLINK_MSG_ID_HEARTBEAT: 1.0}
 

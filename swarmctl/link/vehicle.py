@@ -10,6 +10,7 @@ from __future__ import annotations
 import asyncio
 import math
 import time
+from collections import deque
 
 from pymavlink.dialects.v20 import common as mavlink
 
@@ -17,11 +18,14 @@ from swarmctl.link.channel import Channel
 from swarmctl.link.dialects import Dialect, dialect_for
 from swarmctl.link.errors import CommandRejected, CommandTimeout, ModeTimeout
 from swarmctl.link.streamer import SetpointStreamer
+from swarmctl.link.telemetry import Telemetry
 
 M = mavlink
 #: SET_POSITION_TARGET_LOCAL_NED: velocity only (ignore position, acceleration, yaw, yaw rate).
 VELOCITY_MASK = 0x0DC7
 FORCE = 21196
+#: Gaps between two setpoints longer than this (wall s) are remembered (see stream_gap).
+GAP_NOTED = 0.05
 
 
 class Vehicle:
@@ -33,6 +37,8 @@ class Vehicle:
             raise ValueError("a vehicle is known only after its first HEARTBEAT")
         self.ch = channel
         self.dialect: Dialect = dialect_for(channel.heartbeat)
+        self.telemetry: Telemetry = channel.telemetry
+        self.telemetry.set_mode_names(self.dialect.mode_name)
         #: Re-sends setpoints well inside PX4's COM_OF_LOSS_T and ArduCopter's 3 s
         #: timeout, even at a SITL speedup of 10.
         self.streamer = streamer or SetpointStreamer(max_age=math.inf)
@@ -40,6 +46,8 @@ class Vehicle:
         self.velocity = (0.0, 0.0, 0.0)
         self.velocity_set_at = 0.0
         self.setpoint_sent_at = 0.0
+        #: (wall time a gap ended, its length in wall s) for recent long gaps.
+        self._gaps: deque[tuple[float, float]] = deque(maxlen=32)
 
     @property
     def sysid(self) -> int:
@@ -47,16 +55,28 @@ class Vehicle:
 
     @property
     def armed(self) -> bool:
-        return bool(self.ch.heartbeat.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
+        return self.telemetry.armed
 
     @property
     def mode(self) -> str:
-        return self.dialect.mode_name(self.ch.heartbeat.custom_mode)
+        return self.telemetry.mode
 
     @property
     def relative_altitude(self) -> float | None:
-        m = self.ch.latest.get("GLOBAL_POSITION_INT")
-        return None if m is None else m.relative_alt / 1000.0
+        return self.telemetry.relative_altitude
+
+    def stream_gap(self, since: float, now: float | None = None) -> float:
+        """The longest wall-time gap between two setpoints sent to this vehicle that ended
+        after ``since`` (wall), counting the gap still open now while it streams.
+
+        A gap longer than the autopilot's setpoint timeout means the vehicle may have
+        left the velocity mode because of us, not because a pilot took it over.
+        """
+        now = time.monotonic() if now is None else now
+        worst = max((g for end, g in self._gaps if end >= since), default=0.0)
+        if self.streaming and self.setpoint_sent_at:
+            worst = max(worst, now - self.setpoint_sent_at)
+        return worst
 
     # --- commands -----------------------------------------------------------------------
     async def command(
@@ -106,10 +126,8 @@ class Vehicle:
     @property
     def ready(self) -> bool:
         """GPS healthy and pre-arm checks passed (SYS_STATUS), home known."""
-        st = self.ch.latest.get("SYS_STATUS")
-        need = M.MAV_SYS_STATUS_PREARM_CHECK | M.MAV_SYS_STATUS_SENSOR_GPS
-        healthy = st is not None and st.onboard_control_sensors_health & need == need
-        return healthy and "HOME_POSITION" in self.ch.latest
+        t = self.telemetry
+        return t.gps_healthy and t.prearm_ok and t.home is not None
 
     async def wait_ready(self, timeout: float = 60.0) -> None:
         """Wait for the pre-flight state a take-off needs (streams must be on: request_streams)."""
@@ -129,8 +147,8 @@ class Vehicle:
             await self.set_mode(self.dialect.velocity_mode)
         if not self.armed:
             await self.arm()
-        home = self.ch.latest.get("HOME_POSITION")
-        home_amsl = None if home is None else home.altitude / 1000.0
+        home = self.telemetry.home
+        home_amsl = None if home is None else home[2]
         await self.command(
             M.MAV_CMD_NAV_TAKEOFF,
             *self.dialect.takeoff_params(altitude, home_amsl),
@@ -153,8 +171,11 @@ class Vehicle:
         self.send_setpoint()
 
     def send_setpoint(self) -> None:
-        t = self.ch.vehicle_time or 0.0
-        self.setpoint_sent_at = time.monotonic()
+        t = self.telemetry.boot_time or 0.0
+        now = time.monotonic()
+        if self.setpoint_sent_at and now - self.setpoint_sent_at > GAP_NOTED:
+            self._gaps.append((now, now - self.setpoint_sent_at))
+        self.setpoint_sent_at = now
         n, e, d = self.velocity
         self.ch.send(
             M.MAVLink_set_position_target_local_ned_message(

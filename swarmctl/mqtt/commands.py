@@ -13,13 +13,16 @@ Anything malformed or unknown is rejected with a reason and changes nothing.
 from __future__ import annotations
 
 import json
-from typing import Annotated, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 from pydantic import Field, PositiveFloat, ValidationError, model_validator
 
 from swarmctl.mission.load import _field_path, _message
 from swarmctl.mission.schema import FormationSpec
 from swarmctl.mission.schema_base import Section
+
+if TYPE_CHECKING:
+    from swarmctl.fly.port import FlightPort
 
 NorthEast = Annotated[list[float], Field(min_length=2, max_length=2)]
 COMMANDS = ("pause", "resume", "land", "rtl", "abort", "move_leader", "set_formation")
@@ -74,23 +77,23 @@ def parse_command(payload: bytes) -> Command:
         raise Rejected(reasons, cid, name) from None
 
 
-def dispatch(flight, cmd: Command) -> tuple[bool, str]:
-    """Carry out ``cmd`` on the flight: (accepted, reason)."""
+def dispatch(port: FlightPort, cmd: Command) -> tuple[bool, str]:
+    """Carry out ``cmd`` through the flight's port: (accepted, reason)."""
     c = cmd.command
     if c == "pause":
-        return flight.pause()
+        return port.pause()
     if c == "resume":
-        return flight.resume()
+        return port.resume()
     if c == "land":
-        return flight.land()
+        return port.land()
     if c == "rtl":
-        return flight.return_to_launch()
+        return port.return_to_launch()
     if c == "abort":
-        return flight.abort()
+        return port.abort()
     if c == "move_leader":
-        return flight.move_leader(cmd.waypoints, cmd.velocity, cmd.speed)
+        return port.move_leader(cmd.waypoints, cmd.velocity, cmd.speed)
     try:
         formation = cmd.formation.build()
     except ValueError as exc:
         return False, f"formation: {exc}"
-    return flight.change_formation(formation)
+    return port.change_formation(formation)

@@ -14,28 +14,27 @@ import asyncio
 import contextlib
 import ssl
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import aiomqtt
 
 from swarmctl.fly.events import Event
+from swarmctl.fly.port import FlightPort
 from swarmctl.mission.mqtt import MqttSpec
 from swarmctl.mqtt import payloads
 from swarmctl.mqtt.commands import Rejected, dispatch, parse_command
 from swarmctl.mqtt.topics import Topics
-
-if TYPE_CHECKING:
-    from swarmctl.fly.flight import Flight
 
 #: A publish not completed in this long means a half-dead connection: reconnect.
 PUBLISH_TIMEOUT = 5.0
 
 
 class MqttInterface:
-    def __init__(self, flight: Flight, spec: MqttSpec, base: Path | None = None) -> None:
-        self.flight = flight
+    """Plugged into a flight's port: ``flight.plug(MqttInterface(flight.port, spec))``."""
+
+    def __init__(self, port: FlightPort, spec: MqttSpec, base: Path | None = None) -> None:
+        self.port = port
         self.spec = spec
-        self.topics = Topics(spec.topic_prefix(flight.mission.name))
+        self.topics = Topics(spec.topic_prefix(port.mission_name))
         self.password = spec.password(base)
         self.base = base
         self.events: asyncio.Queue[Event] = asyncio.Queue(spec.queue)
@@ -53,7 +52,7 @@ class MqttInterface:
         self._event_ready = asyncio.Event()
         self._closing = asyncio.Event()
         self._closed = asyncio.Event()
-        flight.bus.subscribe(self._on_event)
+        port.subscribe(self._on_event)
 
     # --- lifecycle ----------------------------------------------------------------------
     def start(self) -> None:
@@ -99,7 +98,7 @@ class MqttInterface:
             "will": aiomqtt.Will(
                 self.topics.status,
                 payloads.status_payload(
-                    "offline", self.flight.mission.name, reason="connection lost"
+                    "offline", self.port.mission_name, reason="connection lost"
                 ),
                 qos=1,
                 retain=True,
@@ -133,7 +132,7 @@ class MqttInterface:
                     await client.subscribe(self.topics.command, qos=1)
                     await client.publish(
                         self.topics.status,
-                        payloads.status_payload("online", self.flight.mission.name),
+                        payloads.status_payload("online", self.port.mission_name),
                         qos=1,
                         retain=True,
                         timeout=PUBLISH_TIMEOUT,
@@ -141,7 +140,7 @@ class MqttInterface:
                     self.connected = True
                     self.counters["connects"] += 1
                     backoff = self.spec.reconnect_min
-                    self.flight.emit("mqtt", f"MQTT connected to {self.spec.host}:{self.spec.port}")
+                    self.port.note("mqtt", f"MQTT connected to {self.spec.host}:{self.spec.port}")
                     async with asyncio.TaskGroup() as tg:
                         tg.create_task(self._publish_loop(client))
                         tg.create_task(self._command_loop(client))
@@ -150,7 +149,7 @@ class MqttInterface:
                 if self.connected:
                     self.counters["disconnects"] += 1
                     self.connected = False
-                    self.flight.emit(
+                    self.port.note(
                         "mqtt", f"MQTT connection lost ({exc}); reconnecting", level="warning"
                     )
             finally:
@@ -159,7 +158,7 @@ class MqttInterface:
             await asyncio.sleep(backoff)
             if self.counters["connects"]:
                 missed = (asyncio.get_running_loop().time() - down_since) * self.spec.telemetry_rate
-                self.counters["dropped"] += round(missed) * (1 + len(self.flight.status.vehicles))
+                self.counters["dropped"] += round(missed) * (1 + len(self.port.status.vehicles))
             backoff = min(2 * backoff, self.spec.reconnect_max)
 
     async def _publish_event(self, client: aiomqtt.Client, e: Event) -> None:
@@ -178,16 +177,15 @@ class MqttInterface:
     async def _publish_offline(self, client: aiomqtt.Client) -> None:
         await self._drain(client)
         await self._publish_state(client)
-        offline = payloads.status_payload("offline", self.flight.mission.name, reason="ended")
+        offline = payloads.status_payload("offline", self.port.mission_name, reason="ended")
         await client.publish(
             self.topics.status, offline, qos=1, retain=True, timeout=PUBLISH_TIMEOUT
         )
         self._closed.set()
 
     async def _publish_state(self, client: aiomqtt.Client) -> None:
-        f = self.flight
-        status = f.status
-        commanded = [f.vehicles[k].sysid for k in f.commanded] if f.vehicles else []
+        status = self.port.status
+        commanded = self.port.commanded
         await client.publish(
             self.topics.swarm,
             payloads.swarm_payload(status, commanded),
@@ -250,13 +248,13 @@ class MqttInterface:
         else:
             cid, name = cmd.id, cmd.command
             try:
-                accepted, reason = dispatch(self.flight, cmd)
+                accepted, reason = dispatch(self.port, cmd)
             except Exception as exc:  # a command must never take the flight down
                 accepted, reason = False, f"failed: {exc}"
         if not accepted:
             self.counters["rejected"] += 1
         level = "info" if accepted else "warning"
-        self.flight.emit(
+        self.port.note(
             "command",
             f"command {name or '?'} ({cid or 'no id'}): {'accepted' if accepted else 'rejected'}: {reason}",
             level=level,
@@ -265,7 +263,7 @@ class MqttInterface:
             accepted=accepted,
             reason=reason,
         )
-        t = self.flight.status.t
+        t = self.port.status.t
         await client.publish(
             self.topics.ack,
             payloads.ack_payload(cid, name, accepted, reason, t),

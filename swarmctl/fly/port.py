@@ -1,0 +1,176 @@
+"""The one port every interface plugs into: a flight's status, its events, the operator's verbs.
+
+The live view, the ``--json`` printer and MQTT (and any later interface) see a flight
+only through a :class:`FlightPort`; the CLI assembles them. ``swarmctl.fly`` imports no
+interface, so an interface can never reach into the flight's internals, and the verbs
+mean the same whichever interface sends them.
+
+Each verb answers a :class:`Reply` ``(accepted, reason)`` and changes nothing when it is
+refused. Verbs only set what the control loop reads on its next tick (or the operator
+abort), so they are safe to call from any task on the flight's event loop.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import TYPE_CHECKING, NamedTuple, Protocol
+
+import numpy as np
+
+from swarmctl.control.formations import Formation
+from swarmctl.fly.events import Event, FlightStatus, Level
+from swarmctl.fly.states import CONTROL_PHASES, Outcome
+
+if TYPE_CHECKING:
+    from swarmctl.fly.flight import Flight
+
+
+class Reply(NamedTuple):
+    accepted: bool
+    reason: str
+
+
+class Interface(Protocol):
+    """What a plugged interface offers the flight: started on open, stopped on close
+    (after the final state is known, so it can publish it)."""
+
+    def start(self) -> None: ...
+
+    async def stop(self) -> None: ...
+
+
+class FlightPort:
+    """``port = flight.port``: read the status, follow the events, steer the flight."""
+
+    def __init__(self, flight: Flight) -> None:
+        self._flight = flight
+
+    # --- what it shows ------------------------------------------------------------------
+    @property
+    def mission_name(self) -> str:
+        return self._flight.mission.name
+
+    @property
+    def status(self) -> FlightStatus:
+        return self._flight.status
+
+    @property
+    def events(self) -> list[Event]:
+        """Every event so far, oldest first."""
+        return self._flight.bus.history
+
+    @property
+    def commanded(self) -> list[int]:
+        """System ids of the vehicles the controller flies now."""
+        f = self._flight
+        return [f.vehicles[k].sysid for k in f.supervisor.commanded] if f.vehicles else []
+
+    def subscribe(self, listener: Callable[[Event], None]) -> None:
+        """``listener(event)`` for every event from now on (it must not block)."""
+        self._flight.bus.subscribe(listener)
+
+    def note(self, kind: str, message: str, level: Level = "info", **data) -> None:
+        """An interface's own event (e.g. its connection), logged with the flight's."""
+        self._flight.emit(kind, message, level=level, **data)
+
+    # --- the operator's verbs -----------------------------------------------------------
+    def _not_controlling(self) -> str | None:
+        f = self._flight
+        if f.control is None or f.status.phase not in CONTROL_PHASES:
+            return f"not in formation control (phase {f.status.phase})"
+        if f.supervisor.requested is not None:
+            return f"the flight is already ending ({f.supervisor.requested})"
+        return None
+
+    def pause(self) -> Reply:
+        """Hold every vehicle where it is (zero velocity, still in OFFBOARD/GUIDED)."""
+        if (why := self._not_controlling()) is not None:
+            return Reply(False, why)
+        f = self._flight
+        if f.supervisor.paused_at is not None:
+            return Reply(False, "already paused")
+        f.supervisor.pause(f.mission_time())
+        f.emit("paused", "operator: paused (holding)")
+        return Reply(True, "paused")
+
+    def resume(self) -> Reply:
+        if (why := self._not_controlling()) is not None:
+            return Reply(False, why)
+        f = self._flight
+        if f.supervisor.paused_at is None:
+            return Reply(False, "not paused")
+        began = f.supervisor.resume()
+        f.control.pause_for(f.mission_time() - began)
+        f.emit("resumed", "operator: resumed")
+        return Reply(True, "resumed")
+
+    def land(self) -> Reply:
+        if (why := self._not_controlling()) is not None:
+            return Reply(False, why)
+        self._flight.supervisor.request(Outcome.LAND_ALL)
+        return Reply(True, "landing every vehicle")
+
+    def return_to_launch(self) -> Reply:
+        if (why := self._not_controlling()) is not None:
+            return Reply(False, why)
+        self._flight.supervisor.request(Outcome.RTL_ALL)
+        return Reply(True, "returning every vehicle to launch")
+
+    def abort(self) -> Reply:
+        """Hold every vehicle, then land (as the first Ctrl-C)."""
+        if self._flight.aborting:
+            return Reply(False, "already aborting")
+        self._flight.request_abort()
+        return Reply(True, "aborting: hold, then land")
+
+    def move_leader(
+        self,
+        waypoints: list[list[float]] | None = None,
+        velocity: list[float] | None = None,
+        speed: float | None = None,
+    ) -> Reply:
+        """A new route for the formation centre: waypoints (north, east) at ``speed``, or a velocity."""
+        if (why := self._not_controlling()) is not None:
+            return Reply(False, why)
+        f = self._flight
+        cap = f.leader_speed_cap
+        if waypoints is not None:
+            speed = speed or f.mission.leader.speed or 0.5 * cap
+            if speed > cap:
+                return Reply(False, f"speed {speed:g} is above the leader's cap {cap:g} m/s")
+            fence = f.plan.geofence
+            if fence is not None:
+                flat = fence.violations(np.array(waypoints), np.full(len(waypoints), np.nan))
+                bad = [
+                    p
+                    for p, w in zip(waypoints, flat, strict=True)
+                    if any(b.kind.horizontal for b in w)
+                ]
+                if bad:
+                    return Reply(False, f"waypoint(s) {bad} outside the geofence")
+        elif velocity is not None and float(np.linalg.norm(velocity)) > cap:
+            return Reply(
+                False,
+                f"velocity {float(np.linalg.norm(velocity)):g} m/s is above the leader's cap {cap:g}",
+            )
+        f.control.set_route(f.mission_time(), waypoints, velocity, speed or 0.0)
+        what = (
+            f"{len(waypoints)} waypoint(s) at {speed:g} m/s"
+            if waypoints is not None
+            else f"velocity {velocity}"
+        )
+        f.emit("route", f"operator: new leader route: {what}")
+        return Reply(True, "new route")
+
+    def change_formation(self, formation: Formation) -> Reply:
+        if (why := self._not_controlling()) is not None:
+            return Reply(False, why)
+        f = self._flight
+        if formation.dim != 2:
+            return Reply(False, "fly supports planar (2D) formations")
+        if formation.n != f.n:
+            return Reply(False, f"the formation has {formation.n} slots; this flight has {f.n}")
+        ned = f.positions()[0]
+        f.control.set_formation(formation, ned[f.supervisor.commanded, :2])
+        f.emit("formation", f"operator: new formation of {formation.n} slots (reassigned)")
+        return Reply(True, "new formation")

@@ -1,0 +1,150 @@
+"""One vehicle's telemetry, typed: each message the bridge uses is converted once, on arrival.
+
+The flight never reads a raw MAVLink message: it reads these fields. What a field
+means is decided here, in one place: a GLOBAL_POSITION_INT of all zeros is "no fix"
+(ArduCopter sends it before its first fix), a negative ``battery_remaining`` is
+"unknown", a HEARTBEAT counts only from the autopilot component (a camera or gimbal
+on the same system id sends HEARTBEATs of its own, with other modes and no armed flag).
+
+Times are wall (``time.monotonic``) seconds of arrival; the vehicle's own clock is
+``boot_time`` (``time_boot_ms``), which runs faster than the wall under a SITL speedup.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from pymavlink.dialects.v20 import common as mavlink
+
+M = mavlink
+#: A position, as (latitude °, longitude °, altitude m AMSL).
+Geodetic = tuple[float, float, float]
+
+
+def _no_mode(_custom_mode: int) -> str:
+    return ""
+
+
+@dataclass(slots=True)
+class Telemetry:
+    """The latest state of one vehicle as its messages told it."""
+
+    #: Turns a HEARTBEAT's custom_mode into a mode name (set by the autopilot dialect).
+    mode_names: Callable[[int], str] = field(default=_no_mode, repr=False)
+
+    # HEARTBEAT (autopilot component only)
+    heartbeat_at: float = 0.0
+    heartbeats: int = 0
+    armed: bool = False
+    #: Whether this vehicle has been seen armed since we connected.
+    ever_armed: bool = False
+    custom_mode: int = 0
+    mode: str = ""
+    system_status: int = 0
+
+    # GLOBAL_POSITION_INT
+    position_at: float | None = None
+    positions: int = 0
+    #: None until the vehicle has a fix (and whenever it reports all zeros).
+    geodetic: Geodetic | None = None
+    relative_altitude: float | None = None  # m above home
+    velocity: tuple[float, float, float] | None = None  # NED m/s
+    boot_time: float | None = None  # s, the vehicle's clock
+
+    # SYS_STATUS
+    status_at: float | None = None
+    sensors_health: int = 0
+    battery: float | None = None  # percent; None when the vehicle does not know
+
+    # HOME_POSITION
+    home: Geodetic | None = None
+
+    # EXTENDED_SYS_STATE
+    landed_state: int = M.MAV_LANDED_STATE_UNDEFINED
+
+    # STATUSTEXT
+    last_text: str = ""
+    last_text_at: float | None = None
+
+    def update(self, m: mavlink.MAVLink_message, wall: float) -> None:
+        """Fold one message in (types the bridge does not use are ignored)."""
+        convert = _CONVERTERS.get(m.get_type())
+        if convert is not None:
+            convert(self, m, wall)
+
+    def set_mode_names(self, mode_names: Callable[[int], str]) -> None:
+        self.mode_names = mode_names
+        self.mode = mode_names(self.custom_mode) if self.heartbeats else ""
+
+    # --- derived ------------------------------------------------------------------------
+    @property
+    def has_fix(self) -> bool:
+        return self.geodetic is not None
+
+    @property
+    def gps_healthy(self) -> bool:
+        return bool(self.sensors_health & M.MAV_SYS_STATUS_SENSOR_GPS)
+
+    @property
+    def prearm_ok(self) -> bool:
+        return bool(self.sensors_health & M.MAV_SYS_STATUS_PREARM_CHECK)
+
+
+def _heartbeat(t: Telemetry, m, wall: float) -> None:
+    if m.get_srcComponent() != M.MAV_COMP_ID_AUTOPILOT1:
+        return
+    t.heartbeat_at = wall
+    t.heartbeats += 1
+    t.armed = bool(m.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
+    t.ever_armed = t.ever_armed or t.armed
+    if m.custom_mode != t.custom_mode or t.heartbeats == 1:
+        t.custom_mode = m.custom_mode
+        t.mode = t.mode_names(m.custom_mode)
+    t.system_status = m.system_status
+
+
+def _position(t: Telemetry, m, wall: float) -> None:
+    t.position_at = wall
+    t.positions += 1
+    t.boot_time = m.time_boot_ms / 1000.0
+    if m.lat == 0 and m.lon == 0:  # ArduCopter before its first fix
+        t.geodetic = None
+        t.relative_altitude = None
+        t.velocity = None
+        return
+    t.geodetic = (m.lat / 1e7, m.lon / 1e7, m.alt / 1000.0)
+    t.relative_altitude = m.relative_alt / 1000.0
+    t.velocity = (m.vx / 100.0, m.vy / 100.0, m.vz / 100.0)
+
+
+def _sys_status(t: Telemetry, m, wall: float) -> None:
+    t.status_at = wall
+    t.sensors_health = m.onboard_control_sensors_health
+    t.battery = None if m.battery_remaining < 0 else float(m.battery_remaining)
+
+
+def _home(t: Telemetry, m, wall: float) -> None:
+    t.home = (m.latitude / 1e7, m.longitude / 1e7, m.altitude / 1000.0)
+
+
+def _extended(t: Telemetry, m, wall: float) -> None:
+    t.landed_state = m.landed_state
+
+
+def _statustext(t: Telemetry, m, wall: float) -> None:
+    text = m.text
+    if isinstance(text, bytes):
+        text = text.decode("utf-8", "replace")
+    t.last_text = text.rstrip("\x00")
+    t.last_text_at = wall
+
+
+_CONVERTERS: dict[str, Callable[[Telemetry, mavlink.MAVLink_message, float], None]] = {
+    "HEARTBEAT": _heartbeat,
+    "GLOBAL_POSITION_INT": _position,
+    "SYS_STATUS": _sys_status,
+    "HOME_POSITION": _home,
+    "EXTENDED_SYS_STATE": _extended,
+    "STATUSTEXT": _statustext,
+}

@@ -1,0 +1,360 @@
+"""The flight's decisions, tick by tick, on made-up snapshots (pure logic, milliseconds).
+
+Each failsafe of ``swarmctl fly`` and both bugs of the safety review are here as a row
+or a short sequence of snapshots; the SITL flight tests check the same end to end.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+import pytest
+
+from swarmctl.fly.geofence import Geofence
+from swarmctl.fly.states import Outcome, Phase, VehicleState
+from swarmctl.fly.supervisor import (
+    TOGETHER,
+    Policy,
+    Snapshot,
+    Supervisor,
+    end_report,
+    to_bring_down,
+)
+from swarmctl.mission.flight import FailsafeSpec
+
+N = 4
+SYSIDS = (1, 2, 3, 4)
+#: A 2 × 2 square 8 m apart at 10 m (NED: down is -10).
+SQUARE = np.array([[0, 0, -10], [0, 8, -10], [8, 0, -10], [8, 8, -10]], dtype=float)
+
+
+@dataclass
+class FakeStep:
+    v: np.ndarray
+    errors: np.ndarray
+    formation_error: float = 0.0
+    reached: bool = False
+    phase: str = "trajectory"
+    ctrl_phase: int = 2
+    leader: np.ndarray = None
+    nominal: np.ndarray = None
+    done: bool = False
+
+
+class FakeController:
+    """Commands (1, 0) m/s to everyone; records what it was asked."""
+
+    def __init__(self, done_at: float = np.inf) -> None:
+        self.formed_at: float | None = None
+        self.t_prev: float | None = None
+        self.done_at = done_at
+        self.steps: list[tuple[float, np.ndarray, np.ndarray | None]] = []
+        self.retired: list[int] = []
+
+    def step(self, t, x, foreign=None):
+        self.steps.append((t, x.copy(), None if foreign is None else foreign.copy()))
+        self.t_prev = t
+        m = len(x)
+        return FakeStep(
+            v=np.tile([1.0, 0.0], (m, 1)),
+            errors=np.zeros(m),
+            leader=np.zeros(2),
+            nominal=np.zeros(2),
+            done=t >= self.done_at,
+        )
+
+    def retire(self, index, x):
+        self.retired.append(index)
+
+
+def policy(autopilot: str = "px4", **failsafe) -> Policy:
+    fs = FailsafeSpec(**{"link_timeout": 3.0, "stale_after": 0.5, **failsafe})
+    timeout = 1.0 if autopilot == "px4" else 3.0
+    mode = "OFFBOARD" if autopilot == "px4" else "GUIDED"
+    return Policy(
+        failsafe=fs,
+        sysids=SYSIDS,
+        velocity_mode=(mode,) * N,
+        setpoint_timeout=np.full(N, timeout),
+        altitudes=np.full(N, 10.0),
+        rate=10.0,
+        max_time=100.0,
+    )
+
+
+def snap(t: float = 1.0, **changes) -> Snapshot:
+    """A healthy swarm in OFFBOARD at 10 m, with ``changes`` (arrays or per-vehicle dicts)."""
+    base = dict(
+        t=t,
+        since_last_tick=0.1,
+        rate=1.0,
+        ned=SQUARE.copy(),
+        has_fix=np.ones(N, dtype=bool),
+        position_age=np.full(N, 0.1),
+        heartbeat_age=np.full(N, 0.3),
+        armed=np.ones(N, dtype=bool),
+        in_velocity_mode=np.ones(N, dtype=bool),
+        mode=("OFFBOARD",) * N,
+        relative_altitude=np.full(N, 10.0),
+        stream_gap=np.full(N, 0.05),
+    )
+    for key, value in changes.items():
+        if isinstance(value, dict):  # {vehicle index: value}
+            arr = np.array(base[key], copy=True) if key != "mode" else list(base[key])
+            for k, x in value.items():
+                arr[k] = x
+            value = tuple(arr) if key == "mode" else arr
+        base[key] = value
+    return Snapshot(**base)
+
+
+def controlling(p: Policy | None = None, control: FakeController | None = None) -> Supervisor:
+    s = Supervisor(p or policy())
+    s.start_control(control or FakeController())
+    return s
+
+
+def kinds(d) -> list[str]:
+    return [n.kind for n in d.notices]
+
+
+# --- a healthy tick ------------------------------------------------------------------
+def test_a_healthy_tick_commands_every_vehicle_with_altitude_hold():
+    s = controlling()
+    d = s.decide(snap(ned=SQUARE + [0, 0, 2.0]))  # 2 m low: climb
+    assert d.outcome is None and d.phase == Phase.TRAJECTORY == d.log_phase
+    assert list(d.targets) == [0, 1, 2, 3]
+    np.testing.assert_allclose(d.velocity[:, :2], np.tile([1.0, 0.0], (N, 1)))
+    assert (d.velocity[:, 2] < 0).all()  # up is negative down
+
+
+# --- bug 1: a stall is our failure, not four takeovers ---------------------------------
+def test_bug1_a_stall_then_every_vehicle_in_hold_is_our_own_failsafe():
+    s = controlling()
+    # The stalled tick itself: late, nothing judged, every vehicle told to stop.
+    late = s.decide(snap(since_last_tick=4.0, heartbeat_age=np.full(N, 9.0)))
+    assert late.late and late.outcome is None and s.late_ticks == 1
+    np.testing.assert_allclose(late.velocity, 0.0)
+    assert list(late.targets) == [0, 1, 2, 3] and not late.notices
+    # Next tick: PX4 fell back to HOLD after COM_OF_LOSS_T without our setpoints.
+    d = s.decide(
+        snap(
+            t=1.1,
+            in_velocity_mode=np.zeros(N, dtype=bool),
+            mode=("HOLD",) * N,
+            stream_gap=np.full(N, 4.0),
+        )
+    )
+    assert d.outcome == Outcome.STREAM_GAP
+    (n,) = d.notices
+    assert n.kind == "stream-gap" and n.level == "error" and n.data["sysids"] == [1, 2, 3, 4]
+    assert "stalled for 4.00 s" in n.message
+    # Nobody was retired: all four are still ours to hold and land.
+    assert s.commanded == [0, 1, 2, 3] and not d.retired
+    assert to_bring_down(s.states, np.ones(N, dtype=bool)) == [0, 1, 2, 3]
+
+
+@pytest.mark.parametrize(
+    ("autopilot", "gap", "outcome"),
+    [
+        ("px4", 0.6, Outcome.STREAM_GAP),  # ≥ half of COM_OF_LOSS_T (1 s): ours
+        ("px4", 0.3, None),  # an unbroken stream: the pilot's
+        ("ardupilot", 2.0, Outcome.STREAM_GAP),  # GUIDED's 3 s
+        ("ardupilot", 1.0, None),
+    ],
+)
+def test_one_vehicle_leaving_is_ours_only_after_a_long_enough_stream_gap(autopilot, gap, outcome):
+    s = controlling(policy(autopilot))
+    d = s.decide(snap(in_velocity_mode={2: False}, mode={2: "HOLD"}, stream_gap={2: gap}))
+    assert d.outcome == outcome
+    if outcome is None:
+        assert kinds(d) == ["takeover"] and d.retired == [2]
+        assert s.states[2] == VehicleState.TAKEN_OVER and s.commanded == [0, 1, 3]
+
+
+def test_a_genuine_single_takeover_keeps_the_others_flying_and_avoids_it():
+    control = FakeController()
+    s = controlling(control=control)
+    d = s.decide(snap(in_velocity_mode={1: False}, mode={1: "POSCTL"}))
+    (n,) = d.notices
+    assert n.kind == "takeover" and n.sysid == 2 and n.level == "warning"
+    assert "POSCTL" in n.message and control.retired == [1]
+    # The three left fly on; the fourth, still in the air, is an obstacle to them.
+    d = s.decide(snap(t=1.1, in_velocity_mode={1: False}, mode={1: "POSCTL"}))
+    assert d.outcome is None and list(d.targets) == [0, 2, 3]
+    _, x, foreign = control.steps[-1]
+    assert len(x) == 3 and foreign.tolist() == [[0.0, 8.0]]
+
+
+def test_two_vehicles_leaving_in_one_tick_is_our_failsafe():
+    s = controlling()
+    d = s.decide(snap(in_velocity_mode={0: False, 3: False}, mode={0: "HOLD", 3: "HOLD"}))
+    assert d.outcome == Outcome.STREAM_GAP and "2 vehicles left at once" in d.notices[0].message
+
+
+def test_a_second_vehicle_leaving_soon_after_the_first_makes_both_ours():
+    s = controlling()
+    s.decide(snap(t=1.0, in_velocity_mode={0: False}, mode={0: "HOLD"}))
+    assert s.states[0] == VehicleState.TAKEN_OVER
+    d = s.decide(
+        snap(t=1.0 + TOGETHER / 2, in_velocity_mode={0: False, 2: False}, mode={2: "HOLD"})
+    )
+    assert d.outcome == Outcome.STREAM_GAP and d.notices[0].data["sysids"] == [1, 3]
+    # The first is re-read as ours: brought down with the others.
+    assert s.states[0] == VehicleState.CONTROLLED
+    assert 0 in to_bring_down(s.states, np.ones(N, dtype=bool))
+
+
+def test_a_second_takeover_long_after_the_first_is_a_takeover_too():
+    s = controlling()
+    s.decide(snap(t=1.0, in_velocity_mode={0: False}))
+    d = s.decide(snap(t=2.0 + TOGETHER, in_velocity_mode={0: False, 2: False}))
+    assert kinds(d) == ["takeover"] and s.commanded == [1, 3]
+
+
+def test_a_disarmed_vehicle_has_left_control():
+    s = controlling()
+    d = s.decide(snap(armed={3: False}))
+    assert kinds(d) == ["takeover"] and "disarmed" in d.notices[0].message
+
+
+# --- links -----------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("policy_name", "outcome"),
+    [("continue", None), ("hold", Outcome.FAILSAFE_HOLD), ("land", Outcome.LAND_ALL)],
+)
+def test_a_silent_vehicle_is_lost_per_the_link_loss_policy(policy_name, outcome):
+    s = controlling(policy(on_link_loss=policy_name))
+    d = s.decide(snap(heartbeat_age={1: 3.5}, position_age={1: 3.5}))
+    assert d.outcome == outcome and d.retired == [1]
+    (n,) = d.notices
+    assert n.kind == "vehicle-lost" and n.level == "error" and "no heartbeat" in n.message
+    assert s.states[1] == VehicleState.LOST and 1 not in s.commanded
+    if outcome is None:
+        assert list(d.targets) == [0, 2, 3]
+
+
+def test_a_lost_vehicle_heard_again_is_back_and_not_reused_but_landed_at_the_end():
+    s = controlling()
+    s.decide(snap(position_age={1: 4.0}))
+    d = s.decide(snap(t=1.1))
+    assert kinds(d) == ["vehicle-back"] and s.states[1] == VehicleState.BACK
+    assert 1 not in s.commanded
+    assert 1 in to_bring_down(s.states, np.ones(N, dtype=bool))
+
+
+def test_a_late_tick_judges_no_link():
+    s = controlling()
+    d = s.decide(snap(since_last_tick=1.0, heartbeat_age=np.full(N, 10.0)))
+    assert d.late and not d.retired and s.commanded == [0, 1, 2, 3]
+    # Under a speedup, "late" is in wall seconds scaled to the control rate.
+    assert s.policy.late_after(10.0) == pytest.approx(0.25)
+    assert s.policy.late_after(0.5) == pytest.approx(1.0)
+
+
+# --- stale, pause, geofence, separation, the end of control ---------------------------
+def test_stale_positions_hold_until_fresh_once_each():
+    s = controlling()
+    d1 = s.decide(snap(position_age={2: 0.8}))
+    d2 = s.decide(snap(t=1.1, has_fix={2: False}))
+    d3 = s.decide(snap(t=1.2))
+    assert kinds(d1) == ["stale"] and d1.phase == Phase.STALE_HOLD
+    np.testing.assert_allclose(d1.velocity, 0.0)
+    assert kinds(d2) == [] and d2.phase == Phase.STALE_HOLD
+    assert kinds(d3) == ["fresh"] and d3.phase == Phase.TRAJECTORY
+
+
+def test_pause_holds_position_and_altitude_and_the_controller_skips_it():
+    control = FakeController()
+    s = controlling(control=control)
+    s.pause(1.0)
+    d = s.decide(snap(t=2.0, ned=SQUARE + [0, 0, 1.0]))
+    assert d.phase == Phase.PAUSED and not control.steps and control.t_prev == 2.0
+    np.testing.assert_allclose(d.velocity[:, :2], 0.0)
+    assert (d.velocity[:, 2] < 0).all()
+    assert s.resume() == 1.0 and s.paused_at is None
+
+
+def test_a_predicted_geofence_breach_holds_before_sending():
+    p = replace(policy(), geofence=Geofence(radius=9.0, lookahead=2.0))
+    s = controlling(p)
+    d = s.decide(snap())  # (8, 8) is 11.3 m out already; (8, 0) + 2 s × 1 m/s = 10 m
+    assert d.outcome == Outcome.FAILSAFE_HOLD and len(d.targets) == 0
+    (n,) = d.notices
+    assert n.kind == "geofence" and n.data["sysids"] == [3, 4] and "9 m from" in n.message
+
+
+def test_separation_below_the_minimum_holds():
+    ned = SQUARE.copy()
+    ned[1] = ned[0] + [0.0, 0.6, 0.0]
+    s = controlling(policy(min_separation=1.0))
+    d = s.decide(snap(ned=ned))
+    assert d.outcome == Outcome.FAILSAFE_HOLD and d.separation == pytest.approx(0.6)
+    assert d.notices[0].data["sysids"] == [1, 2] and len(d.targets) == 0
+
+
+@pytest.mark.parametrize(
+    ("t", "done_at", "outcome", "kind"),
+    [(5.0, 5.0, Outcome.DONE, None), (101.0, np.inf, Outcome.MAX_TIME, "max-time")],
+)
+def test_the_mission_ends_when_done_or_at_max_time(t, done_at, outcome, kind):
+    s = controlling(control=FakeController(done_at))
+    d = s.decide(snap(t=t))
+    assert d.outcome == outcome and len(d.targets) == N  # the last velocities still go
+    assert kinds(d) == ([] if kind is None else [kind])
+
+
+def test_an_operator_request_and_an_empty_swarm_end_control():
+    s = controlling()
+    s.request(Outcome.RTL_ALL)
+    assert s.decide(snap()).outcome == Outcome.RTL_ALL
+    s = controlling(policy(on_link_loss="continue"))
+    d = s.decide(snap(position_age=np.full(N, 9.0)))
+    assert d.outcome == Outcome.NO_VEHICLES and kinds(d) == ["vehicle-lost"] * N
+
+
+# --- the end of the flight tells the truth ---------------------------------------------
+def _end(states, armed, alt, hb_age=None, ever=None):
+    return end_report(
+        SYSIDS,
+        states,
+        np.ones(N, dtype=bool) if ever is None else np.array(ever),
+        np.array(armed, dtype=bool),
+        np.array(alt, dtype=float),
+        np.full(N, 0.5) if hb_age is None else np.array(hb_age, dtype=float),
+        3.0,
+    )
+
+
+def test_bug1_end_four_vehicles_in_the_air_are_not_landed():
+    taken = [VehicleState.TAKEN_OVER] * N
+    assert to_bring_down(taken, np.ones(N, dtype=bool)) == []
+    landed, ends, notices = _end(taken, [1, 1, 1, 1], [10, 11, 12, 13])
+    assert not landed and [e.where for e in ends] == ["in the air"] * N
+    assert [n.sysid for n in notices] == [1, 2, 3, 4]
+    assert all(n.level == "warning" and n.kind == "not-landed" for n in notices)
+
+
+def test_end_every_kind_of_vehicle_is_judged_by_its_telemetry():
+    states = [
+        VehicleState.LANDED,
+        VehicleState.TAKEN_OVER,  # the pilot landed it: counts as down
+        VehicleState.LOST,  # not heard: unknown
+        VehicleState.LANDING,  # ours, still armed on the ground
+    ]
+    landed, ends, notices = _end(states, [0, 0, 1, 1], [0, 0, 8, 0.1], [0.5, 0.5, 9, 0.5])
+    assert not landed
+    assert [(e.sysid, e.landed, e.where) for e in ends] == [
+        (1, True, "on the ground"),
+        (2, True, "on the ground"),
+        (3, False, "unknown"),
+        (4, False, "armed on the ground"),
+    ]
+    assert [n.sysid for n in notices] == [3, 4]
+
+
+def test_end_a_vehicle_never_armed_is_not_counted_and_all_down_is_landed():
+    states = [VehicleState.LANDED] * 3 + [VehicleState.READY]
+    landed, ends, notices = _end(states, [0] * N, [0] * N, ever=[1, 1, 1, 0])
+    assert landed and [e.sysid for e in ends] == [1, 2, 3] and not notices
