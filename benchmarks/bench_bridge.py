@@ -1,6 +1,6 @@
 """The bridge (``swarmctl fly``) against MAVSDK flying N SITL vehicles at 20 Hz.
 
-For each client a fresh SITL stand-in (``python -m sitl``, PX4 dialect, its own process)
+For each client a fresh SITL stand-in (``python -m swarmctl_sitl``, PX4 dialect, its own process)
 is started, then the client as another process:
 
 * ``bridge``: ``swarmctl fly --mission M --no-sitl --json --no-plots --out DIR`` on a
@@ -278,10 +278,12 @@ class Run:
 def start_sitl(a: argparse.Namespace, n: int, log_dir: Path) -> tuple[Proc, list[str], list[str]]:
     """The SITL process and the links for the bridge (pymavlink style) and for MAVSDK."""
     argv = [sys.executable]
-    if a.probe:  # python -m sitl, recording when each setpoint arrives (see run_sitl_probed)
+    if (
+        a.probe
+    ):  # python -m swarmctl_sitl, recording when each setpoint arrives (see run_sitl_probed)
         argv += [__file__, SITL_CHILD, str(log_dir / "sitl-probe.json"), "--"]
     else:
-        argv += ["-m", "sitl"]
+        argv += ["-m", "swarmctl_sitl"]
     argv += [
         "--count",
         str(n),
@@ -511,7 +513,7 @@ SITL_CHILD = "--run-sitl-probed"
 
 
 def run_sitl_probed(argv: list[str]) -> int:
-    """``SITL_CHILD OUT -- sitl-args``: ``python -m sitl`` that writes to OUT, when it stops,
+    """``SITL_CHILD OUT -- sitl-args``: ``python -m swarmctl_sitl`` that writes to OUT, when it stops,
     the monotonic arrival time of every SET_POSITION_TARGET_LOCAL_NED per system id and
     the lag of a 10 ms ``asyncio.sleep`` (its event loop's stalls)."""
     import asyncio
@@ -519,8 +521,8 @@ def run_sitl_probed(argv: list[str]) -> int:
     out, sep, *rest = argv
     assert sep == "--"
     sys.path.insert(0, str(ROOT))
-    from sitl import cli
-    from sitl.vehicle import Vehicle
+    from swarmctl_sitl import cli
+    from swarmctl_sitl.vehicle import Vehicle
 
     arrivals: dict[int, list[float]] = {}
     lags: list[tuple[float, float]] = []
@@ -795,7 +797,7 @@ def main() -> None:
         "--no-probe",
         dest="probe",
         action="store_false",
-        help="plain python -m sitl (default: also record when setpoints reach the SITL)",
+        help="plain python -m swarmctl_sitl (default: also record when setpoints reach the SITL)",
     )
     p.add_argument("--keep", action="store_true", help="keep (and name) each run's files")
     p.add_argument("--json", metavar="FILE", help="also write the results as JSON")

@@ -107,7 +107,7 @@ def run_once(n: int, seconds: float, rate: float, with_mqtt: bool, tmp: Path) ->
     port = free_udp_port()
     broker = Broker(tmp / ("broker" if with_mqtt else "none")).start() if with_mqtt else None
     sitl = subprocess.Popen(
-        [sys.executable, "-m", "sitl", "--count", str(n), "--layout", "shared"]
+        [sys.executable, "-m", "swarmctl_sitl", "--count", str(n), "--layout", "shared"]
         + ["--shared-port", str(port), "--spacing", "5", "--ready-after", "0.5"]
         + ["--F", "0,0", "--G", "1", "--position-rate", "20"],
         stdout=subprocess.DEVNULL,

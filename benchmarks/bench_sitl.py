@@ -39,9 +39,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from sitl.config import SitlConfig
-from sitl.link import Link
-from sitl.server import Sitl
+from swarmctl_sitl.config import SitlConfig
+from swarmctl_sitl.link import Link
+from swarmctl_sitl.server import Sitl
 
 GLOBAL_POSITION_INT = 33
 

@@ -2,7 +2,7 @@
 
 Each class answers the questions where the firmware differ (mode encoding, arming and
 take-off rules, setpoint timeouts, failsafes, parameter names); everything they share
-lives in :mod:`sitl.vehicle`.
+lives in :mod:`swarmctl_sitl.vehicle`.
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from sitl.modes import (
+from swarmctl_sitl.modes import (
     ARDUCOPTER_ENCODE,
     ARDUCOPTER_MODES,
     PX4_ENCODE,

@@ -19,12 +19,12 @@ import numpy as np
 import pymap3d
 from pymavlink.dialects.v20 import common as mavlink
 
-from sitl import telemetry as tm
-from sitl.autopilots import ACCEPTED, AUTOPILOTS, DENIED, UNSUPPORTED, ArduCopter
-from sitl.config import SitlConfig
-from sitl.fleet import Fleet
-from sitl.link import Address, Link, TcpLink
-from sitl.vehicle import Vehicle
+from swarmctl_sitl import telemetry as tm
+from swarmctl_sitl.autopilots import ACCEPTED, AUTOPILOTS, DENIED, UNSUPPORTED, ArduCopter
+from swarmctl_sitl.config import SitlConfig
+from swarmctl_sitl.fleet import Fleet
+from swarmctl_sitl.link import Address, Link, TcpLink
+from swarmctl_sitl.vehicle import Vehicle
 
 M = mavlink
 #: Wall-clock period of the tickers at most this often (substeps catch up at speedups).

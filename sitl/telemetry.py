@@ -8,7 +8,7 @@ import numpy as np
 import pymap3d
 from pymavlink.dialects.v20 import common as mavlink
 
-from sitl.fleet import Fleet
+from swarmctl_sitl.fleet import Fleet
 
 M = mavlink
 

@@ -1,8 +1,8 @@
 """One simulated vehicle's autopilot logic: commands, modes, arming and failsafes.
 
-Continuous state lives in :class:`sitl.fleet.Fleet` (row ``index``); this class holds
+Continuous state lives in :class:`swarmctl_sitl.fleet.Fleet` (row ``index``); this class holds
 the discrete state and answers MAVLink as the firmware does. Flavour-specific rules
-come from :mod:`sitl.autopilots`.
+come from :mod:`swarmctl_sitl.autopilots`.
 """
 
 from __future__ import annotations
@@ -14,8 +14,8 @@ from collections.abc import Callable
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from sitl import telemetry as tm
-from sitl.autopilots import (
+from swarmctl_sitl import telemetry as tm
+from swarmctl_sitl.autopilots import (
     ACCEPTED,
     DENIED,
     FAILED,
@@ -26,9 +26,9 @@ from sitl.autopilots import (
     Autopilot,
     Px4,
 )
-from sitl.faults import Faults
-from sitl.fleet import TARGET_POSITION, TARGET_VELOCITY, Fleet
-from sitl.modes import Mode
+from swarmctl_sitl.faults import Faults
+from swarmctl_sitl.fleet import TARGET_POSITION, TARGET_VELOCITY, Fleet
+from swarmctl_sitl.modes import Mode
 
 M = mavlink
 Reply = Callable[[mavlink.MAVLink_message], None]

@@ -369,7 +369,7 @@ def cmd_monitor(args: argparse.Namespace) -> int:
 
 def cmd_sitl(argv: Sequence[str]) -> int:
     """The stand-in's own command line (imported only when this command runs)."""
-    from sitl.cli import main as sitl_main
+    from swarmctl_sitl.cli import main as sitl_main
 
     return sitl_main(list(argv), prog="swarmctl sitl")
 

@@ -18,8 +18,8 @@ from dataclasses import dataclass, field
 import pymap3d
 from pymavlink.dialects.v20 import common as mavlink
 
-from sitl.config import SitlConfig
-from sitl.server import Sitl
+from swarmctl_sitl.config import SitlConfig
+from swarmctl_sitl.server import Sitl
 
 M = mavlink
 Message = mavlink.MAVLink_message

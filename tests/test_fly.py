@@ -18,12 +18,12 @@ import numpy as np
 import pytest
 import yaml
 
-from sitl.modes import Mode
 from swarmctl.cli import freeze_gc_at_control
 from swarmctl.control.obstacles import Ball
 from swarmctl.fly.errors import MissingVehicles
 from swarmctl.fly.flight import Flight, FlightResult, Outcome
 from swarmctl.mission.load import parse_mission
+from swarmctl_sitl.modes import Mode
 
 ABORT, DONE, FAILSAFE_HOLD, LAND_ALL = (
     Outcome.ABORT,
@@ -210,6 +210,27 @@ def test_link_loss_land_policy_lands_everyone(tmp_path) -> None:
     assert result.outcome == LAND_ALL
     assert [e.sysid for e in events(result, "vehicle-lost")] == [4]
     assert not truth["armed"][:3].any() and not truth["in_air"][:3].any()
+    # Vehicle 4 is still silent: the end does not call the flight landed.
+    assert not result.landed
+    (up,) = events(result, "not-landed")
+    assert up.sysid == 4 and up.data["where"] == "unknown" and up.level == "warning"
+
+
+def test_a_vehicle_lost_then_heard_again_during_the_end_is_landed_too(tmp_path) -> None:
+    """Lost in a short radio gap, back while the others land: ours to bring down."""
+    m = mission(failsafe={"link_timeout": 2.0, "on_link_loss": "land"}, sitl={"speedup": 4.0})
+
+    async def cut(flight: Flight) -> None:
+        await wait_phase(flight, "trajectory", "hold")
+        t = flight.sitl.sim_time
+        flight.sitl.vehicles[3].faults.cuts.append((t, t + 3.0))  # lost at 2 s, back at 3 s
+
+    result, _flight, truth = fly(m, tmp_path, cut)
+    assert result.outcome == LAND_ALL
+    assert [e.sysid for e in events(result, "vehicle-lost")] == [4]
+    assert [e.sysid for e in events(result, "vehicle-back")] == [4]
+    assert result.landed and all_down(truth), [e.message for e in result.events[-6:]]
+    assert [e.sysid for e in result.vehicles if e.landed] == [1, 2, 3, 4]
 
 
 @pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])

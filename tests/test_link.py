@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 from udp_ports import free_udp_base
 
-from sitl.config import SitlConfig
-from sitl.server import Sitl
 from swarmctl.link.connection import Connection
 from swarmctl.link.endpoint import Endpoint
 from swarmctl.link.errors import CommandTimeout, DuplicateSystemId, EndpointError
 from swarmctl.link.vehicle import Vehicle
+from swarmctl_sitl.config import SitlConfig
+from swarmctl_sitl.server import Sitl
 
 SPEEDUP = 5.0
 

@@ -17,14 +17,14 @@ from pymavlink.dialects.v20 import common
 from udp_ports import free_udp_base
 from waiting import until
 
-from sitl.config import SitlConfig
-from sitl.server import Sitl
 from swarmctl.link import codec
 from swarmctl.link.codec import signing_timestamp
 from swarmctl.link.connection import Connection
 from swarmctl.link.endpoint import Endpoint
 from swarmctl.link.errors import LinkError, LinkOpenError
 from swarmctl.link.vehicle import Vehicle
+from swarmctl_sitl.config import SitlConfig
+from swarmctl_sitl.server import Sitl
 
 M = common
 KEY = bytes(range(1, 33))

@@ -16,14 +16,14 @@ from pymavlink.dialects.v20 import ardupilotmega, common
 from udp_ports import free_udp_base
 from waiting import until
 
-from sitl.cli import add_arguments, config_from_args
-from sitl.config import SitlConfig
-from sitl.server import Sitl
 from swarmctl.link.connection import Connection
 from swarmctl.link.endpoint import Endpoint
 from swarmctl.link.errors import CommandTimeout, DuplicateSystemId, EndpointError
 from swarmctl.link.tlog import Tlog
 from swarmctl.link.vehicle import Vehicle
+from swarmctl_sitl.cli import add_arguments, config_from_args
+from swarmctl_sitl.config import SitlConfig
+from swarmctl_sitl.server import Sitl
 
 SPEEDUP = 5.0
 M = common

@@ -14,7 +14,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 from sitl_client import Harness, run_sitl, velocity_ned
 
-from sitl.modes import Mode
+from swarmctl_sitl.modes import Mode
 
 pytestmark = pytest.mark.integration
 

@@ -1,4 +1,4 @@
-"""``swarmctl sitl`` and ``python -m sitl`` as a user starts them: a real process on real UDP."""
+"""``swarmctl sitl`` and ``python -m swarmctl_sitl`` as a user starts them: a real process on real UDP."""
 
 from __future__ import annotations
 
@@ -86,7 +86,7 @@ def test_python_m_sitl_ardupilot_ports() -> None:
     seen, out, rc = _run(
         [
             "-m",
-            "sitl",
+            "swarmctl_sitl",
             "--count",
             "2",
             "--autopilot",
@@ -115,7 +115,7 @@ def test_fault_schedule_file_silences_a_vehicle(tmp_path: Path) -> None:
     seen, out, rc = _run(
         [
             "-m",
-            "sitl",
+            "swarmctl_sitl",
             "--count",
             "2",
             "--layout",

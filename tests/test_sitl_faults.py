@@ -23,10 +23,10 @@ from pymavlink.dialects.v20 import common as mavlink
 from udp_ports import bind_consecutive
 from waiting import sim_wait, until
 
-from sitl.config import SitlConfig
-from sitl.faults import Faults, apply_schedule, drive
-from sitl.fleet import GRAVITY
-from sitl.server import Sitl
+from swarmctl_sitl.config import SitlConfig
+from swarmctl_sitl.faults import Faults, apply_schedule, drive
+from swarmctl_sitl.fleet import GRAVITY
+from swarmctl_sitl.server import Sitl
 
 M = mavlink
 GPI = "GLOBAL_POSITION_INT"

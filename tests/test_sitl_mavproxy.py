@@ -44,7 +44,7 @@ def test_mavproxy_detects_every_vehicle_on_a_shared_link(tmp_path: Path) -> None
         [
             sys.executable,
             "-m",
-            "sitl",
+            "swarmctl_sitl",
             "--count",
             "3",
             "--layout",

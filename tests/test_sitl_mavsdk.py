@@ -45,9 +45,9 @@ from mavsdk.asyncio.plugins.param import ParamAsync
 from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync
 from udp_ports import free_udp_base
 
-from sitl.config import SitlConfig
-from sitl.modes import Mode
-from sitl.server import Sitl
+from swarmctl_sitl.config import SitlConfig
+from swarmctl_sitl.modes import Mode
+from swarmctl_sitl.server import Sitl
 
 pytestmark = pytest.mark.integration
 

@@ -21,7 +21,7 @@ from sitl_client import (
     velocity_ned,
 )
 
-from sitl.modes import Mode
+from swarmctl_sitl.modes import Mode
 
 pytestmark = pytest.mark.integration
 

@@ -22,9 +22,9 @@ from pymavlink.dialects.v20 import common as mavlink
 from udp_ports import bind_consecutive
 from waiting import sim_wait, until
 
-from sitl.config import SitlConfig
-from sitl.link import Link, signing_timestamp
-from sitl.server import Sitl
+from swarmctl_sitl.config import SitlConfig
+from swarmctl_sitl.link import Link, signing_timestamp
+from swarmctl_sitl.server import Sitl
 
 M = mavlink
 KEY = bytes(range(1, 33))

@@ -358,3 +358,14 @@ def test_end_a_vehicle_never_armed_is_not_counted_and_all_down_is_landed():
     states = [VehicleState.LANDED] * 3 + [VehicleState.READY]
     landed, ends, notices = _end(states, [0] * N, [0] * N, ever=[1, 1, 1, 0])
     assert landed and [e.sysid for e in ends] == [1, 2, 3] and not notices
+
+
+def test_end_a_lost_vehicle_heard_again_becomes_ours_to_land():
+    s = controlling()
+    s.decide(snap(heartbeat_age={2: 4.0}))
+    assert s.states[2] == VehicleState.LOST
+    assert 2 not in to_bring_down(s.states, np.ones(N, dtype=bool))
+    notes = s.heard_again(snap(t=9.0))
+    assert [n.kind for n in notes] == ["vehicle-back"] and s.states[2] == VehicleState.BACK
+    assert 2 in to_bring_down(s.states, np.ones(N, dtype=bool))
+    assert s.heard_again(snap(t=9.1)) == []  # once

@@ -6,7 +6,7 @@ import asyncio
 import time
 from collections.abc import Callable
 
-from sitl.server import Sitl
+from swarmctl_sitl.server import Sitl
 
 
 async def until(pred: Callable[[], bool], timeout: float = 5.0, what: str = "") -> None:

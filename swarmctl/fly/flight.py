@@ -297,8 +297,8 @@ class Flight:
 
     async def _start_sitl(self, port: int, key: bytes | None) -> None:
         """The bundled SITL in this process (imported only for a flight that uses it)."""
-        from sitl.server import Sitl
         from swarmctl.fly.sitl_launch import sitl_config
+        from swarmctl_sitl.server import Sitl
 
         cfg = sitl_config(self.mission, port)
         if key is not None:
@@ -595,16 +595,18 @@ class Flight:
 
     # --- the end ------------------------------------------------------------------------
     async def _end(self, outcome: Outcome) -> tuple[bool, list[VehicleEnd]]:
-        """Stop every vehicle we fly, then the end action; judge every vehicle armed."""
-        sup = self.supervisor
+        """Stop every vehicle we fly, then the end action; judge every vehicle armed.
+
+        A vehicle lost during the flight (a stall, a radio gap) that is heard again
+        before or while the others come down is brought down with them.
+        """
+        self._reclaim_lost()
         armed = np.array([v.armed for v in self.vehicles], dtype=bool)
-        flying = to_bring_down(sup.states, armed)
+        flying = to_bring_down(self.supervisor.states, armed)
         fs = self.mission.failsafe
         if outcome in HOLD_FIRST:
             self._phase(Phase.ABORT_HOLD if outcome == Outcome.ABORT else Phase.FAILSAFE_HOLD)
-            for k in flying:
-                sup.set_state(k, VehicleState.HOLDING)
-            await self._each(flying, "hold", lambda v: v.hold())
+            await self._hold(flying)
             if outcome != Outcome.ABORT:
                 self.emit("hold", f"holding (after_hold: {fs.after_hold})", level="warning")
                 wait = self.clock.wall_seconds(fs.hold_time) if fs.after_hold == "land" else None
@@ -617,19 +619,45 @@ class Flight:
         if outcome == Outcome.RTL_ALL:
             action = "rtl"
         self._phase(Phase.LANDING if action == "land" else Phase.RTL)
-        verb = (lambda v: v.land()) if action == "land" else (lambda v: v.return_to_launch())
-        for k in flying:
-            sup.set_state(k, VehicleState.LANDING if action == "land" else VehicleState.RETURNING)
-        await self._each(flying, action, verb)
-        for k in flying:
-            await self.vehicles[k].stop_velocity_control()
-        timeout = max(self.plan.altitudes.max() / 0.5 + 30.0, 60.0) if self.plan else 60.0
-        down = await self._each(flying, "wait-disarmed", lambda v: v.wait_disarmed(timeout))
-        for k in flying:
-            if down.get(k):
-                sup.set_state(k, VehicleState.LANDED)
+        await self._bring_down(flying, action)
+        # Lost vehicles heard again meanwhile: hold, then land them too.
+        late = [k for k in self._reclaim_lost() if self.vehicles[k].armed]
+        if late:
+            await self._hold(late)
+            await self._bring_down(late, "land")
         self._phase(Phase.DONE)
         return self._judge_end(outcome)
+
+    def _reclaim_lost(self) -> list[int]:
+        """Lost vehicles heard again: now "back" (reported), so the end brings them down."""
+        before = {k for k, st in enumerate(self.supervisor.states) if st == VehicleState.BACK}
+        for note in self.supervisor.heard_again(self.snapshot()):
+            self.emit(note.kind, note.message, note.sysid, note.level, **note.data)
+        return [
+            k
+            for k, st in enumerate(self.supervisor.states)
+            if st == VehicleState.BACK and k not in before
+        ]
+
+    async def _hold(self, ks: list[int]) -> None:
+        for k in ks:
+            self.supervisor.set_state(k, VehicleState.HOLDING)
+        await self._each(ks, "hold", lambda v: v.hold())
+
+    async def _bring_down(self, ks: list[int], action: str) -> None:
+        """LAND or RTL each, stop its setpoint stream, wait until it is disarmed."""
+        verb = (lambda v: v.land()) if action == "land" else (lambda v: v.return_to_launch())
+        state = VehicleState.LANDING if action == "land" else VehicleState.RETURNING
+        for k in ks:
+            self.supervisor.set_state(k, state)
+        await self._each(ks, action, verb)
+        for k in ks:
+            await self.vehicles[k].stop_velocity_control()
+        timeout = max(self.plan.altitudes.max() / 0.5 + 30.0, 60.0) if self.plan else 60.0
+        down = await self._each(ks, "wait-disarmed", lambda v: v.wait_disarmed(timeout))
+        for k in ks:
+            if down.get(k):
+                self.supervisor.set_state(k, VehicleState.LANDED)
 
     def _judge_end(self, outcome: Outcome) -> tuple[bool, list[VehicleEnd]]:
         """The truth about every vehicle armed during the flight, from its telemetry."""

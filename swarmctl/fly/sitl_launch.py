@@ -9,11 +9,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from sitl.config import SitlConfig
-from sitl.fleet import Dynamics
 from swarmctl.mission.schema import Mission
 from swarmctl.sim.scenario import StartBox
 from swarmctl.sim.starts import random_starts
+from swarmctl_sitl.config import SitlConfig
+from swarmctl_sitl.fleet import Dynamics
 
 
 def sitl_config(mission: Mission, port: int) -> SitlConfig:

@@ -313,7 +313,14 @@ class Supervisor:
             & flying
         )
 
-    def _judge_links(self, s: Snapshot, d: Decision) -> Outcome | None:
+    def heard_again(self, s: Snapshot) -> list[Notice]:
+        """Lost vehicles heard again become "back": not re-used, but ours to land at the
+        end. Also for the end itself, where a vehicle lost in a stall may be back."""
+        d = Decision()
+        self._back(s, d)
+        return d.notices
+
+    def _back(self, s: Snapshot, d: Decision) -> None:
         p, fs = self.policy, self.policy.failsafe
         for k in range(s.n):
             fresh = s.position_age[k] < fs.stale_after and s.heartbeat_age[k] < min(
@@ -327,6 +334,10 @@ class Supervisor:
                     "warning",
                     sysid=p.sysids[k],
                 )
+
+    def _judge_links(self, s: Snapshot, d: Decision) -> Outcome | None:
+        p, fs = self.policy, self.policy.failsafe
+        self._back(s, d)
         for k in list(self.commanded):
             if s.heartbeat_age[k] > fs.link_timeout or s.position_age[k] > fs.link_timeout:
                 what = "heartbeat" if s.heartbeat_age[k] > fs.link_timeout else "position"
