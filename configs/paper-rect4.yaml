@@ -46,3 +46,5 @@ failsafe:
   stale_after: 1.0
 sitl:
   speedup: 10            # the in-process SITL and the bridge share one event loop
+  dynamics: plant        # the paper's LTI plant F, G above, not a real firmware's response
+  boot: realistic        # as the recorded PX4 SIH: armable after ~2.5 s (docs/sitl.md)

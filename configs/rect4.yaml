@@ -52,4 +52,4 @@ failsafe:
 sitl:
   autopilot: px4
   speedup: 4
-  ready_after: 2.0
+  boot: realistic         # as the recorded PX4 SIH: armable after ~2.5 s (docs/sitl.md)

@@ -1,4 +1,4 @@
-"""Command line of the SITL stand-in: ``python -m sitl`` and ``swarmctl sitl``."""
+"""Command line of the SITL stand-in: ``python -m swarmctl_sitl`` and ``swarmctl sitl``."""
 
 from __future__ import annotations
 
@@ -11,10 +11,10 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from sitl.config import SitlConfig
-from sitl.faults import apply_schedule
-from sitl.fleet import Dynamics
-from sitl.server import Sitl
+from swarmctl_sitl.config import SitlConfig
+from swarmctl_sitl.faults import apply_schedule
+from swarmctl_sitl.fleet import Dynamics
+from swarmctl_sitl.server import Sitl
 
 
 def _floats(text: str, n: int) -> tuple[float, ...]:
@@ -39,7 +39,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sysid-base", type=int, default=1, help="system id of the first vehicle")
     p.add_argument("--speedup", type=float, default=1.0, help="simulated seconds per wall second")
     p.add_argument("--rate", type=float, default=50.0, help="physics rate (Hz, simulated)")
-    p.add_argument("--position-rate", type=float, default=10.0, help="position telemetry rate (Hz)")
+    p.add_argument(
+        "--position-rate",
+        type=float,
+        help="PX4 position and attitude rate (Hz; default 10 fast, as recorded realistic)",
+    )
     p.add_argument(
         "--layout",
         choices=["default", "shared"],
@@ -63,7 +67,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="PORT",
         help="also serve every vehicle on this TCP server port (as ArduPilot SITL's 5760)",
     )
-    p.add_argument("--ready-after", type=float, default=2.0, help="simulated seconds until armable")
+    p.add_argument(
+        "--boot",
+        choices=["realistic", "fast"],
+        help="realistic (default): the recorded firmware's boot and arming delays and PX4's"
+        " unasked streams; fast: armable after --ready-after (given alone, it means fast)",
+    )
+    p.add_argument(
+        "--ready-after",
+        type=float,
+        help="fast boot: simulated seconds until armable (default 2; GPS fix at half)",
+    )
     p.add_argument("--signing-key", help="MAVLink 2 signing key: 64 hex digits (32 bytes)")
     p.add_argument(
         "--F", type=lambda s: _floats(s, 2), default=(2.0, 4.0), help="plant drift F (N,E)"
@@ -76,7 +90,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--wind", type=lambda s: _floats(s, 2), default=(0.0, 0.0), help="wind (N,E m/s)"
     )
     p.add_argument(
-        "--multicopter", action="store_true", help="first-order multicopter velocity response"
+        "--dynamics",
+        choices=["calibrated", "plant"],
+        default="calibrated",
+        help="calibrated (default): the velocity response fitted to the real firmware of"
+        " --autopilot; plant: the paper's LTI plant (--F, --G, --F-estimate, --multicopter)",
+    )
+    p.add_argument(
+        "--multicopter",
+        action="store_true",
+        help="plant dynamics: first-order multicopter velocity response",
     )
     p.add_argument("--loss", type=float, default=0.0, help="packet loss on every link (%%)")
     p.add_argument("--latency", type=float, default=0.0, help="one-way latency (ms)")
@@ -118,9 +141,11 @@ def config_from_args(a: argparse.Namespace) -> SitlConfig:
         ardupilot_port=a.ardupilot_port,
         shared_port=a.shared_port,
         tcp_port=a.tcp,
+        boot=a.boot,
         ready_after=a.ready_after,
         signing_key=key,
         dynamics=dyn,
+        dynamics_model=a.dynamics,
         coalesce=a.coalesce,
     )
 
@@ -167,7 +192,7 @@ def _read_schedule(path: str) -> list:
     return data
 
 
-def main(argv: Sequence[str] | None = None, prog: str = "python -m sitl") -> int:
+def main(argv: Sequence[str] | None = None, prog: str = "python -m swarmctl_sitl") -> int:
     p = argparse.ArgumentParser(prog=prog, description="Simulated PX4/ArduPilot swarm")
     add_arguments(p)
     a = p.parse_args(argv)

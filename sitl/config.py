@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
-from sitl.fleet import Dynamics
+from swarmctl_sitl.fleet import DYNAMICS_MODELS, RESPONSES, Dynamics
 
 
 @dataclass
@@ -21,8 +21,10 @@ class SitlConfig:
     speedup: float = 1.0
     physics_rate: float = 50.0
     logic_rate: float = 10.0
-    #: Default stream rates in Hz (simulated time); the autopilot's own defaults if None.
-    position_rate: float = 10.0
+    #: PX4's unasked rate (Hz, simulated time) of GLOBAL_POSITION_INT, LOCAL_POSITION_NED
+    #: and ATTITUDE. None: 10 Hz with the fast boot, the recorded rates (20, 20, 10 Hz)
+    #: with the realistic one.
+    position_rate: float | None = None
     host: str = "127.0.0.1"
     #: "default": per-vehicle ports as PX4/ArduPilot SITL; "shared": one socket for all.
     layout: str = "default"
@@ -41,13 +43,43 @@ class SitlConfig:
     #: Also serve every vehicle on one TCP server port (ArduPilot SITL's 5760; 0: an
     #: ephemeral port, see ``Sitl.tcp.bind``); None: no TCP server.
     tcp_port: int | None = None
-    #: Simulated seconds from start until GPS fix (half of it) and armable.
-    ready_after: float = 2.0
+    #: How the vehicles boot (swarmctl_sitl.boot): "realistic" replays the recorded
+    #: firmware's boot (ArduCopter armable in GUIDED after ~41 s, PX4 after ~2.5 s) and
+    #: PX4's recorded unasked streams; "fast" is the quick start with ``ready_after``.
+    #: None: "fast" if ``ready_after`` is given, else "realistic".
+    boot: str | None = None
+    #: Fast boot only: simulated seconds from start until GPS fix (half of it) and
+    #: armable (None: 2 s). Setting it without ``boot`` selects the fast boot.
+    ready_after: float | None = None
     signing_key: bytes | None = None
     #: Send the frames of one event-loop turn as one datagram (as PX4 does); fewer syscalls.
     coalesce: bool = False
     seed: int = 0
     dynamics: Dynamics = field(default_factory=Dynamics)
+    #: "calibrated": every setpoint flies through the velocity response fitted to the real
+    #: firmware of ``autopilot`` (docs/sitl.md, "Velocity response"); "plant": the paper's
+    #: LTI plant with an ideal inner loop (``dynamics`` F, G, F̂, ``multicopter``).
+    dynamics_model: str = "calibrated"
+
+    def __post_init__(self) -> None:
+        # The fleet's velocity response follows dynamics_model and the flavour.
+        if self.dynamics_model not in DYNAMICS_MODELS:
+            raise ValueError(f"dynamics_model must be one of {DYNAMICS_MODELS}")
+        response = RESPONSES.get(self.autopilot) if self.dynamics_model == "calibrated" else None
+        if self.dynamics.response is not response:
+            self.dynamics = replace(self.dynamics, response=response)
+        self._resolve_boot()
+
+    def _resolve_boot(self) -> None:
+        """``boot`` from ``ready_after`` when unset; ``ready_after`` belongs to the fast boot."""
+        if self.boot is None:
+            self.boot = "fast" if self.ready_after is not None else "realistic"
+        if self.boot not in ("realistic", "fast"):
+            raise ValueError(f"boot is 'realistic' or 'fast', not {self.boot!r}")
+        if self.boot == "realistic" and self.ready_after is not None:
+            raise ValueError("ready_after is the fast boot's; say boot='fast' to use it")
+        if self.boot == "fast" and self.ready_after is None:
+            self.ready_after = 2.0
 
     def sysid(self, i: int) -> int:
         return self.sysids[i] if self.sysids else i + 1

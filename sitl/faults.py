@@ -55,12 +55,18 @@ class Faults:
     gps_lost: bool = False
     #: "" (healthy), "silent" (stops sending and listening) or "falls" (motors stop).
     failure: str = ""
+    #: A pre-arm check that never passes (e.g. "Compass not calibrated"; a leading
+    #: "PreArm: " or "Arm: " is dropped): arming is refused with this reason for as long
+    #: as it is set, and the SYS_STATUS pre-arm bit stays clear. "": healthy.
+    prearm_fail: str = ""
     #: Pending changes ``(time, {field: value})`` in time order; see :meth:`at`.
     schedule: list[tuple[float, dict[str, Any]]] = field(default_factory=list)
 
     def __setattr__(self, name: str, value: Any) -> None:
         if name == "failure" and value not in FAILURES:
             raise ValueError(f"failure must be one of {FAILURES}, not {value!r}")
+        if name == "prearm_fail" and not isinstance(value, str):
+            raise ValueError(f"prearm_fail is the reason arming is refused (text), not {value!r}")
         if name in _RATES and not 0.0 <= float(value) <= 1.0:
             raise ValueError(f"{name} is a fraction in [0, 1], not {value!r}")
         if name in _NON_NEGATIVE and (float(value) < 0 or not math.isfinite(value)):

@@ -5,7 +5,11 @@ Positions are metres in each vehicle's own local NED frame, whose origin is its 
 (eq. 37), ẋ = F + G u, flown by its own inner velocity loop u = G⁺(v_sp − F̂); with
 F̂ = F it realises the setpoint exactly, a mismatch or wind shows up as drift.
 Vertically it follows its climb-rate setpoint. The optional multicopter model adds a
-first-order velocity response with acceleration and speed limits. Heading is a state of
+first-order velocity response with acceleration and speed limits. That is the ``plant``
+model; the default ``calibrated`` one instead flies every velocity setpoint through the
+velocity response fitted to recordings of the real firmware of the vehicle's flavour
+(:class:`VelocityResponse`, ``ARDUCOPTER`` and ``PX4_SIH``; see docs/sitl.md, "Velocity
+response", and benchmarks/fit_velocity_response.py). Heading is a state of
 its own (body-frame setpoints are turned by it): it holds, turns to a yaw setpoint or at
 a yaw rate, or (ArduCopter's default WP_YAW_BEHAVIOR) faces the direction of travel.
 """
@@ -17,11 +21,135 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from sitl.modes import Mode
+from swarmctl_sitl.modes import Mode
 
 GRAVITY = 9.81
 
 TARGET_NONE, TARGET_VELOCITY, TARGET_POSITION = 0, 1, 2
+
+#: The velocity models: the real firmware's fitted response, or the paper's LTI plant.
+DYNAMICS_MODELS = ("calibrated", "plant")
+
+
+@dataclass(frozen=True)
+class AxisResponse:
+    """The closed velocity loop of one axis group (horizontal: the N-E vector; vertical).
+
+    The setpoint reaches the loop ``dead_time`` later. A PI loop commands an acceleration
+    ``kp·e + ki·∫e`` (e: velocity error; the integral term at most ``max_accel``), limited
+    to ``max_accel`` (the norm, horizontally), which the vehicle realises with a first-order
+    lag ``tau`` (attitude and thrust) against a linear drag ``drag``:
+
+        a_cmd = clip(kp·e + ki·∫e, max_accel),   τ·ȧ = a_cmd − a,   v̇ = a − drag·v.
+
+    Without drag (ArduCopter) the loop settles on the setpoint and the integral is idle.
+    With drag (PX4 SIH's airframe) the proportional part settles at kp/(kp + drag) of it
+    and the integral closes the rest only slowly: the deficit seen on the real firmware.
+    Parameters may be arrays of one value per vehicle (the fit evaluates candidates so).
+    """
+
+    dead_time: float
+    kp: float
+    ki: float = 0.0
+    drag: float = 0.0
+    tau: float = 0.0
+    max_accel: float = math.inf
+
+
+@dataclass(frozen=True)
+class VelocityResponse:
+    """A flavour's velocity response: its horizontal and vertical loops."""
+
+    horizontal: AxisResponse
+    vertical: AxisResponse
+    #: Where the parameters come from (the recording they were fitted to).
+    source: str = ""
+
+
+# Fitted by `python benchmarks/fit_velocity_response.py` (least squares over the whole
+# recorded step sequence, 50 Hz physics) to the recordings of /work/shared/real-firmware
+# (extracted to tests/data/firmware-steps/); docs/sitl.md "Velocity response" compares them.
+ARDUCOPTER = VelocityResponse(
+    horizontal=AxisResponse(dead_time=0.2, kp=2.108, tau=0.114, max_accel=2.36),
+    vertical=AxisResponse(dead_time=0.11, kp=2.112, tau=0.313, max_accel=2.5),
+    source="ArduCopter V4.7.0-dev SITL (arducopter-boot-and-steps)",
+)
+PX4_SIH = VelocityResponse(
+    horizontal=AxisResponse(
+        dead_time=0.137, kp=1.752, ki=0.395, drag=0.953, tau=0.035, max_accel=9.81
+    ),
+    vertical=AxisResponse(
+        dead_time=0.031, kp=4.752, ki=6.08, drag=2.037, tau=0.063, max_accel=9.81
+    ),
+    source="PX4 master SIH sihsim_quadx (px4-sih-boot-and-steps)",
+)
+#: The calibrated response of each autopilot flavour.
+RESPONSES = {"ardupilot": ARDUCOPTER, "px4": PX4_SIH}
+
+
+class ResponseState:
+    """The velocity-response state of N vehicles: setpoint history, velocity, acceleration, integral."""
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+        self.v = np.zeros((n, 3))  # the loop's velocity (without drift or wind)
+        self.a = np.zeros((n, 3))
+        self.i = np.zeros((n, 3))
+        self._hist: np.ndarray | None = None  # (L, n, 3) ring of past setpoints
+        self._k = 0
+        self._dt = 0.0
+
+    def reset(self, mask: np.ndarray, vel: np.ndarray | None = None) -> None:
+        """Vehicles at rest (or at ``vel``) with no pending setpoint: on the ground, after a fall."""
+        v = 0.0 if vel is None else vel
+        self.v[mask] = v
+        self.a[mask] = 0.0
+        self.i[mask] = 0.0
+        if self._hist is not None:
+            self._hist[:, mask] = v
+
+    def _delayed(self, dead: np.ndarray, dt: float) -> np.ndarray:
+        """Setpoint of ``dead`` seconds ago (linear between steps), per vehicle."""
+        m = np.broadcast_to(np.asarray(dead, float) / dt, (self.n,))
+        k0 = np.floor(m).astype(int)
+        f = (m - k0)[:, None]
+        L = self._hist.shape[0]
+        cols = np.arange(self.n)
+        a = self._hist[(self._k - k0) % L, cols]
+        b = self._hist[(self._k - k0 - 1) % L, cols]
+        return (1.0 - f) * a + f * b
+
+    def step(self, r: VelocityResponse, v_sp: np.ndarray, dt: float) -> np.ndarray:
+        """Advance by ``dt`` towards the setpoints ``v_sp`` (n, 3); returns the velocity."""
+        h, z = r.horizontal, r.vertical
+        longest = float(np.max(np.maximum(h.dead_time, z.dead_time)))
+        need = int(math.ceil(longest / dt)) + 2
+        if self._hist is None or self._dt != dt or self._hist.shape[0] < need:
+            self._hist = np.zeros((need, self.n, 3))  # at rest, no setpoint pending
+            self._k, self._dt = 0, dt
+        self._k += 1
+        self._hist[self._k % self._hist.shape[0]] = v_sp
+        ref = self._delayed(h.dead_time, dt)
+        ref[:, 2] = self._delayed(z.dead_time, dt)[:, 2]
+
+        def col(x: float, y: float) -> np.ndarray:  # per-vehicle or scalar, as (n|1, 3)
+            x, y = np.broadcast_arrays(np.asarray(x, float), np.asarray(y, float))
+            return np.stack([x, x, y], axis=-1).reshape(-1, 3)
+
+        kp, ki, drag = col(h.kp, z.kp), col(h.ki, z.ki), col(h.drag, z.drag)
+        tau, amax = col(h.tau, z.tau), col(h.max_accel, z.max_accel)
+        e = ref - self.v
+        self.i += e * dt
+        integral = np.clip(ki * self.i, -amax, amax)
+        self.i = np.where(ki > 0, integral / np.where(ki > 0, ki, 1.0), 0.0)
+        a_cmd = kp * e + integral
+        hn = np.linalg.norm(a_cmd[:, :2], axis=1)
+        a_cmd[:, :2] *= np.minimum(1.0, amax[:, 0] / np.maximum(hn, 1e-9))[:, None]
+        a_cmd[:, 2] = np.clip(a_cmd[:, 2], -amax[:, 2], amax[:, 2])
+        alpha = np.where(tau > 0, 1.0 - np.exp(-dt / np.where(tau > 0, tau, 1.0)), 1.0)
+        self.a += (a_cmd - self.a) * alpha
+        self.v = self.v + (self.a - drag * self.v) * dt
+        return self.v
 
 
 @dataclass
@@ -42,6 +170,10 @@ class Dynamics:
     max_accel: float = 5.0
     #: Fastest turn towards a yaw setpoint (rad/s; PX4 MPC_YAWRAUTO_MAX is 45 °/s).
     max_yaw_rate: float = math.radians(60.0)
+    #: The velocity response that flies every setpoint (``calibrated``): horizontally
+    #: ẋ = response(v_sp) + (F − F̂) + wind, vertically response(v_sp). None: the paper's
+    #: plant above (``plant``). ``SitlConfig.dynamics_model`` sets it to the flavour's.
+    response: VelocityResponse | None = None
 
     def __post_init__(self) -> None:
         self.F = np.asarray(self.F, dtype=float)
@@ -74,6 +206,7 @@ class Fleet:
         self.falling = np.zeros(n, dtype=bool)
         self.battery = np.ones(n)
         self.commanded = np.zeros((n, 3))  # velocity setpoint of the last step
+        self.response = ResponseState(n)  # state of the calibrated velocity response
         self.yaw = np.zeros(n)  # heading (rad, NED: 0 north, π/2 east); homes face north
         self.yaw_target = np.full(n, np.nan)  # NaN: no yaw setpoint
         self.yaw_rate = np.zeros(n)  # commanded yaw rate when there is no yaw setpoint
@@ -144,22 +277,35 @@ class Fleet:
         horiz = v_sp[:, :2]
         speed = np.linalg.norm(horiz, axis=1, keepdims=True)
         horiz = horiz * np.minimum(1.0, d.max_speed / np.maximum(speed, 1e-9))
-        u = (horiz - d.F_hat) @ d.G_pinv.T
-        un = np.linalg.norm(u, axis=1, keepdims=True)
-        u = u * np.minimum(1.0, d.u_max / np.maximum(un, 1e-9))
         rate = np.empty_like(v_sp)
-        rate[:, :2] = d.F + u @ d.G.T + d.wind
-        rate[:, 2] = np.clip(v_sp[:, 2], -d.max_climb, d.max_descent)
-        if d.multicopter:
-            dv = (rate - self.vel) * min(1.0, dt / d.time_constant)
-            dvn = np.linalg.norm(dv, axis=1, keepdims=True)
-            dv *= np.minimum(1.0, d.max_accel * dt / np.maximum(dvn, 1e-9))
-            rate = self.vel + dv
-        grounded = ~self.in_air & ~(rate[:, 2] < 0) & ~self.falling
+        climb = np.clip(v_sp[:, 2], -d.max_climb, d.max_descent)
+        if d.response is not None:
+            sp = np.column_stack([horiz, climb])
+            rate[:] = self.response.step(d.response, sp, dt)
+            rate[:, :2] += d.F - d.F_hat + d.wind
+        else:
+            u = (horiz - d.F_hat) @ d.G_pinv.T
+            un = np.linalg.norm(u, axis=1, keepdims=True)
+            u = u * np.minimum(1.0, d.u_max / np.maximum(un, 1e-9))
+            rate[:, :2] = d.F + u @ d.G.T + d.wind
+            rate[:, 2] = climb
+            if d.multicopter:
+                dv = (rate - self.vel) * min(1.0, dt / d.time_constant)
+                dvn = np.linalg.norm(dv, axis=1, keepdims=True)
+                dv *= np.minimum(1.0, d.max_accel * dt / np.maximum(dvn, 1e-9))
+                rate = self.vel + dv
+        on_ground = ~self.in_air & ~self.falling
+        if d.response is not None:  # lifts off once the response climbs, never sinks in
+            grounded = on_ground & ~(climb < 0)
+            rate[on_ground, 2] = np.minimum(rate[on_ground, 2], 0.0)
+        else:
+            grounded = on_ground & ~(rate[:, 2] < 0)
         rate[grounded] = 0.0
         if self.falling.any():
             rate[self.falling, :2] = self.vel[self.falling, :2]
             rate[self.falling, 2] = self.vel[self.falling, 2] + GRAVITY * dt
+        if d.response is not None and (grounded.any() or self.falling.any()):
+            self.response.reset(grounded | self.falling)  # a fall ends in a disarm
         self.vel = rate
         self.pos = self.pos + rate * dt
         self._turn(dt)
@@ -168,6 +314,7 @@ class Fleet:
         if touched.any():
             self.pos[touched, 2] = 0.0
             self.vel[touched] = 0.0
+            self.response.reset(touched)
             self.in_air[touched] = False
             self.falling[touched] = False
         self.battery = np.maximum(0.0, self.battery - self.armed * dt / 1800.0)

@@ -13,6 +13,7 @@ import asyncio
 import contextlib
 import math
 import random
+import time
 from collections.abc import Iterable
 
 import numpy as np
@@ -21,6 +22,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from swarmctl_sitl import telemetry as tm
 from swarmctl_sitl.autopilots import ACCEPTED, AUTOPILOTS, DENIED, UNSUPPORTED, ArduCopter
+from swarmctl_sitl.boot import make_boot
 from swarmctl_sitl.config import SitlConfig
 from swarmctl_sitl.fleet import Fleet
 from swarmctl_sitl.link import Address, Link, TcpLink
@@ -58,6 +60,7 @@ class Sitl:
         self.rng = random.Random(config.seed)
         self.homes = grid_homes(config, rng)
         defaults = self._default_intervals()
+        self.realistic = config.boot == "realistic"
         self.vehicles = [
             Vehicle(
                 i,
@@ -65,7 +68,12 @@ class Sitl:
                 self.autopilot,
                 self.fleet,
                 self.homes[i],
-                config.ready_after,
+                make_boot(
+                    config.boot or "realistic",
+                    config.autopilot,
+                    config.ready_after or 2.0,
+                    float(self.homes[i, 2]),
+                ),
                 defaults,
             )
             for i in range(config.count)
@@ -97,14 +105,26 @@ class Sitl:
         self.last_error: Exception | None = None
 
     def _default_intervals(self) -> dict[int, float]:
-        """Streams a fresh link gets: PX4 streams by itself; ArduCopter waits to be asked."""
+        """Streams a fresh link gets: PX4 streams by itself; ArduCopter waits to be asked.
+
+        PX4 with the realistic boot streams what the recorded firmware streamed unasked
+        on its API link (``tm.PX4_RECORDED_RATES``); with the fast boot, the few streams
+        below. ``position_rate`` (if set) overrides the position and attitude rates.
+        """
         off = math.inf
-        rate = 1.0 / self.cfg.position_rate
+        intervals = {m: off for m in tm.STREAMED}
+        intervals[M.MAVLINK_MSG_ID_HEARTBEAT] = 1.0
         if isinstance(self.autopilot, ArduCopter):
-            intervals = {m: off for m in tm.STREAMED}
-            intervals[M.MAVLINK_MSG_ID_HEARTBEAT] = 1.0
             return intervals
-        return {
+        position = (M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, M.MAVLINK_MSG_ID_LOCAL_POSITION_NED)
+        if self.cfg.boot == "realistic":
+            intervals.update({m: 1.0 / hz for m, hz in tm.PX4_RECORDED_RATES.items()})
+            if self.cfg.position_rate is not None:
+                for m in (*position, M.MAVLINK_MSG_ID_ATTITUDE):
+                    intervals[m] = 1.0 / self.cfg.position_rate
+            return intervals
+        rate = 1.0 / (self.cfg.position_rate or 10.0)
+        return intervals | {
             M.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
             M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: rate,
             M.MAVLINK_MSG_ID_LOCAL_POSITION_NED: rate,
@@ -268,15 +288,23 @@ class Sitl:
     ) -> mavlink.MAVLink_message | None:
         ms = int(t * 1000)
         i, f = v.index, self.fleet
-        fix = v.gps_fix(t)
         if msg_id == M.MAVLINK_MSG_ID_HEARTBEAT:
             return v.heartbeat()
+        if msg_id in tm.EXTRA:
+            return self._build_extra(v, msg_id, t, lla, ms)
+        if not v.boot.initialised(t):
+            return None  # ArduCopter streams nothing but HEARTBEAT before "ArduPilot Ready"
+        fix = v.gps_fix(t)
         if msg_id == M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
-            if not fix and not isinstance(self.autopilot, ArduCopter):
-                return None  # PX4 sends no position before its fix; ArduCopter sends zeros
+            # PX4 sends no position before its fix (realistic: its EKF's global
+            # position, recorded from 2.5 s); ArduCopter sends zeros.
+            px4_ok = v.has_position(t) if self.realistic else fix
+            if not isinstance(self.autopilot, ArduCopter) and not px4_ok:
+                return None
             return tm.global_position(i, f, lla, ms, fix, float(self.homes[i, 2]))
         if msg_id == M.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
-            return tm.local_position(i, f, ms) if fix else None
+            ok = v.boot.local_position(t) and not v.faults.gps_lost
+            return tm.local_position(i, f, ms) if ok else None
         if msg_id == M.MAVLINK_MSG_ID_ATTITUDE:
             return tm.attitude(i, f, ms)
         if msg_id == M.MAVLINK_MSG_ID_SYS_STATUS:
@@ -286,11 +314,62 @@ class Sitl:
         if msg_id == M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
             return tm.extended_sys_state(v.landed_state())
         if msg_id == M.MAVLINK_MSG_ID_HOME_POSITION:
-            return tm.home_position(self.homes[i]) if v.ready(t) else None
+            ok = v.boot.home(t) and not v.faults.gps_lost
+            return tm.home_position(self.homes[i]) if ok else None
         if msg_id == M.MAVLINK_MSG_ID_BATTERY_STATUS:
             return tm.battery_status(float(f.battery[i]))
         if msg_id == M.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
             return tm.autopilot_version(v.sysid, self.autopilot.name)
+        return None
+
+    def _build_extra(
+        self, v: Vehicle, msg_id: int, t: float, lla: np.ndarray, ms: int
+    ) -> mavlink.MAVLink_message | None:
+        """PX4's further streams (placeholders from the state) and ArduPilot's EKF report."""
+        i, f = v.index, self.fleet
+        usec = int(t * 1e6)
+        px4 = not isinstance(self.autopilot, ArduCopter)
+        if msg_id == tm.EKF_STATUS_REPORT:
+            if px4 or not v.boot.initialised(t):
+                return None
+            flags = v.boot.ekf_flags(t)
+            if flags is not None and v.faults.gps_lost:
+                flags &= ~(16 | 8 | 512 | 256)  # no horizontal position without GPS
+            return None if flags is None else tm.ekf_status_report(flags)
+        if not px4:
+            return None  # (ArduCopter sends these only in other dialect forms; not modelled)
+        if msg_id == M.MAVLINK_MSG_ID_HIGHRES_IMU:
+            return tm.highres_imu(i, f, usec, float(lla[i, 2]))
+        if msg_id == M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION:
+            return tm.attitude_quaternion(i, f, ms)
+        if msg_id == M.MAVLINK_MSG_ID_ODOMETRY:
+            return tm.odometry(i, f, usec)
+        if msg_id == M.MAVLINK_MSG_ID_TIMESYNC:
+            return tm.timesync(t)
+        if msg_id == M.MAVLINK_MSG_ID_ALTITUDE:
+            return tm.altitude(i, f, usec, float(lla[i, 2]), float(self.homes[i, 2]))
+        if msg_id == M.MAVLINK_MSG_ID_DISTANCE_SENSOR:
+            return tm.distance_sensor(i, f, ms)
+        if msg_id == M.MAVLINK_MSG_ID_ATTITUDE_TARGET:
+            return tm.attitude_target(i, f, ms, v.armed)
+        if msg_id == M.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED:
+            return tm.position_target_local(i, f, ms)
+        if msg_id == M.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW:
+            return tm.servo_output_raw(usec, v.armed)
+        if msg_id == M.MAVLINK_MSG_ID_VFR_HUD:
+            return tm.vfr_hud(i, f, float(lla[i, 2]), v.armed)
+        if msg_id == M.MAVLINK_MSG_ID_ESTIMATOR_STATUS:
+            return tm.estimator_status(usec, v.has_position(t))
+        if msg_id == M.MAVLINK_MSG_ID_SYSTEM_TIME:
+            return tm.system_time(ms, int(time.time() * 1e6))
+        if msg_id == M.MAVLINK_MSG_ID_SCALED_PRESSURE:
+            return tm.scaled_pressure(ms, float(lla[i, 2]))
+        if msg_id == M.MAVLINK_MSG_ID_PING:
+            return tm.ping(usec, int(t))
+        if msg_id == M.MAVLINK_MSG_ID_MISSION_CURRENT:
+            return tm.mission_current()
+        if msg_id == M.MAVLINK_MSG_ID_VIBRATION:
+            return tm.vibration(usec)
         return None
 
     def send(self, v: Vehicle, msg: mavlink.MAVLink_message) -> None:
@@ -432,6 +511,11 @@ class Sitl:
     def _set_interval(self, v: Vehicle, msg_id: int, interval_us: float, t: float) -> int:
         if msg_id not in tm.COLUMN:
             return UNSUPPORTED
+        ardupilot = isinstance(self.autopilot, ArduCopter)
+        if (msg_id == tm.EKF_STATUS_REPORT and not ardupilot) or (
+            msg_id in tm.PX4_ONLY and ardupilot
+        ):
+            return UNSUPPORTED  # EKF_STATUS_REPORT is ArduPilot's; the placeholders PX4's
         if interval_us < 0:
             seconds = math.inf
         elif interval_us == 0:

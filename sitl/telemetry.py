@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 import pymap3d
+from pymavlink.dialects.v20 import ardupilotmega as apm
 from pymavlink.dialects.v20 import common as mavlink
 
 from swarmctl_sitl.fleet import Fleet
@@ -23,8 +24,63 @@ STREAMED = [
     M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
     M.MAVLINK_MSG_ID_HOME_POSITION,
     M.MAVLINK_MSG_ID_BATTERY_STATUS,
+    # ArduPilot (ardupilotmega dialect): sent when asked.
+    apm.MAVLINK_MSG_ID_EKF_STATUS_REPORT,
+    # PX4's further unasked streams on its API (onboard) link (realistic boot).
+    M.MAVLINK_MSG_ID_HIGHRES_IMU,
+    M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
+    M.MAVLINK_MSG_ID_ODOMETRY,
+    M.MAVLINK_MSG_ID_TIMESYNC,
+    M.MAVLINK_MSG_ID_ALTITUDE,
+    M.MAVLINK_MSG_ID_DISTANCE_SENSOR,
+    M.MAVLINK_MSG_ID_ATTITUDE_TARGET,
+    M.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED,
+    M.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW,
+    M.MAVLINK_MSG_ID_VFR_HUD,
+    M.MAVLINK_MSG_ID_ESTIMATOR_STATUS,
+    M.MAVLINK_MSG_ID_SYSTEM_TIME,
+    M.MAVLINK_MSG_ID_SCALED_PRESSURE,
+    M.MAVLINK_MSG_ID_PING,
+    M.MAVLINK_MSG_ID_MISSION_CURRENT,
+    M.MAVLINK_MSG_ID_VIBRATION,
 ]
+#: PX4 SIH's unasked rates (Hz) on its API link, from px4-sih-boot-and-steps.tlog
+#: (boot 6–20 s; PX4's nominal rates, the recording ran 1–2 % slow). GLOBAL_POSITION_INT,
+#: LOCAL_POSITION_NED, ATTITUDE, GPS_RAW_INT, SYS_STATUS, EXTENDED_SYS_STATE and
+#: HOME_POSITION were set by the recording's ground station (20, 20, 10, 2, 1, 1,
+#: 0.5 Hz): those are the rates it shows. docs/sitl.md, "Boot and arming".
+PX4_RECORDED_RATES = {
+    M.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
+    M.MAVLINK_MSG_ID_HIGHRES_IMU: 50.0,
+    M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 50.0,
+    M.MAVLINK_MSG_ID_ODOMETRY: 30.0,
+    M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 20.0,
+    M.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 20.0,
+    M.MAVLINK_MSG_ID_ATTITUDE: 10.0,
+    M.MAVLINK_MSG_ID_TIMESYNC: 10.0,
+    M.MAVLINK_MSG_ID_ALTITUDE: 10.0,
+    M.MAVLINK_MSG_ID_DISTANCE_SENSOR: 10.0,
+    M.MAVLINK_MSG_ID_ATTITUDE_TARGET: 10.0,
+    M.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: 10.0,
+    M.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW: 10.0,
+    M.MAVLINK_MSG_ID_VFR_HUD: 10.0,
+    M.MAVLINK_MSG_ID_GPS_RAW_INT: 2.0,
+    M.MAVLINK_MSG_ID_SYS_STATUS: 1.0,
+    M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 1.0,
+    M.MAVLINK_MSG_ID_ESTIMATOR_STATUS: 1.0,
+    M.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0,
+    M.MAVLINK_MSG_ID_SCALED_PRESSURE: 1.0,
+    M.MAVLINK_MSG_ID_PING: 1.0,
+    M.MAVLINK_MSG_ID_MISSION_CURRENT: 1.0,
+    M.MAVLINK_MSG_ID_HOME_POSITION: 0.5,
+    M.MAVLINK_MSG_ID_BATTERY_STATUS: 0.5,
+    M.MAVLINK_MSG_ID_VIBRATION: 0.5,
+}
 COLUMN = {msg_id: k for k, msg_id in enumerate(STREAMED)}
+EKF_STATUS_REPORT = apm.MAVLINK_MSG_ID_EKF_STATUS_REPORT
+#: Streams built by ``Sitl._build_extra``: the EKF report and PX4's placeholders.
+EXTRA = frozenset(STREAMED[STREAMED.index(EKF_STATUS_REPORT) :])
+PX4_ONLY = EXTRA - {EKF_STATUS_REPORT}
 
 #: REQUEST_DATA_STREAM groups (ArduPilot) → messages.
 DATA_STREAMS = {
@@ -37,6 +93,7 @@ DATA_STREAMS = {
     M.MAV_DATA_STREAM_EXTRA3: [
         M.MAVLINK_MSG_ID_BATTERY_STATUS,
         M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
+        apm.MAVLINK_MSG_ID_EKF_STATUS_REPORT,
     ],
 }
 DATA_STREAMS[M.MAV_DATA_STREAM_ALL] = [m for group in DATA_STREAMS.values() for m in group]
@@ -206,4 +263,183 @@ def autopilot_version(sysid: int, autopilot_name: str) -> M.MAVLink_message:
     uid = 0x5157_0000 + sysid
     return M.MAVLink_autopilot_version_message(
         caps, version, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0x1234, 0x5678, uid, [0] * 18
+    )
+
+
+# --- placeholders of PX4's further streams and ArduPilot's EKF report ----------------
+# Plausible contents derived from the simulated state (what the stand-in does not model
+# is constant); built from plain floats, so each costs about as much as one pack.
+_GRAVITY = 9.80665
+_NAN21 = [math.nan] * 21
+_ZERO4 = [0.0] * 4
+
+
+def quaternion(roll: float, pitch: float, yaw: float) -> list[float]:
+    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
+    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
+    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
+    return [
+        cr * cp * cy + sr * sp * sy,
+        sr * cp * cy - cr * sp * sy,
+        cr * sp * cy + sr * cp * sy,
+        cr * cp * sy - sr * sp * cy,
+    ]
+
+
+def _tilt(i: int, fleet: Fleet) -> tuple[float, float, float]:
+    """(roll, pitch, yaw) as ATTITUDE reports them."""
+    vn, ve = float(fleet.vel[i, 0]), float(fleet.vel[i, 1])
+    yaw = float(fleet.yaw[i])
+    c, s = math.cos(yaw), math.sin(yaw)
+    return 0.02 * (-s * vn + c * ve), -0.02 * (c * vn + s * ve), yaw
+
+
+def highres_imu(i: int, fleet: Fleet, usec: int, alt: float) -> M.MAVLink_message:
+    roll, pitch, _ = _tilt(i, fleet)
+    press = 1013.25 * (1 - 2.25577e-5 * alt) ** 5.25588
+    return M.MAVLink_highres_imu_message(
+        usec,
+        _GRAVITY * pitch,
+        -_GRAVITY * roll,
+        -_GRAVITY,
+        0.0,
+        0.0,
+        float(fleet.yaw_rate[i]),
+        0.21,
+        0.02,
+        0.43,
+        press,
+        0.0,
+        alt,
+        25.0,
+        0x1FFF,
+        0,
+    )
+
+
+def attitude_quaternion(i: int, fleet: Fleet, ms: int) -> M.MAVLink_message:
+    q = quaternion(*_tilt(i, fleet))
+    return M.MAVLink_attitude_quaternion_message(
+        ms, q[0], q[1], q[2], q[3], 0.0, 0.0, float(fleet.yaw_rate[i]), _ZERO4
+    )
+
+
+def odometry(i: int, fleet: Fleet, usec: int) -> M.MAVLink_message:
+    p, v = fleet.pos[i], fleet.vel[i]
+    return M.MAVLink_odometry_message(
+        usec,
+        M.MAV_FRAME_LOCAL_NED,
+        M.MAV_FRAME_BODY_FRD,
+        float(p[0]),
+        float(p[1]),
+        float(p[2]),
+        quaternion(*_tilt(i, fleet)),
+        float(v[0]),
+        float(v[1]),
+        float(v[2]),
+        0.0,
+        0.0,
+        float(fleet.yaw_rate[i]),
+        _NAN21,
+        _NAN21,
+        0,
+        M.MAV_ESTIMATOR_TYPE_NAIVE,
+        100,
+    )
+
+
+def timesync(t: float) -> M.MAVLink_message:
+    return M.MAVLink_timesync_message(0, max(1, int(t * 1e9)))  # a request (tc1 = 0)
+
+
+def altitude(i: int, fleet: Fleet, usec: int, amsl: float, home_alt: float) -> M.MAVLink_message:
+    up = -float(fleet.pos[i, 2])
+    return M.MAVLink_altitude_message(usec, amsl, amsl, up, up, math.nan, max(up, 0.0))
+
+
+def distance_sensor(i: int, fleet: Fleet, ms: int) -> M.MAVLink_message:
+    cm = max(1, min(4000, int(-float(fleet.pos[i, 2]) * 100)))
+    return M.MAVLink_distance_sensor_message(
+        ms, 1, 4000, cm, M.MAV_DISTANCE_SENSOR_LASER, 0, M.MAV_SENSOR_ROTATION_PITCH_270, 0
+    )
+
+
+def attitude_target(i: int, fleet: Fleet, ms: int, armed: bool) -> M.MAVLink_message:
+    q = quaternion(*_tilt(i, fleet))
+    return M.MAVLink_attitude_target_message(
+        ms, 0, q, 0.0, 0.0, float(fleet.yaw_rate[i]), 0.5 if armed else 0.0
+    )
+
+
+def position_target_local(i: int, fleet: Fleet, ms: int) -> M.MAVLink_message:
+    p, v = fleet.pos[i], fleet.vel[i]
+    nan = math.nan
+    return M.MAVLink_position_target_local_ned_message(
+        ms,
+        M.MAV_FRAME_LOCAL_NED,
+        0,
+        float(p[0]),
+        float(p[1]),
+        float(p[2]),
+        float(v[0]),
+        float(v[1]),
+        float(v[2]),
+        nan,
+        nan,
+        nan,
+        float(fleet.yaw[i]),
+        float(fleet.yaw_rate[i]),
+    )
+
+
+def servo_output_raw(usec: int, armed: bool) -> M.MAVLink_message:
+    pwm = 1500 if armed else 900
+    return M.MAVLink_servo_output_raw_message(usec % (1 << 32), 0, pwm, pwm, pwm, pwm, 0, 0, 0, 0)
+
+
+def vfr_hud(i: int, fleet: Fleet, amsl: float, armed: bool) -> M.MAVLink_message:
+    v = fleet.vel[i]
+    speed = math.hypot(float(v[0]), float(v[1]))
+    heading = int(math.degrees(float(fleet.yaw[i])) % 360)
+    return M.MAVLink_vfr_hud_message(speed, speed, heading, 50 if armed else 0, amsl, -float(v[2]))
+
+
+def estimator_status(usec: int, position: bool) -> M.MAVLink_message:
+    flags = 0x0F7F if position else 0x00A7  # ESTIMATOR_STATUS_FLAGS: attitude, velocities, …
+    return M.MAVLink_estimator_status_message(
+        usec, flags, 0.02, 0.01, 0.01, 0.03, 0.0, 0.0, 0.5, 0.7
+    )
+
+
+def system_time(ms: int, unix_usec: int) -> M.MAVLink_message:
+    return M.MAVLink_system_time_message(unix_usec, ms)
+
+
+def scaled_pressure(ms: int, alt: float) -> M.MAVLink_message:
+    press = 1013.25 * (1 - 2.25577e-5 * alt) ** 5.25588
+    return M.MAVLink_scaled_pressure_message(ms, press, 0.0, 2500)
+
+
+def ping(usec: int, seq: int) -> M.MAVLink_message:
+    return M.MAVLink_ping_message(usec, seq & 0xFFFFFFFF, 0, 0)  # a request to all
+
+
+def mission_current() -> M.MAVLink_message:
+    return M.MAVLink_mission_current_message(0)
+
+
+def vibration(usec: int) -> M.MAVLink_message:
+    return M.MAVLink_vibration_message(usec, 0.01, 0.01, 0.01, 0, 0, 0)
+
+
+def ekf_status_report(flags: int) -> apm.MAVLink_message:
+    good = flags & 16  # EKF_POS_HORIZ_ABS
+    var = 0.01 if good else 0.0
+    return apm.MAVLink_ekf_status_report_message(flags, var, var, var, var, 0.0, 0.0)
+
+
+def gps_global_origin(home: np.ndarray, usec: int) -> M.MAVLink_message:
+    lat, lon, alt = home
+    return M.MAVLink_gps_global_origin_message(
+        int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)), usec
     )

@@ -26,6 +26,7 @@ from swarmctl_sitl.autopilots import (
     Autopilot,
     Px4,
 )
+from swarmctl_sitl.boot import Boot
 from swarmctl_sitl.faults import Faults
 from swarmctl_sitl.fleet import TARGET_POSITION, TARGET_VELOCITY, Fleet
 from swarmctl_sitl.modes import Mode
@@ -57,7 +58,7 @@ class Vehicle:
         autopilot: Autopilot,
         fleet: Fleet,
         home: np.ndarray,
-        ready_after: float,
+        boot: Boot | float,
         default_intervals: dict[int, float],
     ) -> None:
         self.index = index
@@ -65,7 +66,12 @@ class Vehicle:
         self.ap = autopilot
         self.fleet = fleet
         self.home = home  # lat, lon, alt AMSL
-        self.ready_after = ready_after
+        #: The boot timeline (a number: the fast boot's ``ready_after``).
+        self.boot = boot if isinstance(boot, Boot) else Boot(float(boot))
+        self.ready_after = self.boot.ready_after
+        self._next_text = 0  # the boot's next timed STATUSTEXT
+        self._home_sent = False
+        self._next_prearm_report = 30.0 + 0.4  # ArduCopter: first unprompted PreArm text
         self.param_types = {k: p.type for k, p in autopilot.defaults.items()}
         #: Parameter values as PARAM_VALUE and PARAM_SET carry them: PX4 puts integers
         #: bytewise into the float, ArduPilot casts. Read with param(), write with set_param().
@@ -116,11 +122,28 @@ class Vehicle:
         return bool(self.fleet.armed[self.index])
 
     def ready(self, t: float) -> bool:
-        """GPS fix, home and EKF up: armable (pre-arm checks pass)."""
-        return t >= self.ready_after and not self.faults.gps_lost
+        """Armable in the current mode: the SYS_STATUS pre-arm bit (pre-arm checks pass)."""
+        return not self.arm_refusals(t)
+
+    def arm_refusals(self, t: float) -> list[str]:
+        """Why an arm in the current mode is refused now: the boot's reasons and faults."""
+        out = self.boot.refusals(t, self.mode)
+        fa = self.faults
+        if fa.gps_lost and "Need Position Estimate" not in out:
+            out = [*out, "Need Position Estimate"]
+        if fa.prearm_fail:
+            reason = fa.prearm_fail
+            for prefix in ("PreArm: ", "Arm: "):
+                reason = reason.removeprefix(prefix)
+            out = [*out, reason]
+        return out
 
     def gps_fix(self, t: float) -> bool:
-        return t >= 0.5 * self.ready_after and not self.faults.gps_lost
+        return self.boot.gps(t) and not self.faults.gps_lost
+
+    def has_position(self, t: float) -> bool:
+        """The EKF's absolute horizontal position (GLOBAL_POSITION_INT carries it)."""
+        return self.boot.position(t) and not self.faults.gps_lost
 
     def landed_state(self) -> int:
         f, i = self.fleet, self.index
@@ -175,8 +198,14 @@ class Vehicle:
             if self.faults.failure:
                 self.statustext("PreArm: motors failed", M.MAV_SEVERITY_CRITICAL)
                 return refused  # a crashed or silent vehicle stays down
-            if not force and not self.ready(t):
-                self.statustext("PreArm: Need Position Estimate", M.MAV_SEVERITY_CRITICAL)
+            reasons = [] if force else self.arm_refusals(t)
+            if reasons:
+                prefix = self.boot.arm_prefix
+                if self.faults.prearm_fail and not prefix:
+                    prefix = "Preflight Fail: "  # PX4 (its boot refusal has no text)
+                if prefix:
+                    for why in reasons:
+                        self.statustext(prefix + why, M.MAV_SEVERITY_CRITICAL)
                 return refused
             if not force and self.mode in (Mode.LAND, Mode.RTL):
                 return refused
@@ -252,7 +281,7 @@ class Vehicle:
                 "Switching to Offboard is currently not available", M.MAV_SEVERITY_CRITICAL
             )
             return TEMPORARILY_REJECTED
-        if mode == Mode.GUIDED and not self.ready(t):
+        if mode == Mode.GUIDED and not self._guided_allowed(t):
             return FAILED
         if mode == Mode.TAKEOFF:
             return self._cmd_takeoff(math.nan, t)
@@ -265,6 +294,12 @@ class Vehicle:
             return self.ap.refused  # (ArduCopter switches to LAND on the ground too)
         self.set_mode(mode)
         return ACCEPTED
+
+    def _guided_allowed(self, t: float) -> bool:
+        # ArduCopter skips a mode's position check while disarmed (the recording's
+        # GUIDED at 1 s was accepted); armed, GUIDED needs the EKF position. The same
+        # with either boot: only the timeline differs.
+        return not self.armed or self.has_position(t)
 
     def setpoints_streaming(self, t: float) -> bool:
         """A setpoint newer than half a second: what a stream of more than 2 Hz guarantees.
@@ -363,8 +398,28 @@ class Vehicle:
         f.yaw_rate[i] = 0.0 if math.isfinite(yaw) or not math.isfinite(yaw_rate) else yaw_rate
 
     # --- periodic rules (run at the logic rate) ----------------------------------------
+    def boot_texts(self, t: float) -> None:
+        """Queue the boot's STATUSTEXTs due by ``t``, and ArduCopter's 30 s PreArm report."""
+        texts = self.boot.texts
+        while self._next_text < len(texts) and texts[self._next_text][0] <= t:
+            _, severity, text = texts[self._next_text]
+            self.statustext(text, severity)
+            self._next_text += 1
+        if not self._home_sent and self.boot.arm_prefix == "Arm: " and self.boot.home(t):
+            # ArduCopter announces its EKF origin and home when they are set.
+            self._home_sent = True
+            usec = int(t * 1e6)
+            self.pending += [tm.home_position(self.home), tm.gps_global_origin(self.home, usec)]
+        period = self.boot.prearm_report_period
+        if period and t >= self._next_prearm_report:
+            self._next_prearm_report += period
+            if not self.armed:
+                for why in self.arm_refusals(t):
+                    self.statustext("PreArm: " + why, M.MAV_SEVERITY_CRITICAL)
+
     def periodic(self, t: float) -> None:
         f, i = self.fleet, self.index
+        self.boot_texts(t)
         if not self.armed:
             return
         if f.takeoff_alt[i] > 0 and -f.pos[i, 2] >= f.takeoff_alt[i] - 0.1:

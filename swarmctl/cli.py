@@ -176,6 +176,8 @@ EXIT_ABORTED = 3
 EXIT_NO_VEHICLES = 4
 #: A link could not be opened (host, port in use, device, refused): nothing was commanded.
 EXIT_LINK = 5
+#: Pre-flight failed: a vehicle never became ready (or refused to arm); nothing flew.
+EXIT_PREFLIGHT = 6
 
 
 def plug_interfaces(flight, mission: Mission, mission_path: Path | None) -> list:
@@ -208,7 +210,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
     import asyncio
     import signal
 
-    from swarmctl.fly.errors import FlightError, MissingVehicles
+    from swarmctl.fly.errors import FlightError, MissingVehicles, PreflightFailed
     from swarmctl.fly.flight import Flight, Outcome
     from swarmctl.fly.plan import prepare_flight
     from swarmctl.link.errors import LinkOpenError
@@ -258,6 +260,9 @@ def cmd_fly(args: argparse.Namespace) -> int:
     except MissingVehicles as exc:
         print(f"swarmctl fly: {exc}", file=sys.stderr)
         return EXIT_NO_VEHICLES
+    except PreflightFailed as exc:
+        print(f"swarmctl fly: {exc}", file=sys.stderr)
+        return EXIT_PREFLIGHT
     except FlightError as exc:
         print(f"swarmctl fly: {exc}", file=sys.stderr)
         return EXIT_FAILED

@@ -43,7 +43,7 @@ def render(status: FlightStatus, events: list[Event]) -> Group:
         table.add_row(
             str(v.sysid),
             v.autopilot,
-            v.state,
+            v.state if v.waiting is None else f"waiting: {v.waiting}",
             v.mode or "—",
             "yes" if v.armed else "no",
             f"{100 * v.link_quality:.0f} %",

@@ -300,6 +300,7 @@ async def run_sitl(
     speedup: float = 10.0,
     ready_after: float = 1.0,
     layout: str = "default",
+    boot: str = "fast",
     **kw,
 ) -> AsyncIterator[Harness]:
     """Start a client socket and a SITL that sends vehicle 1 (or the shared link) to it."""
@@ -309,7 +310,8 @@ async def run_sitl(
         count=count,
         autopilot=autopilot,
         speedup=speedup,
-        ready_after=ready_after,
+        boot=boot,  # tests about other things boot fast
+        ready_after=ready_after if boot == "fast" else None,
         layout=layout,
         api_port=port,
         api_bind=0,

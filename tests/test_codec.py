@@ -80,11 +80,17 @@ def test_a_stray_start_byte_does_not_hold_back_the_frames_behind_it() -> None:
 
 def test_an_unknown_message_id_is_a_frame_only_where_the_caller_accepts_it() -> None:
     apm = ardupilotmega.MAVLink(None, 7, 1)
-    unknown = bytes(ardupilotmega.MAVLink_meminfo_message(1000, 2000).pack(apm))
+    # A MEMINFO frame renumbered to an id no dialect we read has (the bridge decodes
+    # ardupilotmega, a superset of common).
+    frame = bytearray(ardupilotmega.MAVLink_meminfo_message(1000, 2000).pack(apm))
+    free = 42999
+    assert free not in ardupilotmega.mavlink_map
+    frame[7:10] = free.to_bytes(3, "little")
+    unknown = bytes(frame)
     a = codec.pack(heartbeat(5), mav(7))
     data = unknown + a
     frames, _used, _junk, garbage = codec.split(data, decode, stream=True, unknown_ids=True)
-    assert [m.get_type() for _f, m in frames] == ["UNKNOWN_152", "HEARTBEAT"] and garbage == 0
+    assert [m.get_type() for _f, m in frames] == [f"UNKNOWN_{free}", "HEARTBEAT"] and garbage == 0
     # On a stream it waits while nothing follows it (it cannot be checked)...
     frames, used, _junk, _g = codec.split(unknown, decode, stream=True, unknown_ids=True)
     assert frames == [] and used == 0

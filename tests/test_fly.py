@@ -61,7 +61,7 @@ BASE: dict[str, Any] = {
     # busy machine that delays the event loop does not read as a lost link.
     "failsafe": {"min_separation": 1.0, "hold_time": 1.0, "link_timeout": 5.0},
     "log": {"plots": False},
-    "sitl": {"autopilot": "px4", "speedup": SPEEDUP, "ready_after": 0.5},
+    "sitl": {"autopilot": "px4", "speedup": SPEEDUP, "boot": "fast", "ready_after": 0.5},
 }
 
 
@@ -76,9 +76,12 @@ def mission(**changes: Any):
     return parse_mission(data)
 
 
-def fly(m, tmp_path: Path, during=None) -> tuple[FlightResult, Flight, dict]:
-    """Fly ``m``; ``during(flight)`` runs alongside; returns the result and SITL ground truth."""
+def fly(m, tmp_path: Path, during=None, truth_out: dict | None = None):
+    """Fly ``m``; ``during(flight)`` runs alongside; returns the result, the flight and the
+    SITL's ground truth (also in ``truth_out["truth"]``, for a flight that raises)."""
     truth: dict = {}
+    if truth_out is not None:
+        truth_out["truth"] = truth
 
     async def main() -> FlightResult:
         flight = Flight(m, out_dir=tmp_path)

@@ -152,7 +152,8 @@ def fly_against_standin(tmp_path: Path, stalls: int) -> Flown:
     port = free_udp_base(1)
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     standin_cmd = [sys.executable, "-m", "swarmctl", "sitl", "--count", "4"]
-    standin_cmd += ["--autopilot", "px4", "--speedup", str(SPEEDUP), "--ready-after", "2.0"]
+    standin_cmd += ["--autopilot", "px4", "--speedup", str(SPEEDUP)]
+    standin_cmd += ["--boot", "fast", "--ready-after", "2.0"]
     # rect4's plant (F = 0, G = I) and start square (vehicles 6 m apart).
     standin_cmd += ["--F", "0,0", "--G", "1", "--spacing", "6"]
     standin_cmd += ["--layout", "shared", "--shared-port", str(port), "--tcp", "0"]

@@ -40,7 +40,8 @@ def test_fly_two_vehicles_on_one_shared_link(autopilot: str) -> None:
         port = free_udp_base(1)
         async with (
             Connection(Endpoint.parse(f"udpin:127.0.0.1:{port}")) as link,
-            _sitl(autopilot, port) as sitl,
+            # About the shared link, not the response: the plant's exact velocity.
+            _sitl(autopilot, port, dynamics_model="plant") as sitl,
         ):
             channels = await link.vehicles(2)
             vehicles = [Vehicle(ch) for ch in channels]

@@ -112,7 +112,9 @@ def test_sitl_cli_takes_a_tcp_port() -> None:
 @pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
 def test_fly_two_vehicles_over_the_sitl_tcp_port(autopilot: str) -> None:
     async def main() -> None:
-        async with _sitl(autopilot, tcp_port=0) as sitl, Connection(_tcp(sitl)) as link:
+        # About the TCP port, not the response: the plant's exact velocity.
+        sitl = _sitl(autopilot, tcp_port=0, dynamics_model="plant")
+        async with sitl, Connection(_tcp(sitl)) as link:
             vehicles = [Vehicle(ch) for ch in await link.vehicles(2)]
             assert [v.sysid for v in vehicles] == [1, 2]
             assert {v.dialect.name for v in vehicles} == {autopilot}

@@ -97,17 +97,19 @@ def test_global_position_is_zero_before_gps_fix() -> None:
     run(scenario())
 
 
-def test_guided_and_arming_refused_until_ready_then_accepted() -> None:
+def test_arming_refused_until_ready_then_accepted_guided_taken_early() -> None:
     async def scenario() -> None:
         async with run_sitl("ardupilot", ready_after=4.0) as h:
             hb = await h.heartbeat()
             assert hb.custom_mode == STABILIZE
             assert (await h.arm()).result == FAILED
-            assert (await h.set_mode(GUIDED)).result == FAILED
-            assert not h.vehicle().armed
-            await h.until(lambda: h.t > 4.1, 10)
+            # GUIDED is accepted on the ground while disarmed, before the vehicle is
+            # ready (the ArduCopter recording: GUIDED at 1.8 s); arming still is not.
             assert (await h.set_mode(GUIDED)).result == ACCEPTED
             await h.heartbeat(lambda m: m.custom_mode == GUIDED)
+            assert (await h.arm()).result == FAILED
+            assert not h.vehicle().armed
+            await h.until(lambda: h.t > 4.1, 10)
             assert (await h.arm()).result == ACCEPTED
             hb = await h.heartbeat(lambda m: m.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
             assert hb.custom_mode == GUIDED
@@ -166,7 +168,8 @@ def test_velocity_targets_at_10_hz_move_it_as_commanded() -> None:
 
 def test_velocity_target_not_renewed_stops_after_3_s() -> None:
     async def scenario() -> None:
-        async with run_sitl("ardupilot") as h:
+        # The 3 s GUIDED timeout, not the dynamics: plant (an exact stop; calibrated brakes over ~2 s).
+        async with run_sitl("ardupilot", dynamics_model="plant") as h:
             await guided_takeoff(h, 4.0)
             task = h.stream(velocity_ned(2.0, 0, 0), 10.0)
             await h.sleep(1.0)

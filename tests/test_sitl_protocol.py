@@ -294,7 +294,8 @@ def test_time_boot_ms_is_simulated_time() -> None:
 
 def test_set_position_target_global_int_moves_towards_the_target() -> None:
     async def scenario() -> None:
-        async with run_sitl("ardupilot") as h:
+        # About the message's meaning, not the response: the plant's exact velocity.
+        async with run_sitl("ardupilot", dynamics_model="plant") as h:
             h.send(M.MAVLink_request_data_stream_message(1, 1, M.MAV_DATA_STREAM_ALL, 10, 1))
             await ready(h)
             assert (await h.set_mode(4)).result == ACCEPTED

@@ -264,7 +264,8 @@ def test_offboard_refused_without_fresh_setpoints_accepted_with_a_stream() -> No
 
 def test_offboard_velocity_setpoint_moves_as_commanded() -> None:
     async def scenario() -> None:
-        async with run_sitl("px4") as h:
+        # The offboard path, not the dynamics: plant (calibrated PX4 SIH settles 10-20 % short).
+        async with run_sitl("px4", dynamics_model="plant") as h:
             await takeoff(h, 3.0)
             v = (2.0, -1.0, 0.0)
             task = await start_offboard(h, velocity_ned(*v))
@@ -304,7 +305,8 @@ def test_offboard_position_setpoint_reaches_the_point() -> None:
 
 def test_body_ned_velocity_turns_with_the_heading() -> None:
     async def scenario() -> None:
-        async with run_sitl("px4") as h:
+        # The body frame's rotation, not the dynamics: plant (exact velocity; PX4 SIH's lags).
+        async with run_sitl("px4", dynamics_model="plant") as h:
             await takeoff(h, 3.0)
             f = h.sitl.fleet
             # Face east (yaw setpoint), holding position, before flying in the body frame.
@@ -404,7 +406,8 @@ def test_land_lands_and_auto_disarms() -> None:
 
 def test_rtl_climbs_flies_home_lands_and_disarms() -> None:
     async def scenario() -> None:
-        async with run_sitl("px4") as h:
+        # The RTL rules, not the dynamics: plant (PX4 SIH's slow integral overshoots home).
+        async with run_sitl("px4", dynamics_model="plant") as h:
             await takeoff(h, 4.0)
             echo = await h.set_param("RTL_RETURN_ALT", 8.0)
             assert echo.param_value == 8.0

@@ -48,6 +48,8 @@ class VehicleStatus:
     velocity: tuple[float, float, float] | None = None
     setpoint: tuple[float, float, float] | None = None
     error: float | None = None  # distance to its slot (m)
+    #: Before arming: why it is not armable yet (its autopilot's reason); None when ready.
+    waiting: str | None = None
 
 
 @dataclass

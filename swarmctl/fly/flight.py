@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from pymavlink.dialects.v20 import ardupilotmega as M
 
 from swarmctl.fly.clock import VehicleClock
 from swarmctl.fly.errors import (
@@ -39,7 +40,7 @@ from swarmctl.fly.events import Event, EventBus, FlightStatus, Level, VehicleSta
 from swarmctl.fly.formation_control import FormationControl
 from swarmctl.fly.plan import FlightPlan, build_plan, signing_key
 from swarmctl.fly.port import FlightPort, Interface
-from swarmctl.fly.preflight import not_ready, preflight_problems
+from swarmctl.fly.preflight import preflight_problems
 from swarmctl.fly.recording import FlightRecorder
 from swarmctl.fly.states import (
     CONTROL_PHASES,
@@ -59,11 +60,16 @@ from swarmctl.fly.supervisor import (
 )
 from swarmctl.link.connection import Connection
 from swarmctl.link.endpoint import Endpoint
+from swarmctl.link.errors import CommandRejected, ModeTimeout
 from swarmctl.link.frames import SharedFrame
 from swarmctl.link.streamer import SetpointStreamer
 from swarmctl.link.vehicle import Vehicle
 from swarmctl.mission.schema import Mission
 
+#: Wall seconds between two tries of an arm the autopilot refused as "not yet".
+ARM_RETRY = 1.5
+#: The COMMAND_ACK results of an arm that mean "not yet" (its checks are not done).
+NOT_YET = (M.MAV_RESULT_FAILED, M.MAV_RESULT_TEMPORARILY_REJECTED)
 #: Vehicle seconds of setpoint history the supervisor sees (a vehicle's HEARTBEAT
 #: showing it left the velocity mode arrives up to a second or two after the gap).
 GAP_LOOKBACK = 5.0
@@ -130,6 +136,7 @@ class Flight:
         self._abort = asyncio.Event()
         self._abort_count = 0
         self._last_tick_wall = 0.0
+        self._ready_by = 0.0  # loop time by which every vehicle must be armable
         self._ref: tuple[int, int] | None = None  # (vehicle, position count) of the clock
         self._clock_task: asyncio.Task | None = None
 
@@ -192,11 +199,34 @@ class Flight:
         k = 0
         while True:
             self._observe_clock()
+            self._texts()
             self.streamer.rate = self.clock.rate
             k += 1
             if k % 5 == 0 and self.status.phase not in CONTROL_PHASES:
                 self._refresh_status()  # the control loop updates it itself
             await asyncio.sleep(0.05)
+
+    def _texts(self) -> None:
+        """Every STATUSTEXT a vehicle sent becomes an event (severity → level)."""
+        for v in self.vehicles:
+            texts = v.telemetry.texts
+            while texts:
+                severity, text, _wall = texts.popleft()
+                level: Level = (
+                    "error"
+                    if severity <= M.MAV_SEVERITY_ERROR
+                    else "warning"
+                    if severity == M.MAV_SEVERITY_WARNING
+                    else "info"
+                )
+                self.emit(
+                    "statustext",
+                    f"vehicle {v.sysid}: {text}",
+                    v.sysid,
+                    level,
+                    severity=severity,
+                    text=text,
+                )
 
     def _observe_clock(self) -> None:
         """Feed the clock each new position timestamp of the reference vehicle."""
@@ -233,6 +263,11 @@ class Flight:
             await self._open()
             await self._guard(self._connect())
             await self._guard(self._preflight())
+            try:
+                await self._guard(self._arm_all())
+            except PreflightFailed:
+                landed, ends = self._judge_end(Outcome.ABORT)
+                raise
             try:
                 await self._guard(self._take_off())
                 await self._guard(self._start_control())
@@ -312,6 +347,8 @@ class Flight:
     async def _close(self, outcome: Outcome, landed: bool, ends: list[VehicleEnd]) -> None:
         if self._clock_task is not None:
             self._clock_task.cancel()
+        with contextlib.suppress(Exception):
+            self._texts()  # the last words of every vehicle
         with contextlib.suppress(Exception):
             self._refresh_status()  # the final states (landed) for every view
         for interface in self.interfaces:
@@ -409,27 +446,31 @@ class Flight:
 
     # --- pre-flight ---------------------------------------------------------------------
     async def _preflight(self) -> None:
+        """Wait, as a pilot would, until every vehicle is armable; then the checks.
+
+        Readiness is judged per dialect in the mode the vehicle will be armed in
+        (ArduCopter: GUIDED, whose pre-arm checks need the EKF's absolute position,
+        ~40 s after power-on on real firmware). Meanwhile each vehicle shows
+        "waiting: <why>" (its autopilot's own latest reason where it gave one).
+        """
         self._phase(Phase.PREFLIGHT)
         rate = self.mission.flight.telemetry_rate or self.mission.flight.rate
         await asyncio.gather(*(v.request_streams(position_rate=rate) for v in self.vehicles))
-        timeout = self.mission.vehicles.ready_timeout
         loop = asyncio.get_running_loop()
-        deadline = loop.time() + timeout
-        while not self.clock.calibrated or not all(
-            v.ready and v.telemetry.has_fix for v in self.vehicles
-        ):
+        self._ready_by = deadline = loop.time() + self.mission.vehicles.ready_timeout
+        mode_tried: dict[int, float] = {}
+        while not self.clock.calibrated or not all(v.ready for v in self.vehicles):
+            await self._into_arm_mode(mode_tried)
+            self._show_waiting()
             if loop.time() > deadline:
-                problems = [
-                    (v.sysid, not_ready(v))
-                    for v in self.vehicles
-                    if not (v.ready and v.telemetry.has_fix)
-                ]
+                problems = [(v.sysid, v.not_ready) for v in self.vehicles if not v.ready]
                 if not self.clock.calibrated:
                     problems.append(
                         (self.vehicles[0].sysid, "no position timestamps to learn its clock from")
                     )
                 raise PreflightFailed(problems)
             await asyncio.sleep(0.05)
+        self._show_waiting()
         frame = self._frame()
         ned = self.positions(frame)[0]
         self.plan = build_plan(self.mission, frame, ned[:, :2].mean(axis=0))
@@ -441,6 +482,83 @@ class Flight:
         for k in range(self.n):
             self.supervisor.set_state(k, VehicleState.READY)
         self.emit("preflight", "pre-flight checks passed")
+
+    async def _into_arm_mode(self, tried: dict[int, float]) -> None:
+        """Put each vehicle in the mode it is armed in (ArduCopter: GUIDED); a refusal
+        is "not yet" like a refused arm, tried again every ARM_RETRY s."""
+        now = asyncio.get_running_loop().time()
+        want = [
+            (k, v)
+            for k, v in enumerate(self.vehicles)
+            if v.dialect.arm_mode is not None
+            and v.mode != v.dialect.arm_mode
+            and now - tried.get(k, -np.inf) >= ARM_RETRY
+        ]
+
+        async def one(k: int, v: Vehicle) -> None:
+            tried[k] = now
+            with contextlib.suppress(CommandRejected, ModeTimeout):
+                await v.set_mode(v.dialect.arm_mode)
+
+        await asyncio.gather(*(one(k, v) for k, v in want))
+
+    def _show_waiting(self, reasons: dict[int, str | None] | None = None) -> None:
+        """Each vehicle's "waiting: <why>" in its status row, and an event when it changes."""
+        for k, v in enumerate(self.vehicles):
+            why = v.not_ready if reasons is None else reasons.get(k)
+            row = self.status.vehicles[k]
+            if why != row.waiting:
+                row.waiting = why
+                if why is not None:
+                    self.emit("waiting", f"vehicle {v.sysid} waiting: {why}", v.sysid, reason=why)
+
+    async def _arm_all(self) -> None:
+        """Arm every vehicle, or none: a refused arm is "not yet" until ready_timeout.
+
+        Retried every ARM_RETRY s while the autopilot refuses (result FAILED or
+        TEMPORARILY_REJECTED: its checks are not done); past the deadline, the vehicles
+        already armed are disarmed on the ground and the flight ends naming each refusal.
+        """
+        self._phase(Phase.ARMING)
+        loop = asyncio.get_running_loop()
+        reasons: dict[int, str | None] = {}
+
+        async def one(k: int, v: Vehicle) -> str | None:
+            while True:
+                try:
+                    await v.arm()
+                    reasons[k] = None
+                    self._show_waiting(reasons)
+                    return None
+                except CommandRejected as exc:
+                    why = v.telemetry.arm_reason or v.not_ready or f"arm refused ({exc})"
+                    reasons[k] = why
+                    self._show_waiting(reasons)
+                    if exc.result not in NOT_YET or loop.time() > self._ready_by:
+                        return why
+                await asyncio.sleep(ARM_RETRY)
+
+        refused = await asyncio.gather(*(one(k, v) for k, v in enumerate(self.vehicles)))
+        problems = [
+            (v.sysid, f"arm refused: {why}")
+            for v, why in zip(self.vehicles, refused, strict=True)
+            if why
+        ]
+        if not problems:
+            return
+        armed = [v for v in self.vehicles if v.armed]
+        for v in armed:
+            self.emit(
+                "disarm",
+                f"vehicle {v.sysid}: disarmed on the ground (no partial swarm)",
+                v.sysid,
+                "warning",
+            )
+        results = await asyncio.gather(*(v.disarm() for v in armed), return_exceptions=True)
+        for v, r in zip(armed, results, strict=True):
+            if isinstance(r, BaseException):
+                problems.append((v.sysid, f"disarm failed: {r}; it is still armed"))
+        raise PreflightFailed(problems)
 
     def _log_header(self, frame: SharedFrame) -> dict[str, Any]:
         m = self.mission

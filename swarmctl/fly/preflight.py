@@ -32,24 +32,3 @@ def preflight_problems(
                 if b.kind.horizontal:
                     problems.append((vehicles[k].sysid, f"starts {b}"))
     return problems
-
-
-def not_ready(v: Vehicle) -> str:
-    """Why a vehicle is not ready to arm (never empty)."""
-    tel = v.telemetry
-    if tel.status_at is None:
-        return "no SYS_STATUS (telemetry streams not arriving?)"
-    problems = []
-    if not tel.gps_healthy:
-        problems.append("GPS unhealthy")
-    if not tel.prearm_ok:
-        problems.append("pre-arm checks failing")
-    if tel.home is None:
-        problems.append("no home position")
-    if tel.position_at is None:
-        problems.append("no position")
-    elif not tel.has_fix:
-        problems.append("no position fix")
-    if tel.last_text:
-        problems.append(f"last message: {tel.last_text!r}")
-    return ", ".join(problems) or "not ready"

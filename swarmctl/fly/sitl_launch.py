@@ -43,9 +43,11 @@ def sitl_config(mission: Mission, port: int) -> SitlConfig:
         spacing=s.spacing,
         home_offsets=offsets,
         speedup=s.speedup,
-        ready_after=s.ready_after,
+        boot=s.boot,
+        ready_after=s.ready_after if s.boot == "fast" else None,
         layout="shared",
         shared_port=port,
         seed=s.seed,
         dynamics=dynamics,
+        dynamics_model=s.dynamics,
     )

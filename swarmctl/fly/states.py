@@ -14,6 +14,7 @@ class Phase(StrEnum):
 
     CONNECT = "connect"
     PREFLIGHT = "preflight"
+    ARMING = "arming"
     TAKEOFF = "takeoff"
     # formation control (the controller's own phases, then ours)
     GATHER = "gather"

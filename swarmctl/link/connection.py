@@ -21,7 +21,7 @@ import contextlib
 import time
 from dataclasses import dataclass, field
 
-from pymavlink.dialects.v20 import common as mavlink
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from swarmctl.link import codec
 from swarmctl.link.channel import Channel

@@ -11,9 +11,10 @@ import math
 from abc import ABC, abstractmethod
 from typing import ClassVar
 
-from pymavlink.dialects.v20 import common as mavlink
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from swarmctl.link.errors import UnknownAutopilot
+from swarmctl.link.telemetry import Telemetry
 
 M = mavlink
 
@@ -41,6 +42,35 @@ class Dialect(ABC):
         M.MAVLINK_MSG_ID_ATTITUDE: 0.0,
         M.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 0.0,
     }
+
+    #: The mode to be in before arming, when readiness depends on it (ArduCopter:
+    #: GUIDED, whose pre-arm checks need the EKF's absolute position); None: as it is.
+    arm_mode: ClassVar[str | None] = None
+
+    def not_ready(self, t: Telemetry) -> str | None:
+        """Why the vehicle cannot be armed for a take-off yet (None: it can), from its
+        telemetry, judged as in :attr:`arm_mode`. The autopilot's own latest reason
+        ("PreArm: …") is named when it gave one."""
+        missing = self._missing(t)
+        if not missing:
+            return None
+        why = ", ".join(missing)
+        return f"{why} ({t.arm_reason})" if t.arm_reason else why
+
+    def _missing(self, t: Telemetry) -> list[str]:
+        """What the common checks find missing: telemetry, GPS, home, pre-arm, a fix."""
+        if t.status_at is None:
+            return ["no SYS_STATUS (telemetry streams not arriving?)"]
+        missing = []
+        if not t.gps_healthy:
+            missing.append("GPS unhealthy")
+        if not t.has_fix:
+            missing.append("no position fix" if t.position_at is not None else "no position")
+        if t.home is None:
+            missing.append("no home position")
+        if not t.prearm_ok:
+            missing.append("pre-arm checks failing")
+        return missing
 
     @abstractmethod
     def mode_name(self, custom_mode: int) -> str:
@@ -77,6 +107,37 @@ class Px4(Dialect):
     velocity_mode = "OFFBOARD"
     hold_mode = "HOLD"
     setpoint_timeout = 1.0  # COM_OF_LOSS_T default
+    #: PX4 streams ~260 messages a second per vehicle unasked on its API link (the
+    #: real-firmware recording); the bridge reads none of these: all off.
+    streams = {
+        **Dialect.streams,
+        **{
+            getattr(M, f"MAVLINK_MSG_ID_{name}"): 0.0
+            for name in (
+                "HIGHRES_IMU",
+                "ATTITUDE_QUATERNION",
+                "ODOMETRY",
+                "ALTITUDE",
+                "DISTANCE_SENSOR",
+                "ATTITUDE_TARGET",
+                "POSITION_TARGET_LOCAL_NED",
+                "POSITION_TARGET_GLOBAL_INT",
+                "SERVO_OUTPUT_RAW",
+                "VFR_HUD",
+                "GPS_RAW_INT",
+                "ESTIMATOR_STATUS",
+                "SCALED_PRESSURE",
+                "VIBRATION",
+                "BATTERY_STATUS",
+                "OPEN_DRONE_ID_LOCATION",
+                "OPEN_DRONE_ID_SYSTEM",
+                "TIMESYNC",
+                "SYSTEM_TIME",
+                "PING",
+                "MISSION_CURRENT",
+            )
+        },
+    }
     stream_before_velocity_mode = True
 
     def mode_name(self, custom_mode: int) -> str:
@@ -109,7 +170,34 @@ class ArduCopter(Dialect):
     hold_mode = "LOITER"
     setpoint_timeout = 3.0  # GUIDED velocity targets expire after 3 s
     takeoff_in_velocity_mode = True
-    streams = {**Dialect.streams, M.MAVLINK_MSG_ID_HEARTBEAT: 1.0}
+    arm_mode = "GUIDED"
+    streams = {
+        **Dialect.streams,
+        M.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
+        M.MAVLINK_MSG_ID_EKF_STATUS_REPORT: 1.0,
+    }
+    #: What a GUIDED take-off needs of the EKF (EKF_STATUS_REPORT flags).
+    ekf_needs = {
+        M.EKF_ATTITUDE: "EKF attitude",
+        M.EKF_VELOCITY_HORIZ: "EKF horizontal velocity",
+        M.EKF_POS_HORIZ_ABS: "EKF absolute horizontal position",
+    }
+
+    def _missing(self, t: Telemetry) -> list[str]:
+        missing = super()._missing(t)
+        if missing and t.status_at is None:
+            return missing
+        if t.mode != self.arm_mode:
+            missing.append(f"not in {self.arm_mode} (now {t.mode or 'unknown'})")
+        if t.ekf_flags is None:
+            missing.append("no EKF_STATUS_REPORT")
+        else:
+            missing += [
+                f"no {what}" for bit, what in self.ekf_needs.items() if not t.ekf_flags & bit
+            ]
+            if t.ekf_flags & M.EKF_GPS_GLITCHING:
+                missing.append("GPS glitch")
+        return missing
 
     def mode_name(self, custom_mode: int) -> str:
         for name, (number, _) in self.modes.items():

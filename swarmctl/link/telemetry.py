@@ -12,10 +12,11 @@ Times are wall (``time.monotonic``) seconds of arrival; the vehicle's own clock 
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-from pymavlink.dialects.v20 import common as mavlink
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 M = mavlink
 #: A position, as (latitude °, longitude °, altitude m AMSL).
@@ -63,9 +64,18 @@ class Telemetry:
     # EXTENDED_SYS_STATE
     landed_state: int = M.MAV_LANDED_STATE_UNDEFINED
 
+    # EKF_STATUS_REPORT (ArduPilot)
+    ekf_flags: int | None = None
+    ekf_at: float | None = None
+
     # STATUSTEXT
     last_text: str = ""
     last_text_at: float | None = None
+    #: The latest text that explains a refused arm ("PreArm: …", "Arm: …", PX4's
+    #: "Preflight Fail: …" / "Arming denied …").
+    arm_reason: str = ""
+    #: Texts not yet taken by the flight: (severity, text, wall); bounded.
+    texts: deque = field(default_factory=lambda: deque(maxlen=64), repr=False)
 
     def update(self, m: mavlink.MAVLink_message, wall: float) -> None:
         """Fold one message in (types the bridge does not use are ignored)."""
@@ -132,12 +142,25 @@ def _extended(t: Telemetry, m, wall: float) -> None:
     t.landed_state = m.landed_state
 
 
+#: How a refused arm's reason starts (ArduPilot, PX4).
+ARM_REASONS = ("PreArm:", "Arm:", "Preflight Fail", "Arming denied", "Preflight")
+
+
 def _statustext(t: Telemetry, m, wall: float) -> None:
     text = m.text
     if isinstance(text, bytes):
         text = text.decode("utf-8", "replace")
-    t.last_text = text.rstrip("\x00")
+    text = text.rstrip("\x00")
+    t.last_text = text
     t.last_text_at = wall
+    if text.startswith(ARM_REASONS):
+        t.arm_reason = text
+    t.texts.append((m.severity, text, wall))
+
+
+def _ekf(t: Telemetry, m, wall: float) -> None:
+    t.ekf_flags = m.flags
+    t.ekf_at = wall
 
 
 _CONVERTERS: dict[str, Callable[[Telemetry, mavlink.MAVLink_message, float], None]] = {
@@ -147,4 +170,5 @@ _CONVERTERS: dict[str, Callable[[Telemetry, mavlink.MAVLink_message, float], Non
     "HOME_POSITION": _home,
     "EXTENDED_SYS_STATE": _extended,
     "STATUSTEXT": _statustext,
+    "EKF_STATUS_REPORT": _ekf,
 }

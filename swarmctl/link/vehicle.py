@@ -12,7 +12,7 @@ import math
 import time
 from collections import deque
 
-from pymavlink.dialects.v20 import common as mavlink
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from swarmctl.link.channel import Channel
 from swarmctl.link.dialects import Dialect, dialect_for
@@ -104,15 +104,22 @@ class Vehicle:
         )
 
     async def request_streams(self, position_rate: float | None = None) -> None:
-        """Ask for the telemetry the controller needs (ArduPilot sends none unless asked)."""
+        """Ask for the telemetry the controller needs (ArduPilot sends none unless asked)
+        and turn off what the autopilot streams unasked that the bridge does not read."""
         streams = dict(self.dialect.streams)
         if position_rate is not None:
             streams[M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT] = position_rate
         for msg_id, rate in streams.items():
             interval = 1e6 / rate if rate > 0 else -1.0  # -1: stop sending it
-            await self.command(
-                M.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, interval, what=f"stream {msg_id}"
-            )
+            try:
+                await self.command(
+                    M.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, interval, what=f"stream {msg_id}"
+                )
+            except CommandRejected:
+                # Turning off a stream the autopilot does not have (or will not change)
+                # costs nothing; a stream the bridge needs must be granted.
+                if rate > 0:
+                    raise
 
     async def set_mode(self, name: str, timeout: float = 5.0) -> None:
         params = self.dialect.set_mode_params(name, self.armed)
@@ -125,12 +132,24 @@ class Vehicle:
 
     @property
     def ready(self) -> bool:
-        """GPS healthy and pre-arm checks passed (SYS_STATUS), home known."""
-        t = self.telemetry
-        return t.gps_healthy and t.prearm_ok and t.home is not None
+        """Armable for a take-off, as its dialect judges the telemetry (GPS, home, fix,
+        pre-arm; ArduCopter also its EKF). See :meth:`Dialect.not_ready`."""
+        return self.dialect.not_ready(self.telemetry) is None
+
+    @property
+    def not_ready(self) -> str | None:
+        """Why it is not armable yet (None: it is)."""
+        return self.dialect.not_ready(self.telemetry)
+
+    async def disarm(self, timeout: float = 5.0) -> None:
+        await self.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 0, what="disarm")
+        await self.wait_disarmed(timeout)
 
     async def wait_ready(self, timeout: float = 60.0) -> None:
-        """Wait for the pre-flight state a take-off needs (streams must be on: request_streams)."""
+        """Wait for the pre-flight state a take-off needs (streams must be on: request_streams),
+        in the mode it is armed in (ArduCopter: GUIDED, set here)."""
+        if self.dialect.arm_mode is not None and self.mode != self.dialect.arm_mode:
+            await self.set_mode(self.dialect.arm_mode)
         await self._until(
             lambda: self.ready, timeout, TimeoutError(f"vehicle {self.sysid} never became ready")
         )

@@ -181,14 +181,23 @@ class SitlSpec(Section):
     """Spawn the bundled SITL stand-in in-process, one vehicle per slot.
 
     Homes are the mission's ``start`` (positions, or random in the box) about ``home``,
-    or a grid ``spacing`` apart; the plant is the mission's ``plant``.
+    or a grid ``spacing`` apart; with ``dynamics: plant`` the plant is the mission's ``plant``.
     """
 
     autopilot: Literal["px4", "ardupilot"] = "px4"
     speedup: PositiveFloat = 1.0
     home: LatLonAlt = [47.397742, 8.545594, 488.0]
     spacing: PositiveFloat = 3.0
+    #: "realistic": the stand-in boots as the recorded firmware (ArduCopter armable in
+    #: GUIDED after ~41 s simulated, PX4 after ~2.5 s; PX4's unasked streams);
+    #: "fast": armable after ``ready_after`` (docs/sitl.md, "Boot and arming").
+    boot: Literal["realistic", "fast"] = "realistic"
+    #: Fast boot only: simulated seconds until armable.
     ready_after: NonNegFloat = 2.0
-    #: First-order multicopter velocity response instead of the paper's LTI plant.
+    #: "calibrated": the velocity response fitted to the real firmware of ``autopilot``
+    #: (docs/sitl.md, "Velocity response"); "plant": the paper's LTI plant, the mission's
+    #: ``plant`` F and G with an ideal inner loop.
+    dynamics: Literal["calibrated", "plant"] = "calibrated"
+    #: Plant dynamics only: a first-order multicopter velocity response.
     multicopter: bool = False
     seed: int = 0

@@ -66,6 +66,7 @@ VEHICLE_FIELDS = (
     "velocity",
     "setpoint",
     "error",
+    "waiting",
 )
 
 
