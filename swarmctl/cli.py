@@ -277,13 +277,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
         except ValueError as exc:  # nothing flown under control: no figure to draw
             print(f"plots skipped: {exc}", file=sys.stderr)
     summary = {
-        "outcome": result.outcome,
-        "formed": result.formed,
-        "formed_at": result.formed_at,
-        "landed": result.landed,
-        "late_ticks": result.late_ticks,
-        "vehicles": [e.to_dict() for e in result.vehicles],
-        "link": result.link,
+        **result.summary(),
         "log": str(out / "flight.jsonl"),
         "plots": [str(p) for p in written],
     }

@@ -365,7 +365,8 @@ def test_end_a_lost_vehicle_heard_again_becomes_ours_to_land():
     s.decide(snap(heartbeat_age={2: 4.0}))
     assert s.states[2] == VehicleState.LOST
     assert 2 not in to_bring_down(s.states, np.ones(N, dtype=bool))
-    notes = s.heard_again(snap(t=9.0))
-    assert [n.kind for n in notes] == ["vehicle-back"] and s.states[2] == VehicleState.BACK
+    back, notes = s.heard_again(snap(t=9.0))
+    assert back == [2] and [n.kind for n in notes] == ["vehicle-back"]
+    assert s.states[2] == VehicleState.BACK
     assert 2 in to_bring_down(s.states, np.ones(N, dtype=bool))
-    assert s.heard_again(snap(t=9.1)) == []  # once
+    assert s.heard_again(snap(t=9.1)) == ([], [])  # once

@@ -51,6 +51,7 @@ from swarmctl.fly.states import (
     VehicleState,
 )
 from swarmctl.fly.supervisor import (
+    Notice,
     Policy,
     Snapshot,
     Supervisor,
@@ -89,10 +90,24 @@ class FlightResult:
     late_ticks: int = 0
     #: Link counters summed over the flight's connections (frames, garbage, signing).
     link: dict[str, int] = field(default_factory=dict)
+    ticks: int = 0
 
     @property
     def success(self) -> bool:
         return self.outcome == Outcome.DONE and self.formed and self.landed
+
+    def summary(self) -> dict[str, Any]:
+        """What the flight log's last line and ``--json``'s summary both say."""
+        return {
+            "outcome": self.outcome,
+            "formed": self.formed,
+            "formed_at": self.formed_at,
+            "landed": self.landed,
+            "ticks": self.ticks,
+            "late_ticks": self.late_ticks,
+            "vehicles": [e.to_dict() for e in self.vehicles],
+            "link": self.link,
+        }
 
 
 class Flight:
@@ -287,6 +302,9 @@ class Flight:
             self.emit("end", "aborted before take-off: nothing was armed", level="warning")
         finally:
             await self._close(outcome, landed, ends)
+        return self._result(outcome, landed, ends)
+
+    def _result(self, outcome: Outcome, landed: bool, ends: list[VehicleEnd]) -> FlightResult:
         formed_at = None if self.control is None else self.control.formed_at
         return FlightResult(
             outcome,
@@ -298,6 +316,7 @@ class Flight:
             ends,
             self.late_ticks,
             self.link_counters(),
+            self.ticks,
         )
 
     def link_counters(self) -> dict[str, int]:
@@ -354,17 +373,7 @@ class Flight:
         for interface in self.interfaces:
             await interface.stop()
         await self.streamer.close()
-        summary: dict[str, Any] = {
-            "outcome": outcome,
-            "landed": landed,
-            "ticks": self.ticks,
-            "late_ticks": self.late_ticks,
-            "vehicles": [e.to_dict() for e in ends],
-            "link": self.link_counters(),
-        }
-        if self.control is not None:
-            summary["formed_at"] = self.control.formed_at
-        self.recorder.close(summary)
+        self.recorder.close(self._result(outcome, landed, ends).summary())
         for conn in self.connections:
             await conn.close()
         if self.tlog is not None:
@@ -628,7 +637,9 @@ class Flight:
         """One control tick for the whole swarm; an outcome ends the loop."""
         wall = time.monotonic()
         self._observe_clock()
-        snap = self.snapshot(wall)
+        since = wall - self._last_tick_wall if self._last_tick_wall else 0.0
+        self._last_tick_wall = wall
+        snap = self.snapshot(wall, since)
         d = self.supervisor.decide(snap)
         for k in d.retired:
             self.streamer.remove(self.vehicles[k])
@@ -636,8 +647,7 @@ class Flight:
             n, e, down = d.velocity[j]
             self.vehicles[k].send_velocity(n, e, down)
         sent = time.monotonic() if len(d.targets) else None
-        for note in d.notices:
-            self.emit(note.kind, note.message, note.sysid, note.level, **note.data)
+        self._report(d.notices)
         if d.phase is not None:
             self._phase(d.phase)
         if d.log_phase is not None:
@@ -656,18 +666,16 @@ class Flight:
             )
         return d.outcome
 
-    def snapshot(self, wall: float | None = None) -> Snapshot:
+    def snapshot(self, wall: float | None = None, since_last_tick: float = 0.0) -> Snapshot:
         """The swarm now, for the supervisor (ages and gaps in vehicle seconds)."""
         wall = time.monotonic() if wall is None else wall
         rate = self.clock.rate
-        since = wall - self._last_tick_wall if self._last_tick_wall else 0.0
-        self._last_tick_wall = wall
         ned, has_fix = self.positions()
         tels = [v.telemetry for v in self.vehicles]
         lookback = wall - GAP_LOOKBACK / rate
         return Snapshot(
             t=self.mission_time(wall),
-            since_last_tick=since,
+            since_last_tick=since_last_tick,
             rate=rate,
             ned=ned,
             has_fix=has_fix,
@@ -748,14 +756,14 @@ class Flight:
 
     def _reclaim_lost(self) -> list[int]:
         """Lost vehicles heard again: now "back" (reported), so the end brings them down."""
-        before = {k for k, st in enumerate(self.supervisor.states) if st == VehicleState.BACK}
-        for note in self.supervisor.heard_again(self.snapshot()):
+        back, notices = self.supervisor.heard_again(self.snapshot())
+        self._report(notices)
+        return back
+
+    def _report(self, notices: list[Notice]) -> None:
+        """The supervisor's notices as the flight's events."""
+        for note in notices:
             self.emit(note.kind, note.message, note.sysid, note.level, **note.data)
-        return [
-            k
-            for k, st in enumerate(self.supervisor.states)
-            if st == VehicleState.BACK and k not in before
-        ]
 
     async def _hold(self, ks: list[int]) -> None:
         for k in ks:
@@ -790,8 +798,7 @@ class Flight:
             snap.heartbeat_age,
             self.mission.failsafe.link_timeout,
         )
-        for note in notices:
-            self.emit(note.kind, note.message, note.sysid, note.level, **note.data)
+        self._report(notices)
         down = sum(e.landed for e in ends)
         text = f"{outcome}: {down} of {len(ends)} armed vehicles down and disarmed"
         up = [e.sysid for e in ends if not e.landed]

@@ -313,27 +313,30 @@ class Supervisor:
             & flying
         )
 
-    def heard_again(self, s: Snapshot) -> list[Notice]:
+    def heard_again(self, s: Snapshot) -> tuple[list[int], list[Notice]]:
         """Lost vehicles heard again become "back": not re-used, but ours to land at the
-        end. Also for the end itself, where a vehicle lost in a stall may be back."""
+        end. Also for the end itself, where a vehicle lost in a stall may be back.
+        Returns those vehicles and the notices naming them."""
         d = Decision()
-        self._back(s, d)
-        return d.notices
+        return self._back(s, d), d.notices
 
-    def _back(self, s: Snapshot, d: Decision) -> None:
+    def _back(self, s: Snapshot, d: Decision) -> list[int]:
         p, fs = self.policy, self.policy.failsafe
+        back = []
         for k in range(s.n):
             fresh = s.position_age[k] < fs.stale_after and s.heartbeat_age[k] < min(
                 fs.link_timeout, 2.0
             )
             if self.states[k] == VehicleState.LOST and fresh:
                 self.states[k] = VehicleState.BACK
+                back.append(k)
                 d.notice(
                     "vehicle-back",
                     f"vehicle {p.sysids[k]} is heard again; it is not re-used",
                     "warning",
                     sysid=p.sysids[k],
                 )
+        return back
 
     def _judge_links(self, s: Snapshot, d: Decision) -> Outcome | None:
         p, fs = self.policy, self.policy.failsafe

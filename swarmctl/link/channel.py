@@ -24,9 +24,9 @@ class Channel:
         self.connection = connection
         self.sysid = sysid
         self.address = address
+        #: The latest message of each type, and how many of each arrived (raw; the
+        #: bridge itself reads :attr:`telemetry`).
         self.latest: dict[str, mavlink.MAVLink_message] = {}
-        #: Wall time (monotonic) each message type last arrived, and how many arrived.
-        self.received_at: dict[str, float] = {}
         self.counts: dict[str, int] = {}
         #: The messages the bridge uses, typed (converted here, once, on arrival).
         self.telemetry = Telemetry()
@@ -37,10 +37,8 @@ class Channel:
 
     def deliver(self, m: mavlink.MAVLink_message) -> None:
         kind = m.get_type()
-        now = time.monotonic()
         self.latest[kind] = m
-        self.received_at[kind] = now
-        self.telemetry.update(m, now)
+        self.telemetry.update(m, time.monotonic())
         self.counts[kind] = self.counts.get(kind, 0) + 1
         for entry in list(self._waiters):
             want, pred, fut = entry
@@ -85,9 +83,3 @@ class Channel:
     @property
     def heartbeat(self) -> mavlink.MAVLink_message | None:
         return self.latest.get("HEARTBEAT")
-
-    @property
-    def vehicle_time(self) -> float | None:
-        """The vehicle's own clock (s) from its latest time_boot_ms: simulated under SITL."""
-        m = self.latest.get("GLOBAL_POSITION_INT") or self.latest.get("LOCAL_POSITION_NED")
-        return None if m is None else m.time_boot_ms / 1000.0
