@@ -96,6 +96,9 @@ def fly(m, tmp_path: Path, during=None, truth_out: dict | None = None):
             spy.cancel()
             if extra is not None:
                 extra.cancel()
+            # The spy samples every 10 ms: the last vehicle's disarm and the end of the
+            # flight can fall between two samples. The SITL keeps its final state.
+            _sample(flight, truth)
 
     result = asyncio.run(main())
     return result, truth["flight"], truth
@@ -103,15 +106,20 @@ def fly(m, tmp_path: Path, during=None, truth_out: dict | None = None):
 
 async def _watch(flight: Flight, truth: dict) -> None:
     """Record SITL ground truth while the flight runs (and its last state)."""
-    path: list[np.ndarray] = []
-    truth["path"] = path
+    truth["path"] = []
     while True:
-        if flight.sitl is not None:
-            path.append(flight.sitl.fleet.pos.copy())
-            truth["armed"] = flight.sitl.fleet.armed.copy()
-            truth["in_air"] = flight.sitl.fleet.in_air.copy()
-            truth["commands"] = sum(v.counters["commands"] for v in flight.sitl.vehicles)
+        _sample(flight, truth)
         await asyncio.sleep(0.01)
+
+
+def _sample(flight: Flight, truth: dict) -> None:
+    """One sample of the SITL's ground truth (position appended, the rest replaced)."""
+    if flight.sitl is None:
+        return
+    truth.setdefault("path", []).append(flight.sitl.fleet.pos.copy())
+    truth["armed"] = flight.sitl.fleet.armed.copy()
+    truth["in_air"] = flight.sitl.fleet.in_air.copy()
+    truth["commands"] = sum(v.counters["commands"] for v in flight.sitl.vehicles)
 
 
 async def wait_phase(flight: Flight, *phases: str, timeout: float = 30.0) -> None:
