@@ -367,8 +367,6 @@ class Flight:
         if self._clock_task is not None:
             self._clock_task.cancel()
         with contextlib.suppress(Exception):
-            self._texts()  # the last words of every vehicle
-        with contextlib.suppress(Exception):
             self._refresh_status()  # the final states (landed) for every view
         for interface in self.interfaces:
             await interface.stop()
@@ -786,7 +784,11 @@ class Flight:
                 self.supervisor.set_state(k, VehicleState.LANDED)
 
     def _judge_end(self, outcome: Outcome) -> tuple[bool, list[VehicleEnd]]:
-        """The truth about every vehicle armed during the flight, from its telemetry."""
+        """The truth about every vehicle armed during the flight, from its telemetry.
+
+        Its ``end`` event is the flight's last: the vehicles' last words come before it.
+        """
+        self._texts()
         snap = self.snapshot()
         tels = [v.telemetry for v in self.vehicles]
         landed, ends, notices = end_report(
