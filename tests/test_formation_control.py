@@ -43,8 +43,10 @@ def test_a_new_route_starts_where_the_formation_centre_is() -> None:
     here = fc.leader.position.copy()
     fc.set_route(5.0, [[10.0, 0.0]], None, 2.0)
     assert fc.released_at == 5.0
-    assert np.allclose(fc.leader.trajectory.position(0.0), here)
-    assert fc.leader.trajectory.duration == pytest.approx(np.linalg.norm([10, 0] - here) / 2.0)
+    route = fc.leader.trajectory  # smoothed (an SI mission of mapf-assigned)
+    assert np.allclose(route.position(0.0), here)
+    assert route.nominal.duration == pytest.approx(np.linalg.norm([10, 0] - here) / 2.0)
+    assert route.duration == pytest.approx(route.nominal.duration + route.t_accel + route.t_jerk)
 
 
 def test_a_new_formation_is_reassigned_in_phase_two() -> None:

@@ -116,6 +116,17 @@ def sphere(n: int, radius: float) -> Formation:
     return Formation(radius * p)
 
 
+def vertical(formation: Formation) -> Formation:
+    """A planar formation stood up in the vertical east–up plane, in the flight's 3D frame
+    ``[north, east, up]``: the shape's first axis becomes up and its second axis east
+    (north 0). A ``line`` becomes a column, a ``wedge`` (apex leading along +x) a chevron
+    with its apex on top, a rectangle a wall facing north."""
+    if formation.dim != 2:
+        raise ValueError("only a planar (2D) formation can be stood up in a vertical plane")
+    off = formation.offsets
+    return Formation(np.column_stack([np.zeros(formation.n), off[:, 1], off[:, 0]]))
+
+
 SHAPES = {
     "rectangle": rectangle,
     "grid": rectangle,

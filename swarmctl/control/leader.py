@@ -18,6 +18,7 @@ import numpy as np
 
 from swarmctl.control.command import saturate
 from swarmctl.control.obstacles import Obstacle, obstacle_force
+from swarmctl.control.reference import SmoothedTrajectory
 from swarmctl.control.tasks import Array
 
 
@@ -37,6 +38,10 @@ class ConstantVelocity:
         return np.broadcast_to(
             np.asarray(self.velocity, float), t.shape[:-1] + (len(self.start),)
         ).copy()
+
+    def acceleration_at(self, t: Array | float) -> Array:
+        """Zero: the velocity never changes (its start is a jump; smooth it for that)."""
+        return np.zeros_like(self.velocity_at(t))
 
     @property
     def duration(self) -> float:
@@ -80,8 +85,13 @@ class Waypoints:
         moving = (t >= 0) & (t < self.duration)
         return np.where(moving[..., None], unit[k], 0.0)
 
+    def acceleration_at(self, t: Array | float) -> Array:
+        """Zero between corners; the corners themselves are jumps of the velocity (a
+        :class:`~swarmctl.control.reference.SmoothedTrajectory` spreads them out)."""
+        return np.zeros(np.asarray(t, dtype=float).shape + (self.points.shape[1],))
 
-Trajectory = ConstantVelocity | Waypoints
+
+Trajectory = ConstantVelocity | Waypoints | SmoothedTrajectory
 
 
 @dataclass(frozen=True)
@@ -114,12 +124,16 @@ class ModifiedLeader:
     batch_shape: tuple[int, ...] = ()
     position: Array = field(init=False)
     velocity: Array = field(init=False)
+    #: The nominal trajectory's acceleration where the leader is now (for feed-forward;
+    #: the obstacle and pull-back terms of eq. 35 are not fed forward).
+    acceleration: Array = field(init=False)
     deadlocked: np.ndarray = field(init=False)
     _slow_for: Array = field(init=False)
 
     def __post_init__(self) -> None:
         self.position = self.trajectory.position(np.zeros(self.batch_shape))
         self.velocity = np.zeros_like(self.position)
+        self.acceleration = np.zeros_like(self.position)
         self.deadlocked = np.zeros(self.batch_shape, dtype=bool)
         self._slow_for = np.zeros(self.batch_shape)
 
@@ -145,10 +159,12 @@ class ModifiedLeader:
         self._slow_for = np.where(slow & lagging, self._slow_for + dt, 0.0)
         self.deadlocked = self.deadlocked | (self._slow_for >= p.deadlock_time)
         self.velocity = v
+        self.acceleration = self.trajectory.acceleration_at(tau) * np.asarray(released)[..., None]
         self.position = self.position + v * dt
         return v
 
     def keep(self, mask: np.ndarray) -> None:
         """Drop finished swarms from the batch."""
         self.position, self.velocity = self.position[mask], self.velocity[mask]
+        self.acceleration = self.acceleration[mask]
         self.deadlocked, self._slow_for = self.deadlocked[mask], self._slow_for[mask]

@@ -37,6 +37,13 @@ from swarmctl.control.formations import Formation
 from swarmctl.control.neighbours import IndexPairs, agent_pairs, agent_slot_pairs
 from swarmctl.control.switch import SwitchRule
 from swarmctl.control.tasks import Array
+from swarmctl.control.tracking import (
+    TrackingGains,
+    feed_forward,
+    integrate,
+    predicted_error,
+    priority_sum,
+)
 
 #: Above this many agents an unbatched controller sums pairwise forces over a
 #: neighbour list instead of all pairs.
@@ -80,6 +87,9 @@ class ControlConfig:
     settle_ratio: float | None = None
     renew_period: float | None = None
     renew_gain: float = 0.02
+    #: The slot-tracking law of ``mapf-assigned`` (swarmctl.control.tracking); None: the
+    #: proportional attraction of the paper-setup studies.
+    tracking: TrackingGains | None = None
 
 
 class FormationController(ABC):
@@ -98,8 +108,23 @@ class FormationController(ABC):
         self.phase = np.ones(batch_shape, dtype=np.int8)
 
     @abstractmethod
-    def velocity(self, x: Array, leader: Array, leader_velocity: Array, t: float) -> Array:
-        """The saturated velocity command ``v_i`` for every agent (one control tick)."""
+    def velocity(
+        self,
+        x: Array,
+        leader: Array,
+        leader_velocity: Array,
+        t: float,
+        leader_acceleration: Array | None = None,
+        measured: Array | None = None,
+        age: Array | None = None,
+        dt: float | None = None,
+    ) -> Array:
+        """The saturated velocity command ``v_i`` for every agent (one control tick).
+
+        ``leader_acceleration``, ``measured`` (the agents' velocities, NaN where unknown),
+        ``age`` (of the positions, s) and ``dt`` (the time this tick integrates; a pause
+        is not integrated) feed the tracking law where it is configured; the paper's
+        methods ignore them."""
 
     def keep(self, mask: np.ndarray) -> None:
         """Drop finished swarms from the batch state (the simulator compacts its batch)."""
@@ -146,7 +171,7 @@ class Mapf(FormationController):
             in2[..., None, None], self._phase2(x, leader, pairs), self._phase1(x, leader, pairs)
         )
 
-    def velocity(self, x: Array, leader: Array, leader_velocity: Array, t: float) -> Array:
+    def velocity(self, x, leader, leader_velocity, t, *_unused) -> Array:
         pairs = self._pairs(x, self.neighbour_radius)
         v = velocity_command(self._by_phase(x, leader, pairs), leader_velocity, self.config.s_max)
         # As in the pseudo-code, the switch is tested after the command: it acts next tick.
@@ -165,7 +190,7 @@ class Fpf(Mapf):
     def reset(self, batch_shape: tuple[int, ...] = ()) -> None:
         self.phase = np.full(batch_shape, 2, dtype=np.int8)
 
-    def velocity(self, x: Array, leader: Array, leader_velocity: Array, t: float) -> Array:
+    def velocity(self, x, leader, leader_velocity, t, *_unused) -> Array:
         pairs = self._pairs(x, self.neighbour_radius)
         slots = self.formation.slots(leader)
         force = self._phase2(x, leader, pairs) + force_nearest_slot(x, slots, self.config.gains.k_g)
@@ -212,13 +237,22 @@ class MapfAssigned(FormationController):
 
     def reset(self, batch_shape: tuple[int, ...] = ()) -> None:
         super().reset(batch_shape)
-        self.assigned = np.zeros(batch_shape + (self.formation.n,), dtype=np.intp)
+        n, d = self.formation.n, self.formation.dim
+        self.assigned = np.zeros(batch_shape + (n,), dtype=np.intp)
         self.next_renewal = np.zeros(batch_shape)
+        # Tracking law state (eqs. T6, T2): the slot-error integral, the last command.
+        self.integral = np.zeros(batch_shape + (n, d))
+        self.last_command = np.zeros(batch_shape + (n, d))
+        self.saturated = np.zeros(batch_shape + (n,), dtype=bool)
+        self.t_prev: float | None = None
 
     def keep(self, mask: np.ndarray) -> None:
         super().keep(mask)
         self.assigned = self.assigned[mask]
         self.next_renewal = self.next_renewal[mask]
+        self.integral = self.integral[mask]
+        self.last_command = self.last_command[mask]
+        self.saturated = self.saturated[mask]
 
     def _repulsion(self, x: Array) -> Array:
         pairs = self._pairs(x, self.repulsion_range)
@@ -248,8 +282,21 @@ class MapfAssigned(FormationController):
         self.assigned[due] = chosen
         self.next_renewal[due] = t + self.renew_period
 
-    def velocity(self, x: Array, leader: Array, leader_velocity: Array, t: float) -> Array:
+    def velocity(
+        self,
+        x: Array,
+        leader: Array,
+        leader_velocity: Array,
+        t: float,
+        leader_acceleration: Array | None = None,
+        measured: Array | None = None,
+        age: Array | None = None,
+        dt: float | None = None,
+    ) -> Array:
         cfg = self.config
+        if dt is None:  # the time since the last call, unless the caller knows better
+            dt = 0.0 if self.t_prev is None else max(t - self.t_prev, 0.0)
+        self.t_prev = t
         slots = self.formation.slots(leader)
         repulsion = self._repulsion(x)
         in_phase1 = self.phase == 1
@@ -267,12 +314,71 @@ class MapfAssigned(FormationController):
             self.assigned[..., None],
             axis=-2,
         )
+        if cfg.tracking is not None:
+            v2 = self._track(x, targets, leader_velocity, leader_acceleration, measured, age, dt)
+            v2 = self._tracked(v2, repulsion)
+            if f1 is None:
+                return v2
+            v1 = velocity_command(f1, leader_velocity, cfg.s_max)
+            return np.where((self.phase == 2)[..., None, None], v2, v1)
         attraction = synchronised_saturation(
             force_assigned_slot(x, targets, cfg.gains.k_a2), cfg.s_max
         )
         f2 = attraction + repulsion
         force = f2 if f1 is None else np.where((self.phase == 2)[..., None, None], f2, f1)
         return velocity_command(force, leader_velocity, cfg.s_max)
+
+    def _track(
+        self,
+        x: Array,
+        targets: Array,
+        leader_velocity: Array,
+        leader_acceleration: Array | None,
+        measured: Array | None,
+        age: Array | None,
+        dt: float,
+    ) -> Array:
+        """The tracking part of eq. T7, ``sat_sync(k_p e) + k_i I + u_ff``, and eq. T6."""
+        g = self.config.tracking
+        acc = np.zeros_like(leader_velocity) if leader_acceleration is None else leader_acceleration
+        # Unknown velocity: the last command, as far as the loop delivers it (eq. T1).
+        est = self.last_command * g.ratio
+        vel = est if measured is None else np.where(np.isfinite(measured), measured, est)
+        # A command is held for a tick: on average it acts half a tick later (T2, T5).
+        hold = 0.5 * dt
+        e = predicted_error(
+            x,
+            vel,
+            0.0 if age is None else age,
+            targets,
+            leader_velocity,
+            acc,
+            g.lookahead + hold,
+        )
+        in2 = (self.phase == 2)[..., None]
+        frozen = self.saturated | ~in2
+        closing = vel - np.asarray(leader_velocity)[..., None, :]
+        self.integral = integrate(
+            self.integral,
+            e,
+            dt,
+            g.k_i,
+            g.integral_limit,
+            g.integral_radius,
+            frozen,
+            closing,
+            g.k_p,
+        )
+        u_ff = feed_forward(leader_velocity, acc, g.lead + hold, g.ratio)
+        pull = synchronised_saturation(g.k_p * e, self.config.s_max)
+        return pull + g.k_i * self.integral + np.asarray(u_ff)[..., None, :]
+
+    def _tracked(self, track: Array, repulsion: Array) -> Array:
+        """Eq. T7: the repulsion whole, the tracking scaled into what is left of S_max."""
+        v, over = priority_sum(repulsion, track, self.config.s_max)
+        self.saturated = over
+        self.last_command = v
+        return v
 
     def _ready(self, x: Array, leader: Array, f1: Array) -> np.ndarray:
         """Gathered: every agent within λ of the leader (and settled, if configured).

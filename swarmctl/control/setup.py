@@ -18,6 +18,7 @@ from swarmctl.control.formations import Formation
 from swarmctl.control.leader import LeaderParams, Trajectory
 from swarmctl.control.methods import ControlConfig
 from swarmctl.control.obstacles import Obstacle
+from swarmctl.control.reference import ReferenceLimits
 
 
 @dataclass(frozen=True)
@@ -33,6 +34,9 @@ class FormationSetup:
     #: "formed": the leader waits until the formation is first reached; "start": it
     #: sets off at t = 0.
     leader_start: Literal["formed", "start"] = "formed"
+    #: Smooth the trajectory (and any route given in flight) to these limits; None: fly
+    #: it as it is (the paper's setups).
+    reference: ReferenceLimits | None = None
 
     @property
     def dim(self) -> int:

@@ -13,6 +13,7 @@ from typing import ClassVar
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from swarmctl.control.tracking import VelocityLoop
 from swarmctl.link.errors import UnknownAutopilot
 from swarmctl.link.telemetry import Telemetry
 
@@ -31,6 +32,11 @@ class Dialect(ABC):
     #: (PX4: COM_OF_LOSS_T, then it leaves OFFBOARD; ArduCopter: the GUIDED velocity
     #: target expires and it stops, staying in GUIDED).
     setpoint_timeout: ClassVar[float]
+    #: How the autopilot's velocity loop follows a setpoint (first order plus dead time,
+    #: swarmctl.control.tracking eq. T1), for the tracking law's gains and prediction.
+    #: From the step responses of the real firmware (benchmarks/fit_velocity_loop.py:
+    #: L from the 10 % time, L + τ the mean delay ∫(1 − y/y∞) dt, ρ the final ratio).
+    velocity_loop: ClassVar[VelocityLoop]
     #: Streams to request on connect: message id → rate (Hz; 0 turns a stream off).
     #: PX4 streams ATTITUDE and LOCAL_POSITION_NED on its API link by default; the
     #: bridge uses neither, and with 100 vehicles they are half of all it would parse.
@@ -107,6 +113,11 @@ class Px4(Dialect):
     velocity_mode = "OFFBOARD"
     hold_mode = "HOLD"
     setpoint_timeout = 1.0  # COM_OF_LOSS_T default
+    # PX4 SIH's horizontal steps (python benchmarks/fit_velocity_loop.py: medians of the
+    # recorded steps). max_accel: MPC_ACC_HOR's default.
+    velocity_loop = VelocityLoop(
+        delay=0.20, lag=0.43, ratio=0.87, max_accel=3.0, source="PX4 SIH step responses"
+    )
     #: PX4 streams ~260 messages a second per vehicle unasked on its API link (the
     #: real-firmware recording); the bridge reads none of these: all off.
     streams = {
@@ -169,6 +180,11 @@ class ArduCopter(Dialect):
     velocity_mode = "GUIDED"
     hold_mode = "LOITER"
     setpoint_timeout = 3.0  # GUIDED velocity targets expire after 3 s
+    # ArduCopter SITL's horizontal steps (python benchmarks/fit_velocity_loop.py);
+    # max_accel: the acceleration limit seen at the 4 m/s step (~2.4 m/s²).
+    velocity_loop = VelocityLoop(
+        delay=0.35, lag=0.49, ratio=1.0, max_accel=2.4, source="ArduCopter SITL step responses"
+    )
     takeoff_in_velocity_mode = True
     arm_mode = "GUIDED"
     streams = {

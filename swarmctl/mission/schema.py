@@ -42,6 +42,10 @@ class FormationSpec(Section):
     spacing_y: PositiveFloat | None = None
     radius: PositiveFloat | None = None
     angle: Annotated[float, Field(gt=0, lt=360)] | None = None
+    #: Where a planar shape (or 2D offsets) lies: "horizontal" (north, east), or
+    #: "vertical": stood up in the east–up plane (first axis up, second east), a 3D
+    #: formation [north, east, up] (swarmctl.control.formations.vertical).
+    plane: Literal["horizontal", "vertical"] = "horizontal"
 
     _NEEDS = {
         "rectangle": ("rows", "cols", "spacing"),
@@ -66,9 +70,19 @@ class FormationSpec(Section):
             missing = [k for k in self._NEEDS[self.shape] if getattr(self, k) is None]
             if missing:
                 raise ValueError(f"shape '{self.shape}' needs {', '.join(missing)}")
+        if self.plane == "vertical":
+            solid = self.shape in ("cube", "sphere") or (
+                self.offsets is not None and len(self.offsets[0]) == 3
+            )
+            if solid:
+                raise ValueError("plane 'vertical' stands up a planar shape; this one is 3D")
         return self
 
     def build(self) -> Formation:
+        f = self._build_flat()
+        return shapes.vertical(f) if self.plane == "vertical" else f
+
+    def _build_flat(self) -> Formation:
         if self.offsets is not None:
             return Formation(np.array(self.offsets, dtype=float))
         s = self.shape
@@ -261,6 +275,36 @@ class SimSpec(Section):
     seed: int = 0
 
 
+class TrackingSpec(Section):
+    """Reference smoothing and slot tracking of ``mapf-assigned`` (docs/algorithm.md,
+    "Reference smoothing" and "Slot tracking"). Unset fields are derived: the vehicle
+    response from the autopilot flown (``swarmctl fly``) or an ideal loop (``simulate``),
+    the gains and limits from that response and the formation."""
+
+    #: Default: on for ``units: si`` missions flown with ``mapf-assigned``; off for the
+    #: paper's units (its studies stay as published).
+    enabled: bool | None = None
+    #: Reference limits (m/s², m/s³): the route's corners, start and stop are smoothed
+    #: to these. Default: 0.4 × the autopilot's acceleration limit, and that over the
+    #: loop's response time (delay + lag).
+    max_accel: PositiveFloat | None = None
+    max_jerk: PositiveFloat | None = None
+    #: The vehicles' velocity loop (eq. T1): dead time L (s), lag τ (s), steady ratio ρ.
+    delay: NonNegFloat | None = None
+    lag: NonNegFloat | None = None
+    ratio: Annotated[float, Field(gt=0.2, le=2.0)] | None = None
+    #: Gains (eqs. T6–T7): proportional (1/s), integral (1/s²), the integral's share of
+    #: S_max (m/s) and the slot distance (m) within which it integrates.
+    k_p: PositiveFloat | None = None
+    k_i: NonNegFloat | None = None
+    integral_limit: NonNegFloat | None = None
+    integral_radius: PositiveFloat | None = None
+
+    def active(self, units: str, method: str) -> bool:
+        on = self.enabled if self.enabled is not None else units == "si"
+        return on and method == "mapf-assigned"
+
+
 class Mission(Section):
     """A whole mission file."""
 
@@ -290,6 +334,7 @@ class Mission(Section):
     log: LogSpec = LogSpec()
     sitl: SitlSpec | None = None
     mqtt: MqttSpec | None = None
+    tracking: TrackingSpec = TrackingSpec()
 
 
 def consistency_errors(mission: Mission) -> list[tuple[str, str]]:

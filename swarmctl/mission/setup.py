@@ -6,17 +6,28 @@ never reads missions (``swarmctl.mission`` already builds on ``swarmctl.control`
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
 from swarmctl.control.leader import ConstantVelocity, LeaderParams, Trajectory, Waypoints
 from swarmctl.control.methods import ControlConfig, Gains
 from swarmctl.control.obstacles import Ball, Box, Obstacle, Polygon
+from swarmctl.control.reference import ReferenceLimits, reference_limits
 from swarmctl.control.setup import FormationSetup
+from swarmctl.control.tracking import TrackingGains, VelocityLoop, derive_gains
 from swarmctl.mission.schema import BallSpec, BoxSpec, Mission, PolygonSpec
 
 
-def setup_from_mission(mission: Mission, method: str | None = None) -> FormationSetup:
-    """The formation setup a mission describes (``method`` overrides the mission's)."""
+def setup_from_mission(
+    mission: Mission, method: str | None = None, loop: VelocityLoop | None = None
+) -> FormationSetup:
+    """The formation setup a mission describes (``method`` overrides the mission's).
+
+    ``loop``: the velocity loop of the vehicles flown (their autopilot's); None is an
+    ideal one, as the simulator's plant is. The mission's ``tracking`` fields override it.
+    """
+    method = method or mission.method
     formation = mission.formation.build()
     d = formation.dim
     g = mission.gains
@@ -34,6 +45,12 @@ def setup_from_mission(mission: Mission, method: str | None = None) -> Formation
         settle_ratio=a.settle_ratio,
         renew_period=a.renew_period,
     )
+    reference = None
+    if mission.tracking.active(mission.units, method):
+        loop = vehicle_loop(mission, loop)
+        gains = tracking_gains(mission, loop, formation.min_spacing if formation.n > 1 else 1.0)
+        control = replace(control, tracking=gains)
+        reference = smoothing_limits(mission, loop)
     ld = mission.leader
     start = np.array(ld.start if ld.start is not None else np.zeros(d), dtype=float)
     if ld.waypoints is not None:
@@ -50,10 +67,37 @@ def setup_from_mission(mission: Mission, method: str | None = None) -> Formation
         trajectory=trajectory,
         leader=leader,
         obstacles=[obstacle_from_spec(o) for o in mission.obstacles],
-        method=method or mission.method,
+        method=method,
         tolerance=mission.tolerance,
         leader_start=ld.start_when,
+        reference=reference,
     )
+
+
+def vehicle_loop(mission: Mission, loop: VelocityLoop | None) -> VelocityLoop:
+    """The vehicles' velocity loop: ``loop`` (ideal if None) with the mission's overrides."""
+    loop = loop or VelocityLoop()
+    tr = mission.tracking
+    given = {k: getattr(tr, k) for k in ("delay", "lag", "ratio") if getattr(tr, k) is not None}
+    if given:
+        loop = replace(loop, **given, source=f"{loop.source}, mission tracking overrides")
+    return loop
+
+
+def tracking_gains(mission: Mission, loop: VelocityLoop, spacing: float) -> TrackingGains:
+    """Gains derived from the loop and the formation, with the mission's overrides."""
+    gains = derive_gains(loop, spacing, mission.limits.s_max, mission.tolerance)
+    tr = mission.tracking
+    names = ("k_p", "k_i", "integral_limit", "integral_radius")
+    given = {k: getattr(tr, k) for k in names if getattr(tr, k) is not None}
+    return replace(gains, **given)
+
+
+def smoothing_limits(mission: Mission, loop: VelocityLoop) -> ReferenceLimits:
+    """The reference's limits: derived from the loop, with the mission's overrides."""
+    limits = reference_limits(loop.max_accel, loop.delay + loop.lag)
+    tr = mission.tracking
+    return ReferenceLimits(tr.max_accel or limits.max_accel, tr.max_jerk or limits.max_jerk)
 
 
 def obstacle_from_spec(spec: BallSpec | BoxSpec | PolygonSpec) -> Obstacle:

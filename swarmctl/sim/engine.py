@@ -23,6 +23,7 @@ from swarmctl.control.metrics import (
     slots_uniquely_held,
 )
 from swarmctl.control.obstacles import inside_any
+from swarmctl.control.reference import smooth
 from swarmctl.control.tasks import Array
 from swarmctl.sim.scenario import Scenario
 
@@ -96,10 +97,11 @@ def run(
     formation = sc.formation
     ctrl = make_controller(method, formation, sc.control)
     ctrl.reset((B,))
-    leader = ModifiedLeader(sc.trajectory, sc.obstacles, sc.leader, ctrl.lam, (B,))
+    trajectory = smooth(sc.trajectory, sc.setup.reference)
+    leader = ModifiedLeader(trajectory, sc.obstacles, sc.leader, ctrl.lam, (B,))
     F, G, F_hat, G_pinv = sc.plant.F, sc.plant.G, sc.plant.F_hat, sc.plant.G_pinv
     eps = sc.tolerance
-    finish = sc.trajectory.duration
+    finish = trajectory.duration
 
     idx = np.arange(B)  # batch index of each active swarm
     x = starts.astype(float).copy()
@@ -131,7 +133,7 @@ def run(
         tau = t - release[idx]
         xr = leader.position.copy()
         vr = leader.step(tau, t, sc.dt, released)
-        v = ctrl.velocity(x, xr, vr, t)
+        v = ctrl.velocity(x, xr, vr, t, leader.acceleration)
         u = lti_control(v, F_hat, G_pinv)
         x = x + (F + u @ G.T) * sc.dt
         t1 = t + sc.dt

@@ -1,0 +1,184 @@
+"""Slot tracking against a velocity loop that lags and under-delivers (ours; the
+equations are in docs/algorithm.md, "Slot tracking").
+
+An autopilot does not fly the commanded velocity: it flies it ``delay`` later, through a
+lag, and (PX4) settles short of it. Modelled per flavour as first order plus dead time,
+
+    v(s) = ρ e^{−L s} / (τ s + 1) · u(s)                                             (T1)
+
+(:class:`VelocityLoop`: ``L`` delay, ``τ`` lag, ``ρ`` ratio), the slot error of the
+paper's proportional law ``u = ẋ^r* + k (x^d − x)`` jumps at every corner and never
+settles on PX4. The tracking law of ``mapf-assigned`` (Phase 2) instead commands, for
+each agent ``i`` with assigned slot ``x^d_i = x^r* + Δ_i``:
+
+    x̂_i = x_i + v_i (a_i + L)                       where it will be when u acts      (T2)
+    x̂^d_i = x^d_i + ẋ^r* L + ½ ẍ^r* L²              where its slot will be             (T3)
+    e_i = x̂^d_i − x̂_i                                                                   (T4)
+    u_ff = (ẋ^r* + ẍ^r* (L + τ)) / ρ                 the slot's velocity, led and scaled (T5)
+    I_i ← clip(I_i + e_i Δt, |k_i I_i| ≤ I_max)      only while settled and unsaturated (T6)
+    u_i = sat_p(F^rep_i, sat_sync(k_p e_i) + k_i I_i + u_ff, S_max)                      (T7)
+
+``a_i`` is the age of the position ``x_i``; ``v_i`` its measured velocity. ``sat_p``
+(:func:`priority_sum`) keeps the inter-agent repulsion whole and scales the tracking
+part into what is left of S_max: separation keeps priority over tracking. The gains are
+derived from T1 (:func:`derive_gains`): a phase margin of 60° on the loop left after
+the prediction, and the integral's corner a quarter of the crossover below it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from swarmctl.control.tasks import Array
+
+#: Phase margin the proportional gain is chosen for (T1 with its delay predicted away).
+PHASE_MARGIN_DEG = 60.0
+#: The integral's corner frequency as a share of the crossover (a PI zero well below it).
+INTEGRAL_SHARE = 0.25
+
+
+@dataclass(frozen=True)
+class VelocityLoop:
+    """An autopilot's velocity loop as eq. T1: ``delay`` L (s), ``lag`` τ (s), steady
+    ``ratio`` ρ of the command, and its acceleration limit (m/s²)."""
+
+    delay: float = 0.0
+    lag: float = 0.0
+    ratio: float = 1.0
+    max_accel: float = math.inf
+    #: Where the numbers come from.
+    source: str = "ideal (velocity followed at once)"
+
+
+@dataclass(frozen=True)
+class TrackingGains:
+    """The tracking law's gains (eqs. T2–T7); see :func:`derive_gains`."""
+
+    k_p: float  # 1/s
+    k_i: float  # 1/s²
+    lookahead: float  # s, L of eqs. T2-T3
+    lead: float  # s, L + τ of eq. T5
+    ratio: float  # ρ of eq. T5
+    integral_limit: float  # m/s, I_max of eq. T6
+    integral_radius: float  # m, r_I of eq. T6
+
+
+def derive_gains(
+    loop: VelocityLoop, spacing: float, s_max: float, tolerance: float = math.inf
+) -> TrackingGains:
+    """Gains from the flavour's loop and the formation.
+
+    With the delay predicted away (T2–T4) the position loop is ``k_p ρ / (s (τ s + 1))``:
+    its phase margin at the crossover ``ω_c`` is ``90° − atan(ω_c τ)``, so 60° puts
+    ``ω_c = tan 30° / τ`` and ``k_p = ω_c √(1 + (ω_c τ)²) / ρ`` (capped at ``1 / (2 L)``
+    if the delay is the larger part, and at 2/s against a loop without lag). The
+    integral's corner sits at a quarter of the crossover: ``k_i = ω_c k_p / 4``.
+    The integral may take a quarter of S_max and integrates within the formation's
+    tolerance, at most a quarter of the smallest slot spacing (the repulsion, at half
+    the spacing, is silent there): an agent still arriving does not wind it up.
+    """
+    k_p, crossover = 2.0, 2.0 * loop.ratio
+    if loop.lag > 0:
+        crossover = math.tan(math.radians(90.0 - PHASE_MARGIN_DEG)) / loop.lag
+        k_p = min(k_p, crossover * math.hypot(1.0, crossover * loop.lag) / loop.ratio)
+    if loop.delay > 0 and k_p > 1.0 / (2.0 * loop.delay):
+        k_p = 1.0 / (2.0 * loop.delay)
+    crossover = min(crossover, k_p * loop.ratio)
+    k_i = INTEGRAL_SHARE * crossover * k_p
+    return TrackingGains(
+        k_p=k_p,
+        k_i=k_i,
+        lookahead=loop.delay,
+        lead=loop.delay + loop.lag,
+        ratio=loop.ratio,
+        integral_limit=0.25 * s_max,
+        integral_radius=min(0.25 * spacing, tolerance),
+    )
+
+
+def predicted_error(
+    x: Array,
+    velocity: Array,
+    age: Array | float,
+    targets: Array,
+    leader_velocity: Array,
+    leader_acceleration: Array,
+    lookahead: float,
+) -> Array:
+    """Eqs. T2–T4: the slot error at the time the next command takes effect."""
+    ahead = np.asarray(age, dtype=float)[..., None] + lookahead
+    x_hat = x + velocity * ahead
+    slot_hat = (
+        targets
+        + np.asarray(leader_velocity)[..., None, :] * lookahead
+        + 0.5 * np.asarray(leader_acceleration)[..., None, :] * lookahead**2
+    )
+    return slot_hat - x_hat
+
+
+def feed_forward(
+    leader_velocity: Array, leader_acceleration: Array, lead: float, ratio: float
+) -> Array:
+    """Eq. T5: the slots' velocity ``lead`` seconds on, divided by the loop's ratio."""
+    return (np.asarray(leader_velocity) + np.asarray(leader_acceleration) * lead) / ratio
+
+
+def integrate(
+    integral: Array,
+    error: Array,
+    dt: float,
+    k_i: float,
+    limit: float,
+    radius: float,
+    frozen: np.ndarray,
+    closing: Array | None = None,
+    k_p: float = 0.0,
+) -> Array:
+    """Eq. T6: conditional integration with a clamp (anti-windup).
+
+    The integral grows only for agents near their slot (``|e| < radius``), not closing
+    on it faster than the proportional term would at that radius (``closing``: their
+    speed relative to the slot, ``|v − ẋ^r*| < k_p radius``; an agent flying through
+    its slot is still arriving), and whose last command was not saturated (``frozen``
+    false). Its contribution ``k_i I`` is clipped to ``limit`` in norm: it removes the
+    loop's steady deficit without winding up while an agent is still forming, held back
+    by a neighbour, or at S_max.
+    """
+    if k_i <= 0 or dt <= 0:
+        return integral
+    near = np.linalg.norm(error, axis=-1) < radius
+    if closing is not None:
+        near &= ~(np.linalg.norm(closing, axis=-1) >= k_p * radius)
+    grow = (near & ~frozen)[..., None]
+    out = integral + np.where(grow, error * dt, 0.0)
+    norm = k_i * np.linalg.norm(out, axis=-1)
+    scale = np.minimum(1.0, limit / np.maximum(norm, 1e-300))
+    return out * scale[..., None]
+
+
+def priority_sum(first: Array, second: Array, s_max: float) -> tuple[Array, np.ndarray]:
+    """``first + α second`` with the largest ``α ∈ [0, 1]`` keeping the norm ``≤ s_max``
+    (``first`` alone saturated if it exceeds ``s_max``); and where ``α < 1``.
+
+    Solves ``|f + α s|² = S²`` for its positive root per agent: the safety term ``first``
+    is never scaled down for the sake of ``second``.
+    """
+    f, s = np.asarray(first, float), np.asarray(second, float)
+    ff = np.einsum("...i,...i->...", f, f)
+    fs = np.einsum("...i,...i->...", f, s)
+    ss = np.einsum("...i,...i->...", s, s)
+    total = f + s
+    over = np.einsum("...i,...i->...", total, total) > s_max**2
+    room = np.maximum(s_max**2 - ff, 0.0)
+    alpha = np.where(
+        ss > 0, (-fs + np.sqrt(np.maximum(fs**2 + ss * room, 0.0))) / np.maximum(ss, 1e-300), 0.0
+    )
+    alpha = np.clip(np.where(over, alpha, 1.0), 0.0, 1.0)
+    out = f + alpha[..., None] * s
+    # A safety term alone above S_max: scale it (the sum above is then just f).
+    norm = np.sqrt(np.einsum("...i,...i->...", out, out))
+    out = out * np.minimum(1.0, s_max / np.maximum(norm, 1e-300))[..., None]
+    return out, over
