@@ -15,7 +15,8 @@ from /work/shared/real-firmware by fit_velocity_response.py) it measures, along 
   middle, not its ramp-following lag).
 
 and prints the medians per flavour, which `swarmctl/link/dialects.py` carries as
-``Dialect.velocity_loop``. Steps limited by acceleration (4 m/s) are reported but left
+``Dialect.velocity_loop`` (the firmware's), next to the same figures of the stand-in's
+fitted response flying the same setpoints (its fidelity in these terms). Steps limited by acceleration (4 m/s) are reported but left
 out of the medians: the reference smoothing keeps the route below the limit.
 
     python benchmarks/fit_velocity_loop.py
@@ -28,13 +29,20 @@ from pathlib import Path
 
 import numpy as np
 
-from swarmctl_sitl.calibration import load
+from swarmctl_sitl.calibration import Recording, load, replay_response, window
+from swarmctl_sitl.fleet import RESPONSES
 
 DATA = Path(__file__).resolve().parent.parent / "tests" / "data" / "firmware-steps"
 
 
-def step_figures(flavour: str) -> list[dict]:
-    rec = load(DATA / f"{flavour}.json")
+def stand_in(rec: Recording) -> Recording:
+    """The same setpoint sequence flown by the stand-in's fitted response of the flavour."""
+    inside = window(rec)
+    v = replay_response(rec, RESPONSES[rec.flavour])[:, 0]
+    return Recording(rec.flavour, "stand-in", rec.steps, rec.t[inside], v)
+
+
+def step_figures(rec: Recording) -> list[dict]:
     out, prev = [], np.zeros(3)
     for s in rec.steps:
         if "circle" in s:
@@ -49,11 +57,12 @@ def step_figures(flavour: str) -> list[dict]:
         if horizontal:
             size = float(np.linalg.norm(dv))
             u = dv / size
-            m = (rec.t >= s["start"]) & (rec.t < s["start"] + s["duration"])
+            m = (rec.t > s["start"]) & (rec.t < s["start"] + s["duration"])
             t = rec.t[m] - s["start"]
             # From the velocity flown at the step (PX4 flies short of the last command).
             before = (rec.t < s["start"]) & (rec.t >= s["start"] - 0.2)
-            start = rec.v[before].mean(axis=0) @ u
+            # (The first step of a replay has no sample before it: it starts from rest.)
+            start = rec.v[before].mean(axis=0) @ u if before.any() else prev @ u
             y = (rec.v[m] @ u - start) / size
             ratio = float((rec.v[m] @ u)[t > t[-1] - 1.0].mean() - prev @ u) / size
             final = float(y[t > t[-1] - 1.0].mean())
@@ -75,26 +84,32 @@ def step_figures(flavour: str) -> list[dict]:
     return out
 
 
+def medians(rows: list[dict]) -> dict[str, float]:
+    used = [r for r in rows if not r["accel_limited"]]
+    return {
+        k: round(float(np.median([r[k] for r in used])), 2)
+        for k in ("ratio", "delay", "lag", "mean_delay")
+    } | {"steps": len(used)}
+
+
 def main() -> None:
-    print(f"{'flavour':10s} {'step':>16s} {'ρ':>5s} {'L':>5s} {'τ':>5s} {'L+τ':>5s}")
+    print(f"{'flavour':10s} {'source':9s} {'step':>16s} {'ρ':>5s} {'L':>5s} {'τ':>5s} {'L+τ':>5s}")
     for flavour in ("ardupilot", "px4"):
-        rows = step_figures(flavour)
-        for r in rows:
-            mark = " (accel-limited)" if r["accel_limited"] else ""
+        firmware = load(DATA / f"{flavour}.json")
+        for source, rec in (("firmware", firmware), ("stand-in", stand_in(firmware))):
+            rows = step_figures(rec)
+            for r in rows:
+                mark = " (accel-limited)" if r["accel_limited"] else ""
+                print(
+                    f"{flavour:10s} {source:9s} {r['step']!s:>16s} {r['ratio']:5.2f} "
+                    f"{r['delay']:5.2f} {r['lag']:5.2f} {r['mean_delay']:5.2f}{mark}"
+                )
+            fit = medians(rows)
             print(
-                f"{flavour:10s} {r['step']!s:>16s} {r['ratio']:5.2f} {r['delay']:5.2f} "
-                f"{r['lag']:5.2f} {r['mean_delay']:5.2f}{mark}"
+                f"{flavour:10s} {source:9s} {'median':>16s} {fit['ratio']:5.2f} "
+                f"{fit['delay']:5.2f} {fit['lag']:5.2f} {fit['mean_delay']:5.2f}"
             )
-        used = [r for r in rows if not r["accel_limited"]]
-        fit = {
-            k: round(float(np.median([r[k] for r in used])), 2)
-            for k in ("ratio", "delay", "lag", "mean_delay")
-        }
-        print(
-            f"{flavour:10s} {'median':>16s} {fit['ratio']:5.2f} {fit['delay']:5.2f} "
-            f"{fit['lag']:5.2f} {fit['mean_delay']:5.2f}"
-        )
-        print(json.dumps({"flavour": flavour, **fit, "steps": len(used)}))
+            print(json.dumps({"flavour": flavour, "source": source, **fit}))
 
 
 if __name__ == "__main__":

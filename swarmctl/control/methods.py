@@ -42,6 +42,7 @@ from swarmctl.control.tracking import (
     feed_forward,
     integrate,
     predicted_error,
+    prediction_weight,
     priority_sum,
 )
 
@@ -298,7 +299,10 @@ class MapfAssigned(FormationController):
             dt = 0.0 if self.t_prev is None else max(t - self.t_prev, 0.0)
         self.t_prev = t
         slots = self.formation.slots(leader)
-        repulsion = self._repulsion(x)
+        if cfg.tracking is not None:  # separation judged where the agents will be (eq. T8)
+            repulsion = self._repulsion(self._ahead(x, measured, age))
+        else:
+            repulsion = self._repulsion(x)
         in_phase1 = self.phase == 1
         f1 = None
         if in_phase1.any():  # Phase-1 forces and the switch test only while some swarm needs them
@@ -328,6 +332,20 @@ class MapfAssigned(FormationController):
         force = f2 if f1 is None else np.where((self.phase == 2)[..., None, None], f2, f1)
         return velocity_command(force, leader_velocity, cfg.s_max)
 
+    def _velocity_estimate(self, measured: Array | None) -> Array:
+        """The agents' velocities: measured, or the last command as far as the loop
+        delivers it (eq. T1) where unknown."""
+        est = self.last_command * self.config.tracking.ratio
+        return est if measured is None else np.where(np.isfinite(measured), measured, est)
+
+    def _ahead(self, x: Array, measured: Array | None, age: Array | None) -> Array:
+        """Eq. T8: the positions the loop's response time ``L + τ`` (plus the positions'
+        age) from now, where the inter-agent repulsion is evaluated, so that it acts
+        before two lagging vehicles meet rather than when they already have."""
+        g = self.config.tracking
+        ahead = np.asarray(0.0 if age is None else age, dtype=float)[..., None] + g.lead
+        return x + self._velocity_estimate(measured) * ahead
+
     def _track(
         self,
         x: Array,
@@ -341,14 +359,15 @@ class MapfAssigned(FormationController):
         """The tracking part of eq. T7, ``sat_sync(k_p e) + k_i I + u_ff``, and eq. T6."""
         g = self.config.tracking
         acc = np.zeros_like(leader_velocity) if leader_acceleration is None else leader_acceleration
-        # Unknown velocity: the last command, as far as the loop delivers it (eq. T1).
-        est = self.last_command * g.ratio
-        vel = est if measured is None else np.where(np.isfinite(measured), measured, est)
+        vel = self._velocity_estimate(measured)
         # A command is held for a tick: on average it acts half a tick later (T2, T5).
         hold = 0.5 * dt
+        w = prediction_weight(
+            np.linalg.norm(targets - x, axis=-1), g.integral_radius, g.prediction_radius
+        )
         e = predicted_error(
             x,
-            vel,
+            vel * w[..., None],
             0.0 if age is None else age,
             targets,
             leader_velocity,

@@ -11,14 +11,15 @@ paper's proportional law ``u = ẋ^r* + k (x^d − x)`` jumps at every corner an
 settles on PX4. The tracking law of ``mapf-assigned`` (Phase 2) instead commands, for
 each agent ``i`` with assigned slot ``x^d_i = x^r* + Δ_i``:
 
-    x̂_i = x_i + v_i (a_i + L)                       where it will be when u acts      (T2)
+    x̂_i = x_i + w_i v_i (a_i + L)                   where it will be when u acts      (T2)
     x̂^d_i = x^d_i + ẋ^r* L + ½ ẍ^r* L²              where its slot will be             (T3)
     e_i = x̂^d_i − x̂_i                                                                   (T4)
     u_ff = (ẋ^r* + ẍ^r* (L + τ)) / ρ                 the slot's velocity, led and scaled (T5)
     I_i ← clip(I_i + e_i Δt, |k_i I_i| ≤ I_max)      only while settled and unsaturated (T6)
     u_i = sat_p(F^rep_i, sat_sync(k_p e_i) + k_i I_i + u_ff, S_max)                      (T7)
 
-``a_i`` is the age of the position ``x_i``; ``v_i`` its measured velocity. ``sat_p``
+``a_i`` is the age of the position ``x_i``; ``v_i`` its measured velocity; ``w_i`` fades
+the extrapolation out far from the slot (:func:`prediction_weight`). ``sat_p``
 (:func:`priority_sum`) keeps the inter-agent repulsion whole and scales the tracking
 part into what is left of S_max: separation keeps priority over tracking. The gains are
 derived from T1 (:func:`derive_gains`): a phase margin of 60° on the loop left after
@@ -64,6 +65,9 @@ class TrackingGains:
     ratio: float  # ρ of eq. T5
     integral_limit: float  # m/s, I_max of eq. T6
     integral_radius: float  # m, r_I of eq. T6
+    #: m: beyond this distance from its slot an agent's own motion is not extrapolated
+    #: (eq. T2, weight w of :func:`prediction_weight`); full within ``integral_radius``.
+    prediction_radius: float = math.inf
 
 
 def derive_gains(
@@ -96,7 +100,23 @@ def derive_gains(
         ratio=loop.ratio,
         integral_limit=0.25 * s_max,
         integral_radius=min(0.25 * spacing, tolerance),
+        prediction_radius=0.5 * spacing,
     )
+
+
+def prediction_weight(distance: Array, near: float, far: float) -> Array:
+    """Weight ``w`` of the agent's own extrapolation in eq. T2, ``x̂ = x + w v (a + L)``:
+    1 within ``near`` of the slot, 0 beyond ``far``, linear between.
+
+    Forming from far away, ``mapf-assigned`` flies straight lines in step (CAPT); the
+    velocity an agent still has from Phase 1 points elsewhere, and extrapolating it bends
+    those lines (measured: a cube of eight then came within 1.9 m). Near its slot, where
+    the prediction is what removes the loop's delay, it acts in full.
+    """
+    d = np.asarray(distance, dtype=float)
+    if not np.isfinite(far) or far <= near:
+        return np.where(d <= near, 1.0, 0.0) if np.isfinite(far) else np.ones_like(d)
+    return np.clip((far - d) / (far - near), 0.0, 1.0)
 
 
 def predicted_error(
