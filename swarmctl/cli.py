@@ -293,7 +293,11 @@ def cmd_fly(args: argparse.Namespace) -> int:
             else "NOT all landed: "
             + ", ".join(f"{e.sysid} {e.where}" for e in result.vehicles if not e.landed)
         )
-        print(f"{mission.name}: {result.outcome}, {formed}, {down}")
+        tracking = result.tracking.text()  # the trajectory phase's, else the last one's
+        print(
+            f"{mission.name}: {result.outcome}, {formed}, {down}"
+            + (f", {tracking}" if tracking else "")
+        )
         print("wrote " + ", ".join([str(out / "flight.jsonl"), *map(str, written)]))
     if result.outcome == Outcome.ABORT:
         return EXIT_ABORTED

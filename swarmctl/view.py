@@ -84,6 +84,8 @@ class TerminalView:
 
     def __exit__(self, *exc: object) -> None:
         self.live.__exit__(None, None, None)
+        if not self.console.is_terminal:  # the last frame ends without a newline there
+            self.console.line()
 
 
 class JsonEvents:

@@ -19,8 +19,9 @@ pytestmark = pytest.mark.integration
 
 @pytest.mark.parametrize(
     ("autopilot", "speedup"),
-    # PX4 SIH is armable ~2 s after power-on: at speedup 2 that is still a wait.
-    [("px4", 2.0), ("ardupilot", 10.0)],
+    # PX4 SIH is armable ~2.5 s after power-on: at speedup 4 (0.6 s of wall time) that
+    # is still a wait, and the flight after it stays short.
+    [("px4", 4.0), ("ardupilot", 10.0)],
 )
 def test_a_cold_start_waits_for_every_vehicle_then_flies_and_lands(autopilot, speedup, tmp_path):
     m = mission(

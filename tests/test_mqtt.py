@@ -188,8 +188,13 @@ def test_every_command_works_end_to_end_and_is_acknowledged(broker, tmp_path):
             }
         )
         assert a["accepted"], a["reason"]
-        await asyncio.sleep(1.5)  # 15 s of vehicle time: the line forms
-        seen["line_errors"] = max(v.error for v in flight.status.vehicles)
+        # The line forms: within 40 s of vehicle time at speedup 10 (a loaded machine
+        # gives fewer vehicle seconds per wall second, so wait on the errors, not a clock).
+        for _ in range(80):
+            await asyncio.sleep(0.05)
+            seen["line_errors"] = max(v.error for v in flight.status.vehicles)
+            if seen["line_errors"] < 0.5:
+                break
         a = await c.command({"id": "v1", "command": "move_leader", "velocity": [0.5, 0.0]})
         assert a["accepted"], a["reason"]
         await asyncio.sleep(0.3)

@@ -77,8 +77,18 @@ def test_every_kind_of_problem_is_collected(
         mqtt={"username": "bridge", "password_env": "SWARMCTL_TEST_NO_SUCH_PW"},
     )
     problems = dict(prepare_flight(m, path))
-    assert set(problems) == {"formation", "vehicles.signing", "mqtt.password_env"}
-    assert "planar" in problems["formation"]
+    # A 3D formation flies, but a cube centred at 0 m has its lower slots underground,
+    # rect4's ring ratio (0.5) gathers eight 1.3 m apart (< 2 m), and its repulsion (0.5 of
+    # the 4 m spacing, halved) defends only 1 m.
+    assert set(problems) == {
+        "leader.start",
+        "leader.waypoints[0]",
+        "assigned.ring_ratio",
+        "assigned.repulsion_range_ratio",
+        "vehicles.signing",
+        "mqtt.password_env",
+    }
+    assert "below the ground clearance" in problems["leader.waypoints[0]"]
     assert "holds 2 bytes" in problems["vehicles.signing"]
     assert "SWARMCTL_TEST_NO_SUCH_PW is not set" in problems["mqtt.password_env"]
 

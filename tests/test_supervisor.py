@@ -50,10 +50,14 @@ class FakeController:
         self.t_prev: float | None = None
         self.done_at = done_at
         self.steps: list[tuple[float, np.ndarray, np.ndarray | None]] = []
+        self.velocities: list[np.ndarray | None] = []
+        self.ages: list[np.ndarray | None] = []
         self.retired: list[int] = []
 
-    def step(self, t, x, foreign=None):
+    def step(self, t, x, foreign=None, velocity=None, age=None):
         self.steps.append((t, x.copy(), None if foreign is None else foreign.copy()))
+        self.velocities.append(None if velocity is None else np.array(velocity))
+        self.ages.append(None if age is None else np.array(age))
         self.t_prev = t
         m = len(x)
         return FakeStep(
@@ -127,6 +131,13 @@ def test_a_healthy_tick_commands_every_vehicle_with_altitude_hold():
     assert list(d.targets) == [0, 1, 2, 3]
     np.testing.assert_allclose(d.velocity[:, :2], np.tile([1.0, 0.0], (N, 1)))
     assert (d.velocity[:, 2] < 0).all()  # up is negative down
+
+
+def test_the_controller_gets_each_commanded_position_s_age():
+    fc = FakeController()
+    s = controlling(control=fc)
+    s.decide(snap(position_age={2: 0.3}))
+    np.testing.assert_allclose(fc.ages[-1], [0.1, 0.1, 0.3, 0.1])
 
 
 # --- bug 1: a stall is our failure, not four takeovers ---------------------------------

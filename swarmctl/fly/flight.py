@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as M
 
+from swarmctl.control.tracking import VelocityLoop
 from swarmctl.fly.clock import VehicleClock
 from swarmctl.fly.errors import (
     Aborted,
@@ -51,14 +52,18 @@ from swarmctl.fly.states import (
     VehicleState,
 )
 from swarmctl.fly.supervisor import (
+    AIRBORNE_ABOVE,
     Notice,
     Policy,
     Snapshot,
     Supervisor,
     VehicleEnd,
+    clear_to_land,
     end_report,
+    takeoff_waves,
     to_bring_down,
 )
+from swarmctl.fly.tracking_figures import TrackingFigures
 from swarmctl.link.connection import Connection
 from swarmctl.link.endpoint import Endpoint
 from swarmctl.link.errors import CommandRejected, ModeTimeout
@@ -91,6 +96,8 @@ class FlightResult:
     #: Link counters summed over the flight's connections (frames, garbage, signing).
     link: dict[str, int] = field(default_factory=dict)
     ticks: int = 0
+    #: Per-phase tracking error (each commanded vehicle's distance to its slot).
+    tracking: TrackingFigures = field(default_factory=TrackingFigures)
 
     @property
     def success(self) -> bool:
@@ -107,6 +114,7 @@ class FlightResult:
             "late_ticks": self.late_ticks,
             "vehicles": [e.to_dict() for e in self.vehicles],
             "link": self.link,
+            "tracking": self.tracking.summary(),
         }
 
 
@@ -143,6 +151,8 @@ class Flight:
         self.interfaces: list[Interface] = []
         self.sitl: Any = None
         self.plan: FlightPlan | None = None
+        #: (n, 2) where each vehicle stood at pre-flight, [north, east] in the shared frame.
+        self.launch: np.ndarray | None = None
         self.control: FormationControl | None = None
         self.supervisor = Supervisor(self._policy())
         self.tlog: Any = None
@@ -317,6 +327,7 @@ class Flight:
             self.late_ticks,
             self.link_counters(),
             self.ticks,
+            self.recorder.tracking,
         )
 
     def link_counters(self) -> dict[str, int]:
@@ -449,7 +460,18 @@ class Flight:
             altitude_gain=fl.altitude_gain,
             max_climb=fl.max_climb,
             geofence=None if plan is None else plan.geofence,
+            dim=2 if plan is None else plan.dim,
+            launch=self.launch,
+            layout_speed=self._layout_speed(),
+            tolerance=m.tolerance,
         )
+
+    def _layout_speed(self) -> float:
+        """A 3D formation flies to its landing layout at the leader's speed (within its cap)."""
+        if self.plan is None:
+            return 1.0
+        cap = self.plan.setup.leader.speed_cap
+        return min(self.mission.leader.speed or cap, cap)
 
     # --- pre-flight ---------------------------------------------------------------------
     async def _preflight(self) -> None:
@@ -480,7 +502,8 @@ class Flight:
         self._show_waiting()
         frame = self._frame()
         ned = self.positions(frame)[0]
-        self.plan = build_plan(self.mission, frame, ned[:, :2].mean(axis=0))
+        self.launch = ned[:, :2].copy()  # the launch spots: take-off order, landing layout
+        self.plan = build_plan(self.mission, frame, ned[:, :2].mean(axis=0), self._velocity_loop())
         self.supervisor.policy = self._policy()
         problems = preflight_problems(self.vehicles, ned, frame, self.plan, self.mission.failsafe)
         if problems:
@@ -582,6 +605,15 @@ class Flight:
             "rate": m.flight.rate,
         }
 
+    def _velocity_loop(self) -> VelocityLoop:
+        """The vehicles' velocity loop, for the tracking law: their autopilot's (the
+        slowest if they differ), or ideal for the stand-in flying the paper's plant."""
+        sitl = self.mission.sitl
+        if self.use_sitl and sitl is not None and sitl.dynamics == "plant":
+            return VelocityLoop(source="the stand-in's plant (an ideal velocity loop)")
+        loops = [v.dialect.velocity_loop for v in self.vehicles]
+        return max(loops, key=lambda lp: lp.delay + lp.lag)
+
     def _frame(self) -> SharedFrame:
         origin = self.mission.flight.origin
         if origin is None and self.use_sitl:
@@ -592,16 +624,33 @@ class Flight:
 
     # --- take-off and control start -----------------------------------------------------
     async def _take_off(self) -> None:
+        """Vertical climbs over the launch spots to the layers, in waves that never climb
+        through an occupied layer (:func:`~swarmctl.fly.supervisor.takeoff_waves`)."""
         self._phase(Phase.TAKEOFF)
         alts = self.plan.altitudes
         timeout = self.mission.flight.takeoff_timeout
+        waves = takeoff_waves(self.launch, alts, self._column_radius)
+        if len(waves) > 1:
+            order = "; then ".join(", ".join(str(self.vehicles[k].sysid) for k in w) for w in waves)
+            self.emit(
+                "takeoff-order",
+                f"launch spots closer than {self._column_radius:g} m: the higher layers climb "
+                f"first: {order}",
+                waves=[[self.vehicles[k].sysid for k in w] for w in waves],
+            )
 
         async def one(k: int, v: Vehicle) -> None:
             await v.takeoff(float(alts[k]), timeout)
             self.supervisor.set_state(k, VehicleState.AIRBORNE)
             self.emit("airborne", f"vehicle {v.sysid} at {alts[k]:.1f} m", sysid=v.sysid)
 
-        await _all(one(k, v) for k, v in enumerate(self.vehicles))
+        for wave in waves:
+            await _all(one(k, self.vehicles[k]) for k in wave)
+
+    @property
+    def _column_radius(self) -> float:
+        """Horizontal distance within which one vehicle is above another (take-off, landing)."""
+        return max(self.mission.failsafe.min_separation, 1.0)
 
     async def _start_control(self) -> None:
         await _all(v.start_velocity_control() for v in self.vehicles)
@@ -694,6 +743,9 @@ class Flight:
                 [np.nan if t.relative_altitude is None else t.relative_altitude for t in tels]
             ),
             stream_gap=np.array([v.stream_gap(lookback, wall) * rate for v in self.vehicles]),
+            velocity=np.array(
+                [(np.nan,) * 3 if t.velocity is None else t.velocity for t in tels], dtype=float
+            ).reshape(len(tels), 3),
         )
 
     def positions(self, frame: SharedFrame | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -743,12 +795,15 @@ class Flight:
         if outcome == Outcome.RTL_ALL:
             action = "rtl"
         self._phase(Phase.LANDING if action == "land" else Phase.RTL)
-        await self._bring_down(flying, action)
+        if action == "land":
+            await self._land_in_order(flying)
+        else:
+            await self._bring_down(flying, action)
         # Lost vehicles heard again meanwhile: hold, then land them too.
         late = [k for k in self._reclaim_lost() if self.vehicles[k].armed]
         if late:
             await self._hold(late)
-            await self._bring_down(late, "land")
+            await self._land_in_order(late)
         self._phase(Phase.DONE)
         return self._judge_end(outcome)
 
@@ -767,6 +822,51 @@ class Flight:
         for k in ks:
             self.supervisor.set_state(k, VehicleState.HOLDING)
         await self._each(ks, "hold", lambda v: v.hold())
+
+    async def _land_in_order(self, ks: list[int]) -> None:
+        """LAND ``ks`` in waves: a vehicle lands only when no vehicle is below it within
+        the column radius (:func:`~swarmctl.fly.supervisor.clear_to_land`), so no descent
+        passes through an occupied layer or ends on a vehicle already down. One whose
+        column stays occupied (by a vehicle landed there, a pilot's, or one not heard)
+        is held, and says why."""
+        remaining = list(ks)
+        told: set[tuple[int, int]] = set()
+        while remaining:
+            snap = self.snapshot()
+            clear, blocked = clear_to_land(snap.ned, remaining, self._column_radius)
+            for k, j in blocked.items():
+                if (k, j) in told or not clear:
+                    continue
+                told.add((k, j))
+                sid, below = self.vehicles[k].sysid, self.vehicles[j].sysid
+                self.emit(
+                    "landing-order",
+                    f"vehicle {sid} waits: vehicle {below} is below it",
+                    sid,
+                    below=below,
+                )
+            if not clear:
+                with np.errstate(invalid="ignore"):
+                    down = snap.relative_altitude <= AIRBORNE_ABOVE
+                for k, j in blocked.items():
+                    sid, below = self.vehicles[k].sysid, self.vehicles[j].sysid
+                    why = (
+                        "is down below it: landing would put it on top"
+                        if down[j]
+                        else f"({self.supervisor.states[j]}) is below it and is not landing"
+                    )
+                    self.emit(
+                        "held",
+                        f"vehicle {sid} held in the air, not landed: vehicle {below} "
+                        f"{why} (within {self._column_radius:g} m)",
+                        sid,
+                        "warning",
+                        below=below,
+                    )
+                await self._hold([k for k in blocked if self.vehicles[k].armed])
+                return
+            await self._bring_down(clear, "land")
+            remaining = [k for k in remaining if k not in clear]
 
     async def _bring_down(self, ks: list[int], action: str) -> None:
         """LAND or RTL each, stop its setpoint stream, wait until it is disarmed."""

@@ -19,6 +19,7 @@ from swarmctl.control.leader import ModifiedLeader
 from swarmctl.control.methods import FormationController, make_controller
 from swarmctl.control.metrics import formation_status
 from swarmctl.control.obstacles import Ball, Obstacle
+from swarmctl.control.reference import smooth
 from swarmctl.control.setup import FormationSetup
 from swarmctl.control.tasks import Array
 
@@ -47,7 +48,10 @@ class FormationControl:
             setup.method, self.formation, setup.control
         )
         self.leader = ModifiedLeader(
-            setup.trajectory, list(setup.obstacles), setup.leader, self.ctrl.lam
+            smooth(setup.trajectory, setup.reference),
+            list(setup.obstacles),
+            setup.leader,
+            self.ctrl.lam,
         )
         self.released_at: float | None = 0.0 if setup.leader_start == "start" else None
         self.formed_at: float | None = None
@@ -92,7 +96,7 @@ class FormationControl:
             trajectory = Waypoints(np.vstack([here, np.asarray(waypoints, float)]), speed)
         else:
             trajectory = ConstantVelocity(here, np.asarray(velocity, float))
-        self.leader.trajectory = trajectory
+        self.leader.trajectory = smooth(trajectory, self.sc.reference)
         self.released_at = t
         self.held_since = None
 
@@ -107,10 +111,20 @@ class FormationControl:
         self.leader.lam = self.ctrl.lam
         self.held_since = None
 
-    def step(self, t: float, x: Array, foreign: Array | None = None) -> Step:
-        """One tick at vehicle time ``t`` for commanded positions ``x`` ``(m, 2)``.
+    def step(
+        self,
+        t: float,
+        x: Array,
+        foreign: Array | None = None,
+        velocity: Array | None = None,
+        age: Array | None = None,
+    ) -> Step:
+        """One tick at vehicle time ``t`` for commanded positions ``x`` ``(m, d)``.
 
         ``foreign`` are vehicles we see but no longer command: obstacles for the leader.
+        ``velocity``: the vehicles' measured velocities, shaped like ``x`` (None: unknown),
+        for the tracking law's prediction of where they will be; ``age``: how old each
+        position is (s).
         """
         dt = 0.0 if self.t_prev is None else max(t - self.t_prev, 0.0)
         self.t_prev = t
@@ -122,9 +136,12 @@ class FormationControl:
         tau = 0.0 if self.released_at is None else t - self.released_at
         xr = self.leader.position.copy()
         vr = self.leader.step(tau, t, dt, released) if dt > 0 else self.leader.velocity
-        v = self.ctrl.velocity(x, xr, vr, t)
-        slots = self.formation.slots(self.leader.position)
-        errors, reached = formation_status(x, slots, self.sc.tolerance)
+        v = self.ctrl.velocity(x, xr, vr, t, self.leader.acceleration, velocity, age, dt)
+        # Errors at the instant of each position: the slots where they were then, i.e.
+        # the position carried forward by the leader's motion over its age (and compared
+        # with the slots of this tick's leader, not of the one just stepped ahead).
+        x_now = x if age is None else x + np.asarray(age, float)[:, None] * vr
+        errors, reached = formation_status(x_now, self.formation.slots(xr), self.sc.tolerance)
         reached = bool(reached) and int(self.ctrl.phase) == 2
         if reached and self.formed_at is None:
             self.formed_at = t

@@ -153,6 +153,12 @@ class FlightPort:
                 False,
                 f"velocity {float(np.linalg.norm(velocity)):g} m/s is above the leader's cap {cap:g}",
             )
+        if f.plan.dim == 3:  # a 3D route: 2D points at the formation centre's altitude
+            up = float(f.control.leader.position[2])
+            if waypoints is not None:
+                waypoints = [list(w[:3]) if len(w) >= 3 else [*w[:2], up] for w in waypoints]
+            if velocity is not None:
+                velocity = list(velocity[:3]) + [0.0] * (3 - len(velocity))
         f.control.set_route(f.mission_time(), waypoints, velocity, speed or 0.0)
         what = (
             f"{len(waypoints)} waypoint(s) at {speed:g} m/s"
@@ -166,11 +172,14 @@ class FlightPort:
         if (why := self._not_controlling()) is not None:
             return Reply(False, why)
         f = self._flight
-        if formation.dim != 2:
-            return Reply(False, "fly supports planar (2D) formations")
+        dim = f.plan.dim
+        if formation.dim > dim:
+            return Reply(False, "this flight flies a planar (2D) formation: no 3D one")
+        formation = formation.lifted(dim)  # a planar one in a 3D flight: at the centre's level
         if formation.n != f.n:
             return Reply(False, f"the formation has {formation.n} slots; this flight has {f.n}")
         ned = f.positions()[0]
-        f.control.set_formation(formation, ned[f.supervisor.commanded, :2])
+        x = ned * [1.0, 1.0, -1.0] if dim == 3 else ned[:, :2]
+        f.control.set_formation(formation, x[f.supervisor.commanded])
         f.emit("formation", f"operator: new formation of {formation.n} slots (reassigned)")
         return Reply(True, "new formation")

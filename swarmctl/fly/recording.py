@@ -17,6 +17,7 @@ import numpy as np
 from swarmctl.control.metrics import min_separation
 from swarmctl.fly.events import Event, FlightStatus
 from swarmctl.fly.states import Phase, VehicleState
+from swarmctl.fly.tracking_figures import TRACKED_PHASES, TrackingFigures
 from swarmctl.link.vehicle import Vehicle
 from swarmctl.mission.schema import Mission
 
@@ -43,6 +44,9 @@ class FlightRecorder:
         self._pending: list[Event] = []
         #: (wall time, position messages received per vehicle) at the last count.
         self._counts_at: tuple[float, list[int]] | None = None
+        #: Per-phase tracking error figures of the ticks with a control step (the
+        #: logged ``errors``), in bounded memory: the summary's ``tracking``.
+        self.tracking = TrackingFigures()
 
     # --- the log ------------------------------------------------------------------------
     def event(self, ev: Event) -> None:
@@ -94,6 +98,8 @@ class FlightRecorder:
             active[k] = True
             if step is not None and j < len(step.errors):
                 errors[k] = float(step.errors[j])
+        if step is not None and phase in TRACKED_PHASES:
+            self.tracking.add(str(phase), [e for e in errors if e is not None])
         sep = separation
         if sep is None:
             pts = ned[~unknown]

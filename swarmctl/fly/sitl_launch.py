@@ -30,10 +30,12 @@ def sitl_config(mission: Mission, port: int) -> SitlConfig:
         starts = random_starts(box, 1, n, np.random.default_rng(mission.sim.seed))[0]
         offsets = [(float(p[0]), float(p[1])) for p in starts]
     pl = mission.plant
+    # The stand-in's plant is horizontal (its vertical is the autopilot's own loop): a 3D
+    # mission's plant gives it its [north, east] part.
     dynamics = Dynamics(
-        F=np.array(pl.F, dtype=float),
-        G=np.array(pl.G, dtype=float),
-        F_estimate=None if pl.F_estimate is None else np.array(pl.F_estimate, dtype=float),
+        F=np.array(pl.F, dtype=float)[:2],
+        G=np.array(pl.G, dtype=float)[:2, :2],
+        F_estimate=None if pl.F_estimate is None else np.array(pl.F_estimate, dtype=float)[:2],
         multicopter=s.multicopter,
     )
     return SitlConfig(

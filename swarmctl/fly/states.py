@@ -24,6 +24,8 @@ class Phase(StrEnum):
     PAUSED = "paused"
     STALE_HOLD = "stale-hold"
     # the end
+    #: A 3D formation flies to its landing layout (no two vehicles in one column).
+    TO_LANDING = "to-landing"
     FAILSAFE_HOLD = "failsafe-hold"
     ABORT_HOLD = "abort-hold"
     LANDING = "landing"

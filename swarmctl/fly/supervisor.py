@@ -32,11 +32,12 @@ over every vehicle that was armed during the flight, whatever state the bridge h
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Literal, Protocol
 
 import numpy as np
 
+from swarmctl.control.assignment import optimal_assignment
 from swarmctl.fly.geofence import Geofence
 from swarmctl.fly.states import OURS, Outcome, Phase, VehicleState
 from swarmctl.mission.flight import FailsafeSpec
@@ -88,10 +89,19 @@ class Snapshot:
     relative_altitude: np.ndarray  # (n,) m above home; NaN when unknown
     #: Longest gap between two setpoints sent to each vehicle, recently (vehicle s).
     stream_gap: np.ndarray  # (n,)
+    #: (n, 3) measured velocity, north, east, down (m/s, ``Telemetry.velocity``); NaN
+    #: when unknown (None: unknown for every vehicle).
+    velocity: np.ndarray | None = None
 
     @property
     def n(self) -> int:
         return len(self.ned)
+
+    def measured_velocity(self) -> np.ndarray:
+        """``velocity`` as an (n, 3) NED array, NaN where unknown."""
+        if self.velocity is None:
+            return np.full((self.n, 3), np.nan)
+        return np.asarray(self.velocity, dtype=float)
 
 
 @dataclass(frozen=True)
@@ -109,6 +119,16 @@ class Policy:
     altitude_gain: float = 1.0
     max_climb: float = 1.0
     geofence: Geofence | None = None
+    #: The controller's frame: 2, [north, east] with each vehicle holding its altitude
+    #: layer (``altitudes``); 3, [north, east, up] with the vertical from the formation.
+    dim: int = 2
+    #: (n, 2) where each vehicle (slot order) took off, [north, east] in the shared frame:
+    #: a 3D formation flies there (at the ``altitudes``) before it lands.
+    launch: np.ndarray | None = None
+    #: Speed (m/s) of the synchronised flight to the landing layout, and how close to its
+    #: place every vehicle must come (m).
+    layout_speed: float = 1.0
+    tolerance: float = 0.5
 
     def late_after(self, clock_rate: float) -> float:
         """Wall seconds between ticks beyond which a tick is late."""
@@ -121,7 +141,13 @@ class Controller(Protocol):
     formed_at: float | None
     t_prev: float | None
 
-    def step(self, t: float, x: np.ndarray, foreign: np.ndarray | None = None) -> Any: ...
+    def step(
+        self,
+        t: float,
+        x: np.ndarray,
+        foreign: np.ndarray | None = None,
+        velocity: np.ndarray | None = None,
+    ) -> Any: ...
 
     def retire(self, index: int, x: np.ndarray) -> None: ...
 
@@ -174,6 +200,10 @@ class Supervisor:
         self._stale_since: float | None = None
         #: (vehicle, mission time) of recent single takeovers.
         self._takeovers: list[tuple[int, float]] = []
+        #: A 3D formation's flight to its landing layout, once the mission is done.
+        self.layout: LandingLayout | None = None
+        #: The outcome once the landing layout is reached (done, or max-time).
+        self.layout_ending = Outcome.DONE
 
     @property
     def n(self) -> int:
@@ -240,21 +270,40 @@ class Supervisor:
             d.notice("fresh", "positions fresh again: control resumes")
             self._stale_since = None
 
-        v_up = altitude_hold(p.altitudes[idx], up[idx], p.altitude_gain, p.max_climb)
-        if self.paused_at is not None:
-            d.targets = idx
-            d.velocity = np.column_stack([np.zeros((len(idx), 2)), -v_up])
-            self.control.t_prev = s.t  # the controller does not integrate the pause
-            d.phase = d.log_phase = Phase.PAUSED
-            return
-
-        visible = self._visible(s, commanded)
-        foreign = np.flatnonzero(visible)
-        step = self.control.step(s.t, ne[idx], ne[foreign] if len(foreign) else None)
-        d.step = step
+        x, vel = self._frame(s)
+        step = None
+        if self.layout is not None:  # a 3D formation on its way to the landing layout
+            v_ne, v_up = self.layout.command(s.t, x[idx], p.max_climb)
+        else:
+            if p.dim == 3:
+                v_up = np.zeros(len(idx))  # a pause holds a 3D formation where it is
+            else:
+                v_up = altitude_hold(p.altitudes[idx], up[idx], p.altitude_gain, p.max_climb)
+            if self.paused_at is not None:
+                d.targets = idx
+                d.velocity = np.column_stack([np.zeros((len(idx), 2)), -v_up])
+                self.control.t_prev = s.t  # the controller does not integrate the pause
+                d.phase = d.log_phase = Phase.PAUSED
+                return
+            visible = self._visible(s, commanded)
+            foreign = np.flatnonzero(visible)
+            step = self.control.step(
+                s.t,
+                x[idx],
+                x[foreign] if len(foreign) else None,
+                velocity=vel[idx],
+                age=s.position_age[idx],
+            )
+            d.step = step
+            v = np.asarray(step.v, dtype=float)
+            if p.dim == 3:  # the vertical from the formation, within the climb limit
+                v = climb_limited(v, p.max_climb)
+                v_ne, v_up = v[:, :2], v[:, 2]
+            else:
+                v_ne = v
 
         if p.geofence is not None:
-            breach = p.geofence.predicted(ne[idx], up[idx], step.v, v_up)
+            breach = p.geofence.predicted(ne[idx], up[idx], v_ne, v_up)
             bad = [(p.sysids[k], w) for k, w in zip(idx, breach, strict=True) if w]
             if bad:
                 text = "; ".join(
@@ -270,7 +319,7 @@ class Supervisor:
                 d.outcome = Outcome.FAILSAFE_HOLD
                 return
         if fs.min_separation > 0:
-            seen = np.flatnonzero(commanded | visible)
+            seen = np.flatnonzero(commanded | self._visible(s, commanded))
             if len(seen) > 1:
                 pts = np.column_stack([ne[seen], up[seen]])
                 dist = np.linalg.norm(pts[:, None] - pts[None], axis=-1)
@@ -291,15 +340,73 @@ class Supervisor:
                     return
 
         d.targets = idx
-        d.velocity = np.column_stack([step.v, -v_up])
+        d.velocity = np.column_stack([v_ne, -v_up])
+        if step is None:
+            self._layout_progress(s, x[idx], d)
+            return
         d.phase = d.log_phase = Phase(step.phase)
         if step.reached and self.control.formed_at == s.t:
             d.notice("formed", f"formation reached at t = {s.t:.1f} s", formed_at=s.t)
+        ending = None
         if step.done:
-            d.outcome = Outcome.DONE
+            ending = Outcome.DONE
         elif s.t > p.max_time:
             d.notice("max-time", f"formation control ran {p.max_time:g} s: ending", "warning")
-            d.outcome = Outcome.MAX_TIME
+            ending = Outcome.MAX_TIME
+        if ending is not None and p.dim == 3 and p.launch is not None:
+            # A 3D formation may stack vehicles in columns: land from the layout, where
+            # none shares a column, whichever orderly end this is.
+            self._start_layout(s, idx, x[idx], d, ending)
+        else:
+            d.outcome = ending
+
+    def _frame(self, s: Snapshot) -> tuple[np.ndarray, np.ndarray]:
+        """Every vehicle's position and measured velocity in the controller's frame:
+        [north, east] in 2D, [north, east, up] in 3D."""
+        ned, vel = s.ned, s.measured_velocity()
+        if self.policy.dim == 3:
+            flip = np.array([1.0, 1.0, -1.0])
+            return ned * flip, vel * flip
+        return ned[:, :2], vel[:, :2]
+
+    def _start_layout(
+        self, s: Snapshot, idx: np.ndarray, x: np.ndarray, d: Decision, ending: Outcome
+    ) -> None:
+        """The mission is done (or out of time): fly the 3D formation to its landing
+        layout first; ``ending`` is the outcome once it is reached."""
+        p = self.policy
+        self.layout_ending = ending
+        self.layout = landing_layout(
+            s.t, idx, x, p.launch, p.altitudes, p.layout_speed, p.max_climb, p.tolerance
+        )
+        d.phase = Phase.TO_LANDING
+        lay = self.layout
+        d.notice(
+            "landing-layout",
+            f"mission {'done' if ending == Outcome.DONE else 'out of time'}: flying to the "
+            f"landing layout (each vehicle over a launch spot "
+            f"at its layer, {lay.duration:.1f} s in step; straight-line clearance "
+            f"{lay.clearance:.1f} m), then landing",
+            goals=lay.goal.tolist(),
+            duration=lay.duration,
+            clearance=lay.clearance,
+        )
+
+    def _layout_progress(self, s: Snapshot, x: np.ndarray, d: Decision) -> None:
+        lay = self.layout
+        d.phase = d.log_phase = Phase.TO_LANDING
+        if lay.reached(s.t, x):
+            d.notice("landing-layout-reached", "landing layout reached: landing")
+            d.outcome = self.layout_ending
+        elif s.t > lay.deadline:
+            d.notice(
+                "landing-layout",
+                f"landing layout not reached by t = {lay.deadline:.1f} s: holding, then "
+                "landing in a safe order",
+                "error",
+            )
+            d.log_phase = Phase.FAILSAFE_HOLD
+            d.outcome = Outcome.FAILSAFE_HOLD
 
     def _visible(self, s: Snapshot, commanded: np.ndarray) -> np.ndarray:
         """Vehicles we see flying but do not command: obstacles, and in the separation check."""
@@ -405,7 +512,9 @@ class Supervisor:
 
     def _retire(self, k: int, s: Snapshot, d: Decision, state: VehicleState) -> None:
         j = self.commanded.index(k)
-        x = s.ned[self.commanded, :2]
+        x = self._frame(s)[0][self.commanded]
+        if self.layout is not None:
+            self.layout = self.layout.without(j)
         self.commanded.remove(k)
         self.states[k] = state
         d.retired.append(k)
@@ -416,6 +525,168 @@ class Supervisor:
 def altitude_hold(target: np.ndarray, up: np.ndarray, gain: float, max_climb: float) -> np.ndarray:
     """Climb rate (m/s, up) that brings each vehicle to its layer (P, saturated)."""
     return np.clip(gain * (target - up), -max_climb, max_climb)
+
+
+def climb_limited(v: np.ndarray, max_climb: float) -> np.ndarray:
+    """3D velocities [north, east, up] ``(m, 3)`` whose verticals are within ``max_climb``:
+    all scaled by one factor, so every direction is kept and the swarm stays in step
+    (the controller's synchronised straight lines to assigned slots keep clear of one
+    another only when flown in step: Turpin et al., CAPT); only slower."""
+    v = np.asarray(v, dtype=float)
+    vz = float(np.abs(v[:, 2]).max()) if len(v) else 0.0
+    return v * (max_climb / vz) if vz > max_climb else v
+
+
+# --- a 3D formation's take-off and landing order ------------------------------------------
+#: A vehicle at least this much lower (m) than another is below it (less: they share a layer
+#: and descend side by side).
+BELOW_MARGIN = 0.5
+#: Gain (1/s) pulling each vehicle back onto its straight line to the landing layout.
+LAYOUT_GAIN = 1.0
+
+
+def _horizontal_neighbours(ne: np.ndarray, radius: float) -> np.ndarray:
+    """(n, n) bool: launch spots / positions horizontally closer than ``radius`` (not self)."""
+    ne = np.asarray(ne, dtype=float)
+    dist = np.linalg.norm(ne[:, None, :2] - ne[None, :, :2], axis=-1)
+    with np.errstate(invalid="ignore"):
+        near = dist < radius
+    near[np.diag_indices(len(ne))] = False
+    return near
+
+
+def takeoff_waves(launch: np.ndarray, altitudes: np.ndarray, radius: float) -> list[list[int]]:
+    """The take-off in an order that never climbs through an occupied layer.
+
+    Every vehicle climbs vertically over its launch spot to its layer. One whose spot is
+    within ``radius`` (horizontally) of another's with a *higher* layer waits until that
+    one is up: the higher climbs first, the lower then stops below it. Vehicles far
+    apart climb together, so launch spots at least ``radius`` apart are one wave (as
+    before). Returns the waves, each a list of vehicle indices.
+    """
+    alt = np.asarray(altitudes, dtype=float)
+    near = _horizontal_neighbours(launch, radius)
+    level = np.zeros(len(alt), dtype=int)
+    for k in np.argsort(-alt, kind="stable"):  # highest first: its prerequisites are done
+        above = np.flatnonzero(near[k] & (alt > alt[k] + BELOW_MARGIN))
+        level[k] = 1 + level[above].max() if len(above) else 0
+    return [sorted(np.flatnonzero(level == w).tolist()) for w in range(level.max() + 1)]
+
+
+def clear_to_land(
+    ned: np.ndarray, candidates: Sequence[int], radius: float
+) -> tuple[list[int], dict[int, int]]:
+    """Which of ``candidates`` may land now: those with no vehicle below them within
+    ``radius`` horizontally, whether that one is in the air (a descent would pass through
+    its layer) or already down (the descent would end on it). The others are returned
+    with the vehicle below each (the highest such one).
+
+    So vehicles side by side land together, and of a stacked column only the lowest
+    lands: the ones above it are held, and the end says so. (A normal end of a 3D
+    formation flies the landing layout first, where no two share a column.)
+    """
+    up = -np.asarray(ned, dtype=float)[:, 2]
+    near = _horizontal_neighbours(ned, radius)
+    clear: list[int] = []
+    blocked: dict[int, int] = {}
+    for k in candidates:
+        with np.errstate(invalid="ignore"):
+            below = np.flatnonzero(near[k] & (up < up[k] - BELOW_MARGIN))
+        if len(below):
+            blocked[k] = int(below[np.argmax(up[below])])
+        else:
+            clear.append(k)
+    return clear, blocked
+
+
+@dataclass(frozen=True)
+class LandingLayout:
+    """A 3D formation's synchronised straight-line flight to where it can land: each
+    vehicle to a launch spot at that spot's layer altitude, so that no two share a
+    column. Coordinates [north, east, up]; ``vehicles`` are the commanded indices."""
+
+    vehicles: np.ndarray
+    start: np.ndarray  # (m, 3)
+    goal: np.ndarray  # (m, 3)
+    t0: float
+    duration: float
+    tolerance: float
+    #: The smallest distance between two vehicles along the straight lines (m).
+    clearance: float
+
+    @property
+    def deadline(self) -> float:
+        """Past this, the layout counts as not reached (a failsafe)."""
+        return self.t0 + 2.0 * self.duration + 20.0
+
+    def nominal(self, t: float) -> np.ndarray:
+        s = float(np.clip((t - self.t0) / self.duration, 0.0, 1.0))
+        return self.start + s * (self.goal - self.start)
+
+    def command(self, t: float, x: np.ndarray, max_climb: float) -> tuple[np.ndarray, np.ndarray]:
+        """Horizontal (m, 2) and climb (m,) velocities: along the line, in step, plus a
+        pull back onto the line's point for now."""
+        moving = t < self.t0 + self.duration
+        v = (self.goal - self.start) / self.duration if moving else np.zeros_like(self.goal)
+        v = climb_limited(v + LAYOUT_GAIN * (self.nominal(t) - x), max_climb)
+        return v[:, :2], v[:, 2]
+
+    def without(self, j: int) -> LandingLayout:
+        """The layout of the others, once the ``j``-th of its vehicles is no longer flown."""
+        keep = np.delete(np.arange(len(self.vehicles)), j)
+        return replace(
+            self, vehicles=self.vehicles[keep], start=self.start[keep], goal=self.goal[keep]
+        )
+
+    def reached(self, t: float, x: np.ndarray) -> bool:
+        done = t >= self.t0 + self.duration
+        return bool(done and (np.linalg.norm(x - self.goal, axis=1) <= self.tolerance).all())
+
+
+def _line_clearance(start: np.ndarray, goal: np.ndarray) -> float:
+    """Smallest distance between two points moving in step on straight lines."""
+    m = len(start)
+    if m < 2:
+        return float("inf")
+    r0 = start[:, None] - start[None]  # (m, m, 3) relative positions at s = 0
+    dr = (goal[:, None] - goal[None]) - r0
+    a = np.einsum("ijk,ijk->ij", dr, dr)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        s = np.clip(np.where(a > 0, -np.einsum("ijk,ijk->ij", r0, dr) / a, 0.0), 0.0, 1.0)
+    closest = np.linalg.norm(r0 + s[..., None] * dr, axis=-1)
+    closest[np.diag_indices(m)] = np.inf
+    return float(closest.min())
+
+
+def landing_layout(
+    t: float,
+    vehicles: np.ndarray,
+    x: np.ndarray,
+    launch: np.ndarray,
+    altitudes: np.ndarray,
+    speed: float,
+    max_climb: float,
+    tolerance: float,
+) -> LandingLayout:
+    """The landing layout for the commanded ``vehicles`` at ``x`` (m, 3) [north, east,
+    up]: the places are the launch spots at their layer altitudes (one per slot, so a
+    lost vehicle's stays free), assigned to minimise the summed squared distance, which
+    makes the straight lines flown in step keep clear of one another (Turpin et al.,
+    CAPT). The duration makes the longest leg ``speed`` horizontally and within
+    ``max_climb`` vertically."""
+    places = np.column_stack([np.asarray(launch, float)[:, :2], np.asarray(altitudes, float)])
+    x = np.asarray(x, dtype=float)
+    chosen = optimal_assignment(x, places)
+    goal = places[chosen]
+    leg = goal - x
+    duration = max(
+        float(np.linalg.norm(leg[:, :2], axis=1).max()) / speed,
+        float(np.abs(leg[:, 2]).max()) / (0.8 * max_climb),
+        1.0,
+    )
+    return LandingLayout(
+        np.asarray(vehicles), x.copy(), goal, t, duration, tolerance, _line_clearance(x, goal)
+    )
 
 
 # --- the end ------------------------------------------------------------------------------

@@ -231,25 +231,40 @@ class FlightRecord:
     def sysids(self) -> list[int]:
         return list(self.header.get("sysids", []))
 
+    @property
+    def dim(self) -> int:
+        """The formation's frame: 2, [north, east]; 3, [north, east, up] (3D offsets)."""
+        return header_dim(self.header)
+
     def __len__(self) -> int:
         return len(self.t)
 
     def hist(self) -> dict[str, np.ndarray]:
-        """The ``hist`` dict of :mod:`swarmctl.plots` (as ``History.arrays()``), in 2D.
+        """The ``hist`` dict of :mod:`swarmctl.plots` (as ``History.arrays()``), in the
+        formation's frame.
 
-        ``x`` and ``v`` are (north, east), ``phase`` is the control phase (1 or 2). NaN
-        samples are left in: :func:`swarmctl.record.plot_flight.plot_history` cleans
-        them for the figures.
+        ``x`` and ``v`` are (north, east), or (north, east, up) for a 3D formation (``v``
+        then climbs positive), ``phase`` is the control phase (1 or 2). NaN samples are
+        left in: :func:`swarmctl.record.plot_flight.plot_history` cleans them for the
+        figures.
         """
+        d = self.dim
+        v = self.v[..., :2] if d == 2 else self.v * [1.0, 1.0, -1.0]
         return {
             "t": self.t.copy(),
-            "x": self.x[..., :2].copy(),
-            "v": self.v[..., :2].copy(),
+            "x": self.x[..., :d].copy(),
+            "v": v.copy(),
             "leader": self.leader.copy(),
             "nominal": self.nominal.copy(),
             "phase": self.ctrl_phase.copy(),
             "errors": self.errors.copy(),
         }
+
+
+def header_dim(header: dict[str, Any]) -> int:
+    """3 when the header's slot offsets are [north, east, up], else 2."""
+    off = header.get("offsets") or [[0.0, 0.0]]
+    return 3 if len(off[0]) == 3 else 2
 
 
 def _parse(raw: bytes) -> dict[str, Any] | None:
@@ -317,7 +332,7 @@ def read_flight_log(path: str | Path) -> FlightRecord:
         n = len(header["sysids"])
     else:
         n = next((len(o["x"]) for _, o in ticks if o.get("x") is not None), 0)
-    return _arrays(path, header, events, summary, truncated, ticks, n)
+    return _arrays(path, header, events, summary, truncated, ticks, n, header_dim(header))
 
 
 def _vectors(
@@ -348,7 +363,7 @@ def _array(path: Path, ticks: list, rows: list, shape: tuple[int, ...], key: str
 _SCALARS = ("t", "wall", "formation_error", "min_separation", "latency_ms")
 
 
-def _tick_row(path: Path, lineno: int, o: dict[str, Any], n: int) -> tuple:
+def _tick_row(path: Path, lineno: int, o: dict[str, Any], n: int, d: int = 2) -> tuple:
     """One tick's values, nulls filled, sizes checked against ``n`` vehicles."""
     scalars = [_float(o.get(k)) for k in _SCALARS]
     x = o.get("x")
@@ -365,8 +380,8 @@ def _tick_row(path: Path, lineno: int, o: dict[str, Any], n: int) -> tuple:
         scalars,
         _vectors(path, lineno, x, n, 3, "x"),
         _vectors(path, lineno, o.get("v"), n, 3, "v"),
-        _NAN3[:2] if o.get("leader") is None else o["leader"],
-        _NAN3[:2] if o.get("nominal") is None else o["nominal"],
+        _NAN3[:d] if o.get("leader") is None else o["leader"],
+        _NAN3[:d] if o.get("nominal") is None else o["nominal"],
         [math.nan] * n if err is None else err,
         [bool(a) for a in act],
         0 if cp is None else int(cp),
@@ -382,11 +397,12 @@ def _arrays(
     truncated: bool,
     ticks: list[tuple[int, dict[str, Any]]],
     n: int,
+    d: int = 2,
 ) -> FlightRecord:
     rows = []
     for lineno, o in ticks:
         try:
-            rows.append(_tick_row(path, lineno, o, n))
+            rows.append(_tick_row(path, lineno, o, n, d))
         except FlightLogError:
             raise
         except (TypeError, ValueError) as exc:
@@ -405,8 +421,8 @@ def _arrays(
         wall=sc[:, 1].copy(),
         x=_array(path, ticks, xs, (K, n, 3), "x"),
         v=_array(path, ticks, vs, (K, n, 3), "v"),
-        leader=_array(path, ticks, leaders, (K, 2), "leader"),
-        nominal=_array(path, ticks, nominals, (K, 2), "nominal"),
+        leader=_array(path, ticks, leaders, (K, d), "leader"),
+        nominal=_array(path, ticks, nominals, (K, d), "nominal"),
         errors=_array(path, ticks, errors, (K, n), "errors"),
         formation_error=sc[:, 2].copy(),
         min_separation=sc[:, 3].copy(),

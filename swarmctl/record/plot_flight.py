@@ -24,11 +24,12 @@ _OBSTACLES = TypeAdapter(list[ObstacleSpec])
 
 
 def formation_from_header(header: dict[str, Any]) -> Formation:
-    """The formation of the header's slot offsets, in (north, east)."""
+    """The formation of the header's slot offsets, in (north, east), or (north, east,
+    up) for a 3D formation (drawn as the north-east and north-up projections)."""
     off = np.asarray(header["offsets"], dtype=float)
-    if off.ndim != 2 or off.shape[0] < 1 or off.shape[1] < 2:
-        raise ValueError(f"header offsets must be (n, 2), got shape {off.shape}")
-    return Formation(off[:, :2])
+    if off.ndim != 2 or off.shape[0] < 1 or off.shape[1] not in (2, 3):
+        raise ValueError(f"header offsets must be (n, 2) or (n, 3), got shape {off.shape}")
+    return Formation(off)
 
 
 def obstacles_from_header(header: dict[str, Any], where: str = "flight log") -> list[Obstacle]:
@@ -139,9 +140,8 @@ def plot_flight(
     switch = switch_time(record)
     hist = plot_history(record)
     unit = "m, s" if header.get("units", "si") == "si" else "paper units"
-    title = (
-        f"{header.get('mission', 'flight')} ({header.get('method', '?')}): x north, y east ({unit})"
-    )
+    axes = "x north, y east, z up" if formation.dim == 3 else "x north, y east"
+    title = f"{header.get('mission', 'flight')} ({header.get('method', '?')}): {axes} ({unit})"
     paths = [
         plots.plot_trajectories(
             hist, formation, obstacles, switch, outdir / "trajectories.png", title
