@@ -56,7 +56,17 @@ BASE: dict[str, Any] = {
     "obstacles": [{"type": "circle", "center": [8, 9], "radius": 2.5}],
     "start": {"positions": [[-3, -3], [-3, 3], [3, -3], [3, 3]]},
     "vehicles": {"sysids": [1, 2, 3, 4], "connect_timeout": 5.0, "ready_timeout": 20.0},
-    "flight": {"altitude": 5.0, "layer_step": 1.5, "hold_at_end": 1.0, "max_time": 120},
+    # 10 Hz of vehicle time: at speedup 10 that is 100 ticks a wall second. At 20 Hz the
+    # bridge and the in-process stand-in saturated one core (85 % CPU) and the stand-in
+    # fell behind its inbound setpoints (vehicles following 3 s old ones, in 1 flight of
+    # 10); at 10 Hz: 56 %, none in 10.
+    "flight": {
+        "altitude": 5.0,
+        "layer_step": 1.5,
+        "hold_at_end": 1.0,
+        "max_time": 120,
+        "rate": 10,
+    },
     # Link timeouts are vehicle seconds: 5 s is 0.5 s of wall time at speedup 10, so a
     # busy machine that delays the event loop does not read as a lost link.
     "failsafe": {"min_separation": 1.0, "hold_time": 1.0, "link_timeout": 5.0},

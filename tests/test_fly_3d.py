@@ -52,7 +52,14 @@ CUBE: dict[str, Any] = {
         ],
     },
     "vehicles": {"sysids": list(range(1, 9)), "connect_timeout": 5.0, "ready_timeout": 20.0},
-    "flight": {"altitude": 10.0, "layer_step": 0.0, "hold_at_end": 1.0, "max_time": 120},
+    # 10 Hz as the other flight tests (test_fly.BASE: the in-process stand-in keeps up).
+    "flight": {
+        "altitude": 10.0,
+        "layer_step": 0.0,
+        "hold_at_end": 1.0,
+        "max_time": 120,
+        "rate": 10,
+    },
     "geofence": {"min_altitude": 3.0, "max_altitude": 30.0},
     "failsafe": {"min_separation": MIN_SEPARATION, "hold_time": 1.0, "link_timeout": 5.0},
     "log": {"plots": False},
@@ -68,6 +75,11 @@ COLUMN: dict[str, Any] = {
     "vehicles": {"sysids": [1, 2, 3], "connect_timeout": 5.0, "ready_timeout": 20.0},
     "leader": {"start": [0, 0, 10], "waypoints": [[8, 0, 10]], "speed": 1.5},
 }
+
+
+def trouble(result) -> list[str]:
+    """The flight's warnings and errors, for an assertion's message."""
+    return [f"{e.kind}: {e.message}" for e in result.events if e.level != "info"]
 
 
 def mission(base: dict[str, Any], **changes: Any):
@@ -151,7 +163,7 @@ def check_formed_in_3d(m, tmp_path: Path, layers: list[float]) -> None:
 def test_a_cube_of_eight_forms_in_3d_flies_and_lands_in_a_safe_order(autopilot, tmp_path):
     m = mission(CUBE, sitl={"autopilot": autopilot})
     result, _flight, truth = fly(m, tmp_path)
-    assert result.outcome == Outcome.DONE and result.formed and result.landed, kinds(result)
+    assert result.outcome == Outcome.DONE and result.formed and result.landed, trouble(result)
     assert all_down(truth)
     check_formed_in_3d(m, tmp_path, [7.0] * 4 + [13.0] * 4)
     path = check_safe(m, truth)
@@ -171,6 +183,29 @@ def test_a_vertical_column_forms_flies_and_lands_in_a_safe_order(autopilot, tmp_
     assert all_down(truth)
     check_formed_in_3d(m, tmp_path, [5.0, 10.0, 15.0])
     check_safe(m, truth)
+
+
+def test_an_operators_land_of_a_column_flies_the_landing_layout_and_lands_all(tmp_path):
+    """An operator's land is an orderly end: the column first spreads over the launch
+    spots (no two in a column), then all land."""
+    m = mission(COLUMN)
+    replies = []
+
+    async def land(flight: Flight) -> None:
+        await wait_phase(flight, "trajectory")
+        replies.append(flight.port.land())
+
+    result, _flight, truth = fly(m, tmp_path, land)
+    assert replies and replies[0].accepted
+    assert result.outcome == Outcome.LAND_ALL and result.landed, kinds(result)
+    (layout,) = events(result, "landing-layout")
+    assert layout.message.startswith("operator: land")
+    assert not events(result, "held")
+    assert all_down(truth)
+    path = check_safe(m, truth)
+    spots = np.array(COLUMN["start"]["positions"], float)[:, :2]
+    end = path[-1, :, :2]
+    assert np.linalg.norm(spots[:, None] - end[None], axis=-1).min(axis=1).max() < 1.0
 
 
 def test_an_abort_in_a_column_lands_the_lowest_and_holds_the_ones_above_it(tmp_path):

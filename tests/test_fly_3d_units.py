@@ -340,6 +340,28 @@ def test_a_3d_mission_out_of_time_also_lands_from_the_landing_layout() -> None:
     assert d.outcome == Outcome.MAX_TIME
 
 
+def test_an_operators_land_of_a_3d_formation_flies_the_landing_layout_first() -> None:
+    s = Supervisor(policy())
+    s.start_control(Controller3([0.0, 0.0, 0.0], done_at=100.0))
+    s.decide(snap(t=1.0))
+    s.request(Outcome.LAND_ALL)
+    d = s.decide(snap(t=1.1))
+    assert d.outcome is None and d.phase == Phase.TO_LANDING
+    (note,) = [n for n in d.notices if n.kind == "landing-layout"]
+    assert note.message.startswith("operator: land")
+    goals = s.layout.goal
+    there = np.column_stack([goals[:, :2], -goals[:, 2]])
+    d = s.decide(snap(t=1.1 + s.layout.duration + 0.1, ned=there))
+    assert d.outcome == Outcome.LAND_ALL
+
+
+def test_an_operators_land_of_a_2d_formation_lands_at_once() -> None:
+    s = Supervisor(policy(dim=2))
+    s.start_control(Controller3([0.0, 0.0], done_at=100.0))
+    s.request(Outcome.LAND_ALL)
+    assert s.decide(snap(t=1.0)).outcome == Outcome.LAND_ALL
+
+
 def test_2d_done_is_done_at_once() -> None:
     s = Supervisor(policy(dim=2))
     s.start_control(Controller3([0.0, 0.0], done_at=1.0))

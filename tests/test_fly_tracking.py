@@ -41,10 +41,11 @@ def _trajectory_errors(log: Path) -> np.ndarray:
 
 @pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
 def test_slots_are_held_within_half_a_metre_on_the_calibrated_response(autopilot, tmp_path):
-    result, _, _ = fly(_route(autopilot), tmp_path)
+    m = _route(autopilot)
+    result, _, _ = fly(m, tmp_path)
     assert result.outcome == DONE and result.landed
     errors = _trajectory_errors(result.out_dir / "flight.jsonl")
-    assert len(errors) > 4 * 20 * 40  # four vehicles, 20 Hz, ~45 s of route
+    assert len(errors) > 4 * m.flight.rate * 40  # four vehicles, ~45 s of route
     p95 = float(np.percentile(errors, 95))
     assert p95 <= 0.5, f"{autopilot}: trajectory p95 {p95:.2f} m"
     assert errors.max() <= 1.0

@@ -197,6 +197,8 @@ class Supervisor:
         self.late_ticks = 0
         self.paused_at: float | None = None
         self.requested: Outcome | None = None
+        #: An operator's land of a 3D formation, to fly via the landing layout.
+        self.land_requested = False
         self._stale_since: float | None = None
         #: (vehicle, mission time) of recent single takeovers.
         self._takeovers: list[tuple[int, float]] = []
@@ -227,6 +229,13 @@ class Supervisor:
         return began
 
     def request(self, outcome: Outcome) -> None:
+        """An operator's end. A 3D formation asked to land first flies its landing layout
+        (a stack would otherwise leave all but its lowest vehicles held in the air)."""
+        p = self.policy
+        layered = p.dim == 3 and p.launch is not None and self.control is not None
+        if outcome == Outcome.LAND_ALL and layered and self.layout is None:
+            self.land_requested = True
+            return
         self.requested = outcome
 
     # --- one tick -----------------------------------------------------------------------
@@ -272,6 +281,10 @@ class Supervisor:
 
         x, vel = self._frame(s)
         step = None
+        if self.land_requested and self.layout is None:
+            self.land_requested = False
+            self.paused_at = None
+            self._start_layout(s, idx, x[idx], d, Outcome.LAND_ALL)
         if self.layout is not None:  # a 3D formation on its way to the landing layout
             v_ne, v_up = self.layout.command(s.t, x[idx], p.max_climb)
         else:
@@ -383,7 +396,7 @@ class Supervisor:
         lay = self.layout
         d.notice(
             "landing-layout",
-            f"mission {'done' if ending == Outcome.DONE else 'out of time'}: flying to the "
+            f"{WHY_LAYOUT.get(ending, str(ending))}: flying to the "
             f"landing layout (each vehicle over a launch spot "
             f"at its layer, {lay.duration:.1f} s in step; straight-line clearance "
             f"{lay.clearance:.1f} m), then landing",
@@ -541,6 +554,12 @@ def climb_limited(v: np.ndarray, max_climb: float) -> np.ndarray:
 #: A vehicle at least this much lower (m) than another is below it (less: they share a layer
 #: and descend side by side).
 BELOW_MARGIN = 0.5
+#: What sends a 3D formation to its landing layout, as its event says it.
+WHY_LAYOUT = {
+    Outcome.DONE: "mission done",
+    Outcome.MAX_TIME: "mission out of time",
+    Outcome.LAND_ALL: "operator: land",
+}
 #: Gain (1/s) pulling each vehicle back onto its straight line to the landing layout.
 LAYOUT_GAIN = 1.0
 
