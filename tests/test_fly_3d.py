@@ -63,7 +63,9 @@ CUBE: dict[str, Any] = {
     "geofence": {"min_altitude": 3.0, "max_altitude": 30.0},
     "failsafe": {"min_separation": MIN_SEPARATION, "hold_time": 1.0, "link_timeout": 5.0},
     "log": {"plots": False},
-    "sitl": {"autopilot": "px4", "speedup": SPEEDUP, "boot": "fast", "ready_after": 0.5},
+    # Eight vehicles at speedup 10 kept the one core that the bridge and the in-process
+    # stand-in share saturated: positions went stale (CI, ArduCopter). Speedup 5.
+    "sitl": {"autopilot": "px4", "speedup": SPEEDUP / 2, "boot": "fast", "ready_after": 0.5},
 }
 
 #: A vertical line of three (a column) 5 m apart centred at 10 m: layers 5, 10, 15 (5 m:
@@ -74,6 +76,7 @@ COLUMN: dict[str, Any] = {
     "start": {"positions": [[-4, 0, 0], [0, 0, 0], [4, 0, 0]]},
     "vehicles": {"sysids": [1, 2, 3], "connect_timeout": 5.0, "ready_timeout": 20.0},
     "leader": {"start": [0, 0, 10], "waypoints": [[8, 0, 10]], "speed": 1.5},
+    "sitl": {"autopilot": "px4", "speedup": SPEEDUP, "boot": "fast", "ready_after": 0.5},
 }
 
 
