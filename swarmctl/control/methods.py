@@ -299,8 +299,9 @@ class MapfAssigned(FormationController):
             dt = 0.0 if self.t_prev is None else max(t - self.t_prev, 0.0)
         self.t_prev = t
         slots = self.formation.slots(leader)
-        if cfg.tracking is not None:  # separation judged where the agents will be (eq. T8)
-            repulsion = self._repulsion(self._ahead(x, measured, age))
+        vel = None if cfg.tracking is None else self._velocity_estimate(measured)
+        if vel is not None:  # separation judged where the agents will be (eq. T8)
+            repulsion = self._repulsion(self._ahead(x, vel, age))
         else:
             repulsion = self._repulsion(x)
         in_phase1 = self.phase == 1
@@ -319,7 +320,7 @@ class MapfAssigned(FormationController):
             axis=-2,
         )
         if cfg.tracking is not None:
-            v2 = self._track(x, targets, leader_velocity, leader_acceleration, measured, age, dt)
+            v2 = self._track(x, targets, leader_velocity, leader_acceleration, vel, age, dt)
             v2 = self._tracked(v2, repulsion)
             if f1 is None:
                 return v2
@@ -338,13 +339,13 @@ class MapfAssigned(FormationController):
         est = self.last_command * self.config.tracking.ratio
         return est if measured is None else np.where(np.isfinite(measured), measured, est)
 
-    def _ahead(self, x: Array, measured: Array | None, age: Array | None) -> Array:
+    def _ahead(self, x: Array, vel: Array, age: Array | None) -> Array:
         """Eq. T8: the positions the loop's response time ``L + τ`` (plus the positions'
         age) from now, where the inter-agent repulsion is evaluated, so that it acts
         before two lagging vehicles meet rather than when they already have."""
         g = self.config.tracking
         ahead = np.asarray(0.0 if age is None else age, dtype=float)[..., None] + g.lead
-        return x + self._velocity_estimate(measured) * ahead
+        return x + vel * ahead
 
     def _track(
         self,
@@ -352,14 +353,14 @@ class MapfAssigned(FormationController):
         targets: Array,
         leader_velocity: Array,
         leader_acceleration: Array | None,
-        measured: Array | None,
+        vel: Array,
         age: Array | None,
         dt: float,
     ) -> Array:
-        """The tracking part of eq. T7, ``sat_sync(k_p e) + k_i I + u_ff``, and eq. T6."""
+        """The tracking part of eq. T7, ``sat_sync(k_p e) + k_i I + u_ff``, and eq. T6;
+        ``vel``: the agents' velocities (:meth:`_velocity_estimate`, once per tick)."""
         g = self.config.tracking
         acc = np.zeros_like(leader_velocity) if leader_acceleration is None else leader_acceleration
-        vel = self._velocity_estimate(measured)
         # A command is held for a tick: on average it acts half a tick later (T2, T5).
         hold = 0.5 * dt
         w = prediction_weight(

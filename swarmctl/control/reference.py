@@ -109,7 +109,7 @@ class SmoothedTrajectory:
                 t_a *= a_peak / self.max_accel
                 continue
             want = window_for(a_peak, self.max_jerk)
-            j_peak = self._jerk(a, t_j)
+            j_peak = self._jerk(a)
             if t_j < want or j_peak > self.max_jerk * (1 + 1e-3):
                 t_j = max(want, t_j * j_peak / self.max_jerk if t_j > 0 else want)
                 continue
@@ -142,7 +142,7 @@ class SmoothedTrajectory:
         return t, pb, vb, ab
 
     @staticmethod
-    def _jerk(a: np.ndarray, t_j: float) -> float:
+    def _jerk(a: np.ndarray) -> float:
         if len(a) < 2:
             return 0.0
         return float(np.linalg.norm(np.diff(a, axis=0), axis=-1).max() / GRID)
