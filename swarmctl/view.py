@@ -41,7 +41,7 @@ def render(status: FlightStatus, events: list[Event]) -> Group:
         p = v.position or (None, None, None)
         style = "red" if v.state in ("lost", "taken-over") else ""
         table.add_row(
-            str(v.sysid),
+            str(v.id),
             v.autopilot,
             v.state if v.waiting is None else f"waiting: {v.waiting}",
             v.mode or "—",

@@ -21,7 +21,8 @@ class Event:
     kind: str
     message: str
     t: float | None = None  # vehicle seconds since control start (None before it)
-    sysid: int | None = None
+    #: The vehicle it concerns (a :data:`VehicleId`), if one.
+    sysid: int | str | None = None
     level: Level = "info"
     wall: float = field(default_factory=time.time)
     data: dict[str, Any] = field(default_factory=dict)
@@ -30,6 +31,17 @@ class Event:
         d = asdict(self)
         d.update(d.pop("data"))
         return d
+
+
+#: How the outputs (view, flight log, ``--json``, MQTT) name a vehicle: its system id
+#: when the flight has one MAVLink network, ``"net:sysid"`` when it has several (a
+#: system id is unique only within its network).
+VehicleId = int | str
+
+
+def vehicle_id(network: str | None, sysid: int) -> VehicleId:
+    """The name of vehicle ``sysid`` of ``network`` (None: the flight has one network)."""
+    return sysid if network is None else f"{network}:{sysid}"
 
 
 @dataclass
@@ -50,6 +62,13 @@ class VehicleStatus:
     error: float | None = None  # distance to its slot (m)
     #: Before arming: why it is not armable yet (its autopilot's reason); None when ready.
     waiting: str | None = None
+    #: Its MAVLink network's name when the flight has several (None: one network).
+    network: str | None = None
+
+    @property
+    def id(self) -> VehicleId:
+        """The vehicle's name in every output: ``sysid``, or ``"net:sysid"``."""
+        return vehicle_id(self.network, self.sysid)
 
 
 @dataclass

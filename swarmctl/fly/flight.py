@@ -37,9 +37,16 @@ from swarmctl.fly.errors import (
     PreflightFailed,
     WrongAutopilot,
 )
-from swarmctl.fly.events import Event, EventBus, FlightStatus, Level, VehicleStatus
+from swarmctl.fly.events import (
+    Event,
+    EventBus,
+    FlightStatus,
+    Level,
+    VehicleStatus,
+    vehicle_id,
+)
 from swarmctl.fly.formation_control import FormationControl
-from swarmctl.fly.plan import FlightPlan, build_plan, signing_key
+from swarmctl.fly.plan import FlightPlan, build_plan, signing_keys
 from swarmctl.fly.port import FlightPort, Interface
 from swarmctl.fly.preflight import preflight_problems
 from swarmctl.fly.recording import FlightRecorder
@@ -140,22 +147,33 @@ class Flight:
         self.use_sitl = use_sitl and mission.sitl is not None
         self.out_dir = out_dir
         self.bus = bus or EventBus()
-        self.link_urls = links or list(mission.vehicles.links)
+        #: The MAVLink networks (one unless ``vehicles.networks`` lists several); ``links``
+        #: (the command line's ``--link``) replaces the links of a single network.
+        self.networks = mission.vehicles.network_list()
+        if links:
+            if len(self.networks) > 1:
+                raise ValueError(
+                    "--link replaces the links of one network; the mission has several"
+                )
+            self.networks = [self.networks[0].model_copy(update={"links": list(links)})]
+        self.multi_network = len(self.networks) > 1
         self.n = mission.formation.build().n
         self.status = FlightStatus(mission.name)
         self.port = FlightPort(self)
         self.clock = VehicleClock()
         self.streamer = SetpointStreamer()
         self.connections: list[Connection] = []
+        #: The connections of each network, in network order.
+        self.network_connections: list[list[Connection]] = []
         self.vehicles: list[Vehicle] = []
         self.interfaces: list[Interface] = []
-        self.sitl: Any = None
+        #: The bundled stand-in: one ``Sitl`` per network, in this process.
+        self.sitls: list[Any] = []
         self.plan: FlightPlan | None = None
         #: (n, 2) where each vehicle stood at pre-flight, [north, east] in the shared frame.
         self.launch: np.ndarray | None = None
         self.control: FormationControl | None = None
         self.supervisor = Supervisor(self._policy())
-        self.tlog: Any = None
         self.recorder = FlightRecorder(mission, self.status, out_dir)
         self.t0 = 0.0
         self._abort = asyncio.Event()
@@ -202,7 +220,7 @@ class Flight:
 
     # --- events -------------------------------------------------------------------------
     def emit(
-        self, kind: str, message: str, sysid: int | None = None, level: Level = "info", **data
+        self, kind: str, message: str, sysid: int | str | None = None, level: Level = "info", **data
     ) -> Event:
         t = self.mission_time() if self.control is not None else None
         ev = Event(kind, message, t, sysid, level, data=data)
@@ -246,8 +264,8 @@ class Flight:
                 )
                 self.emit(
                     "statustext",
-                    f"vehicle {v.sysid}: {text}",
-                    v.sysid,
+                    f"vehicle {v.id}: {text}",
+                    v.id,
                     level,
                     severity=severity,
                     text=text,
@@ -339,40 +357,67 @@ class Flight:
         return total
 
     async def _open(self) -> None:
-        key = signing_key(self.mission, self.mission_path)
+        keys = signing_keys(self.mission, self.mission_path)
         for interface in self.interfaces:
             interface.start()
-        tlog = None
-        if self.out_dir is not None and self.mission.log.tlog:
-            from swarmctl.link.tlog import Tlog
+        first = 0
+        for net, key in zip(self.networks, keys, strict=True):
+            tlog = self._tlog(net.name)
+            conns: list[Connection] = []
+            if self.use_sitl:
+                conn = Connection(Endpoint("udpin", "127.0.0.1", 0), signing_key=key, tlog=tlog)
+                await conn.open()
+                conns.append(conn)
+                size = net.size if self.multi_network else self.n
+                # One network: the stand-in's ids are 1..n, whatever the mission expects
+                # (a test of a missing vehicle relies on it).
+                ids = net.sysids if self.multi_network else None
+                await self._start_sitl(conn.local_address[1], key, first, size, ids)
+                first += size
+            else:
+                for url in net.links:
+                    conn = Connection(Endpoint.parse(url), signing_key=key, tlog=tlog)
+                    await conn.open(must_connect=True)
+                    conns.append(conn)
+                    where = f"listening on {url}" if url.startswith("udpin") else url
+                    self.emit("link", where if not self.multi_network else f"{net.name}: {where}")
+            self.connections += conns
+            self.network_connections.append(conns)
 
-            self.out_dir.mkdir(parents=True, exist_ok=True)
-            tlog = self.tlog = self.recorder.tlog = Tlog(self.out_dir / "flight.tlog")
-        if self.use_sitl:
-            conn = Connection(Endpoint("udpin", "127.0.0.1", 0), signing_key=key, tlog=tlog)
-            await conn.open()
-            self.connections.append(conn)
-            await self._start_sitl(conn.local_address[1], key)
-            return
-        for url in self.link_urls:
-            conn = Connection(Endpoint.parse(url), signing_key=key, tlog=tlog)
-            await conn.open(must_connect=True)
-            self.connections.append(conn)
-            self.emit("link", f"listening on {url}" if url.startswith("udpin") else f"{url}")
+    def _tlog(self, network: str) -> Any:
+        """The tlog of one network (``flight.tlog``; ``flight-<net>.tlog`` with several)."""
+        if self.out_dir is None or not self.mission.log.tlog:
+            return None
+        from swarmctl.link.tlog import Tlog
 
-    async def _start_sitl(self, port: int, key: bytes | None) -> None:
-        """The bundled SITL in this process (imported only for a flight that uses it)."""
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        name = f"flight-{network}.tlog" if self.multi_network else "flight.tlog"
+        tlog = Tlog(self.out_dir / name)
+        self.recorder.tlogs.append(tlog)
+        return tlog
+
+    async def _start_sitl(
+        self, port: int, key: bytes | None, first: int, count: int, sysids: list[int] | None
+    ) -> None:
+        """The bundled SITL of one network (slots ``first`` .. ``first + count - 1``) in
+        this process; it is imported only for a flight that uses it."""
         from swarmctl.fly.sitl_launch import sitl_config
         from swarmctl_sitl.server import Sitl
 
-        cfg = sitl_config(self.mission, port)
+        cfg = sitl_config(self.mission, port, first, count, sysids)
         if key is not None:
             cfg.signing_key = key
-        self.sitl = Sitl(cfg)
-        await self.sitl.start()
+        sitl = Sitl(cfg)
+        self.sitls.append(sitl)
+        await sitl.start()
         self.emit(
             "sitl", f"bundled SITL: {cfg.count} {cfg.autopilot} vehicles, speedup {cfg.speedup:g}"
         )
+
+    @property
+    def sitl(self) -> Any:
+        """The bundled stand-in of the first network (None without one)."""
+        return self.sitls[0] if self.sitls else None
 
     async def _close(self, outcome: Outcome, landed: bool, ends: list[VehicleEnd]) -> None:
         if self._clock_task is not None:
@@ -385,64 +430,101 @@ class Flight:
         self.recorder.close(self._result(outcome, landed, ends).summary())
         for conn in self.connections:
             await conn.close()
-        if self.tlog is not None:
-            self.tlog.close()
-        if self.sitl is not None:
-            await self.sitl.stop()
+        for tlog in self.recorder.tlogs:
+            tlog.close()
+        for sitl in self.sitls:
+            await sitl.stop()
 
     # --- connect and identify -----------------------------------------------------------
     async def _connect(self) -> None:
+        """Wait for every network's vehicles; slots are filled network by network."""
         spec = self.mission.vehicles
         self._phase(Phase.CONNECT)
-        want = spec.sysids
         timeout = spec.connect_timeout
         loop = asyncio.get_running_loop()
         deadline = loop.time() + timeout
+        sizes = [net.size if self.multi_network else self.n for net in self.networks]
         while True:
-            seen = {}
-            for conn in self.connections:
-                for sysid, ch in conn.channels.items():
-                    seen.setdefault(sysid, ch)
-            if want is not None and all(s in seen for s in want):
-                channels = [seen[s] for s in want]
-                break
-            if want is None and len(seen) >= self.n:
-                channels = [seen[s] for s in sorted(seen)[: self.n]]
+            found = [
+                self._channels(conns, net.sysids, size)
+                for net, conns, size in zip(
+                    self.networks, self.network_connections, sizes, strict=True
+                )
+            ]
+            if all(channels is not None for channels, _seen in found):
                 break
             if loop.time() > deadline:
-                raise MissingVehicles(self._missing(seen, want, timeout))
+                raise MissingVehicles(self._missing(found, sizes, timeout))
             await asyncio.sleep(0.05)
-        self.vehicles = [Vehicle(ch, self.streamer) for ch in channels]
-        expect = spec.autopilot
-        for v in self.vehicles:
-            if expect != "auto" and v.dialect.name != expect:
-                raise WrongAutopilot(
-                    f"vehicle {v.sysid} is {v.dialect.name}, but vehicles.autopilot is {expect}"
-                )
+        self.vehicles = []
+        for net, (channels, _seen) in zip(self.networks, found, strict=True):
+            for ch in channels:
+                v = Vehicle(ch, self.streamer)
+                v.id = vehicle_id(net.name if self.multi_network else None, v.sysid)
+                self.vehicles.append(v)
+                expect = net.autopilot
+                if expect != "auto" and v.dialect.name != expect:
+                    field = (
+                        "vehicles.autopilot" if spec.networks is None else "its network's autopilot"
+                    )
+                    raise WrongAutopilot(
+                        f"vehicle {v.id} is {v.dialect.name}, but {field} is {expect}"
+                    )
         self.supervisor = Supervisor(self._policy())
         self._clock_task = asyncio.create_task(self._watch_clock(), name="vehicle-clock")
+        owner = [
+            net.name if self.multi_network else None
+            for net, (channels, _s) in zip(self.networks, found, strict=True)
+            for _ in channels
+        ]
         self.status.vehicles = [
-            VehicleStatus(v.sysid, k, v.dialect.name) for k, v in enumerate(self.vehicles)
+            VehicleStatus(v.sysid, k, v.dialect.name, network=owner[k])
+            for k, v in enumerate(self.vehicles)
         ]
         self.emit(
             "connected",
-            "vehicles " + ", ".join(f"{v.sysid} ({v.dialect.name})" for v in self.vehicles),
-            sysids=[v.sysid for v in self.vehicles],
+            "vehicles " + _vehicle_list(self.vehicles),
+            sysids=[v.id for v in self.vehicles],
         )
 
-    def _missing(self, seen: dict, want: list[int] | None, timeout: float) -> str:
-        links = ", ".join(str(c.endpoint) for c in self.connections)
-        heard = ", ".join(map(str, sorted(seen))) or "none"
+    @staticmethod
+    def _channels(
+        conns: list[Connection], want: list[int] | None, size: int
+    ) -> tuple[list | None, dict]:
+        """The channels of one network's expected vehicles once all are heard (else
+        None), and every vehicle heard on it so far."""
+        seen: dict[int, Any] = {}
+        for conn in conns:
+            for sysid, ch in conn.channels.items():
+                seen.setdefault(sysid, ch)
         if want is not None:
-            missing = ", ".join(str(s) for s in want if s not in seen)
-            return (
-                f"vehicle(s) {missing} not heard within {timeout:g} s on {links} "
-                f"(heard: {heard}); nothing was commanded"
-            )
-        return (
-            f"{len(seen)} of {self.n} vehicles heard within {timeout:g} s on {links} "
-            f"(heard: {heard}); nothing was commanded"
-        )
+            return ([seen[s] for s in want] if all(s in seen for s in want) else None), seen
+        return ([seen[s] for s in sorted(seen)[:size]] if len(seen) >= size else None), seen
+
+    def _missing(
+        self, found: list[tuple[list | None, dict]], sizes: list[int], timeout: float
+    ) -> str:
+        parts = []
+        for net, conns, (channels, seen), size in zip(
+            self.networks, self.network_connections, found, sizes, strict=True
+        ):
+            if channels is not None:
+                continue
+            links = ", ".join(str(c.endpoint) for c in conns)
+            heard = ", ".join(map(str, sorted(seen))) or "none"
+            where = f"network {net.name}: " if self.multi_network else ""
+            if net.sysids is not None:
+                missing = ", ".join(str(s) for s in net.sysids if s not in seen)
+                parts.append(
+                    f"{where}vehicle(s) {missing} not heard within {timeout:g} s on {links} "
+                    f"(heard: {heard})"
+                )
+            else:
+                parts.append(
+                    f"{where}{len(seen)} of {size} vehicles heard within {timeout:g} s on "
+                    f"{links} (heard: {heard})"
+                )
+        return "; ".join(parts) + "; nothing was commanded"
 
     def _policy(self) -> Policy:
         """The supervisor's policy for the vehicles known so far (and the plan, once made)."""
@@ -451,7 +533,7 @@ class Flight:
         plan = self.plan
         return Policy(
             failsafe=m.failsafe,
-            sysids=tuple(v.sysid for v in vs),
+            sysids=tuple(v.id for v in vs),
             velocity_mode=tuple(v.dialect.velocity_mode for v in vs),
             setpoint_timeout=np.array([v.dialect.setpoint_timeout for v in vs], dtype=float),
             altitudes=np.zeros(len(vs)) if plan is None else plan.altitudes,
@@ -492,10 +574,10 @@ class Flight:
             await self._into_arm_mode(mode_tried)
             self._show_waiting()
             if loop.time() > deadline:
-                problems = [(v.sysid, v.not_ready) for v in self.vehicles if not v.ready]
+                problems = [(v.id, v.not_ready) for v in self.vehicles if not v.ready]
                 if not self.clock.calibrated:
                     problems.append(
-                        (self.vehicles[0].sysid, "no position timestamps to learn its clock from")
+                        (self.vehicles[0].id, "no position timestamps to learn its clock from")
                     )
                 raise PreflightFailed(problems)
             await asyncio.sleep(0.05)
@@ -540,7 +622,7 @@ class Flight:
             if why != row.waiting:
                 row.waiting = why
                 if why is not None:
-                    self.emit("waiting", f"vehicle {v.sysid} waiting: {why}", v.sysid, reason=why)
+                    self.emit("waiting", f"vehicle {v.id} waiting: {why}", v.id, reason=why)
 
     async def _arm_all(self) -> None:
         """Arm every vehicle, or none: a refused arm is "not yet" until ready_timeout.
@@ -570,7 +652,7 @@ class Flight:
 
         refused = await asyncio.gather(*(one(k, v) for k, v in enumerate(self.vehicles)))
         problems = [
-            (v.sysid, f"arm refused: {why}")
+            (v.id, f"arm refused: {why}")
             for v, why in zip(self.vehicles, refused, strict=True)
             if why
         ]
@@ -580,14 +662,14 @@ class Flight:
         for v in armed:
             self.emit(
                 "disarm",
-                f"vehicle {v.sysid}: disarmed on the ground (no partial swarm)",
-                v.sysid,
+                f"vehicle {v.id}: disarmed on the ground (no partial swarm)",
+                v.id,
                 "warning",
             )
         results = await asyncio.gather(*(v.disarm() for v in armed), return_exceptions=True)
         for v, r in zip(armed, results, strict=True):
             if isinstance(r, BaseException):
-                problems.append((v.sysid, f"disarm failed: {r}; it is still armed"))
+                problems.append((v.id, f"disarm failed: {r}; it is still armed"))
         raise PreflightFailed(problems)
 
     def _log_header(self, frame: SharedFrame) -> dict[str, Any]:
@@ -596,7 +678,8 @@ class Flight:
             "mission": m.name,
             "method": m.method,
             "units": m.units,
-            "sysids": [v.sysid for v in self.vehicles],
+            "sysids": [v.id for v in self.vehicles],
+            "networks": self._network_rows(),
             "autopilots": [v.dialect.name for v in self.vehicles],
             "offsets": self.plan.setup.formation.offsets.tolist(),
             "tolerance": m.tolerance,
@@ -604,6 +687,14 @@ class Flight:
             "obstacles": [o.model_dump() for o in m.obstacles],
             "rate": m.flight.rate,
         }
+
+    def _network_rows(self) -> list[dict[str, Any]]:
+        """Each network's name and vehicles (in slot order), for the log header."""
+        rows = []
+        for net, conns in zip(self.networks, self.network_connections, strict=True):
+            mine = [v.id for v in self.vehicles if v.ch.connection in conns]
+            rows.append({"name": net.name, "vehicles": mine})
+        return rows
 
     def _velocity_loop(self) -> VelocityLoop:
         """The vehicles' velocity loop, for the tracking law: their autopilot's (the
@@ -631,18 +722,18 @@ class Flight:
         timeout = self.mission.flight.takeoff_timeout
         waves = takeoff_waves(self.launch, alts, self._column_radius)
         if len(waves) > 1:
-            order = "; then ".join(", ".join(str(self.vehicles[k].sysid) for k in w) for w in waves)
+            order = "; then ".join(", ".join(str(self.vehicles[k].id) for k in w) for w in waves)
             self.emit(
                 "takeoff-order",
                 f"launch spots closer than {self._column_radius:g} m: the higher layers climb "
                 f"first: {order}",
-                waves=[[self.vehicles[k].sysid for k in w] for w in waves],
+                waves=[[self.vehicles[k].id for k in w] for w in waves],
             )
 
         async def one(k: int, v: Vehicle) -> None:
             await v.takeoff(float(alts[k]), timeout)
             self.supervisor.set_state(k, VehicleState.AIRBORNE)
-            self.emit("airborne", f"vehicle {v.sysid} at {alts[k]:.1f} m", sysid=v.sysid)
+            self.emit("airborne", f"vehicle {v.id} at {alts[k]:.1f} m", sysid=v.id)
 
         for wave in waves:
             await _all(one(k, self.vehicles[k]) for k in wave)
@@ -838,7 +929,7 @@ class Flight:
                 if (k, j) in told or not clear:
                     continue
                 told.add((k, j))
-                sid, below = self.vehicles[k].sysid, self.vehicles[j].sysid
+                sid, below = self.vehicles[k].id, self.vehicles[j].id
                 self.emit(
                     "landing-order",
                     f"vehicle {sid} waits: vehicle {below} is below it",
@@ -849,7 +940,7 @@ class Flight:
                 with np.errstate(invalid="ignore"):
                     down = snap.relative_altitude <= AIRBORNE_ABOVE
                 for k, j in blocked.items():
-                    sid, below = self.vehicles[k].sysid, self.vehicles[j].sysid
+                    sid, below = self.vehicles[k].id, self.vehicles[j].id
                     why = (
                         "is down below it: landing would put it on top"
                         if down[j]
@@ -919,14 +1010,22 @@ class Flight:
             except Exception as exc:
                 self.emit(
                     "command-failed",
-                    f"vehicle {v.sysid}: {what} failed: {exc}",
-                    sysid=v.sysid,
+                    f"vehicle {v.id}: {what} failed: {exc}",
+                    sysid=v.id,
                     level="error",
                 )
                 return False
 
         results = await asyncio.gather(*(one(k) for k in ks))
         return dict(zip(ks, results, strict=True))
+
+
+def _vehicle_list(vehicles: list[Vehicle], most: int = 40) -> str:
+    """ "1 (px4), 2 (px4), …": every vehicle up to ``most``, then how many more."""
+    shown = ", ".join(f"{v.id} ({v.dialect.name})" for v in vehicles[:most])
+    if len(vehicles) > most:
+        shown += f" and {len(vehicles) - most} more"
+    return shown
 
 
 async def _all(coros) -> None:

@@ -177,7 +177,7 @@ def prepare_flight(mission: Mission, mission_path: str | Path) -> list[tuple[str
     problems = flight_problems(mission)
     base = Path(mission_path).parent
     try:
-        signing_key(mission, Path(mission_path))
+        signing_keys(mission, Path(mission_path))
     except PlanError as exc:
         problems.append((exc.field, exc.message))
     m = mission.mqtt
@@ -280,11 +280,18 @@ def _geofence(mission: Mission, frame: SharedFrame) -> Geofence | None:
     return Geofence(polygon, g.radius, g.min_altitude, g.max_altitude, g.lookahead)
 
 
-def signing_key(mission: Mission, mission_path: Path | None) -> bytes | None:
-    s = mission.vehicles.signing
-    if s is None:
-        return None
-    try:
-        return s.load_key(None if mission_path is None else mission_path.parent)
-    except ValueError as exc:
-        raise PlanError("vehicles.signing", str(exc)) from None
+def signing_keys(mission: Mission, mission_path: Path | None) -> list[bytes | None]:
+    """Each network's signing key (None: unsigned), in network order."""
+    v = mission.vehicles
+    base = None if mission_path is None else mission_path.parent
+    keys: list[bytes | None] = []
+    for j, net in enumerate(v.network_list()):
+        if net.signing is None:
+            keys.append(None)
+            continue
+        where = "vehicles.signing" if v.networks is None else f"vehicles.networks[{j}].signing"
+        try:
+            keys.append(net.signing.load_key(base))
+        except ValueError as exc:
+            raise PlanError(where, str(exc)) from None
+    return keys

@@ -60,10 +60,10 @@ class FlightPort:
         return self._flight.bus.history
 
     @property
-    def commanded(self) -> list[int]:
-        """System ids of the vehicles the controller flies now."""
+    def commanded(self) -> list[int | str]:
+        """The vehicles the controller flies now, by name (``sysid`` or ``"net:sysid"``)."""
         f = self._flight
-        return [f.vehicles[k].sysid for k in f.supervisor.commanded] if f.vehicles else []
+        return [f.vehicles[k].id for k in f.supervisor.commanded] if f.vehicles else []
 
     def subscribe(self, listener: Callable[[Event], None]) -> None:
         """``listener(event)`` for every event from now on (it must not block)."""

@@ -18,17 +18,17 @@ def preflight_problems(
     for k, v in enumerate(vehicles):
         tel = v.telemetry
         if fs.min_battery > 0 and tel.battery is not None and tel.battery < fs.min_battery:
-            problems.append((v.sysid, f"battery {tel.battery:g} % < {fs.min_battery:g} %"))
+            problems.append((v.id, f"battery {tel.battery:g} % < {fs.min_battery:g} %"))
         home_ned = frame.to_ned(*tel.home)
         if np.linalg.norm(ned[k, :2] - home_ned[:2]) > fs.max_home_distance:
-            problems.append((v.sysid, f"more than {fs.max_home_distance:g} m from its home"))
+            problems.append((v.id, f"more than {fs.max_home_distance:g} m from its home"))
         if tel.armed:
-            problems.append((v.sysid, "already armed (someone else is flying it?)"))
+            problems.append((v.id, "already armed (someone else is flying it?)"))
     if plan.geofence is not None:
         # On the ground only the horizontal limits apply (it is below min_altitude).
         flat = plan.geofence.violations(ned[:, :2], np.full(len(vehicles), np.nan))
         for k, breaches in enumerate(flat):
             for b in breaches:
                 if b.kind.horizontal:
-                    problems.append((vehicles[k].sysid, f"starts {b}"))
+                    problems.append((vehicles[k].id, f"starts {b}"))
     return problems

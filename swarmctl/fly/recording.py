@@ -26,15 +26,14 @@ QUALITY_WINDOW = 1.0
 
 
 class FlightRecorder:
-    """The flight's status rows, its ``flight.jsonl`` and the ``flight.tlog`` flushes."""
+    """The flight's status rows, its ``flight.jsonl`` and the tlog flushes (``flight.tlog``,
+    or one ``flight-<network>.tlog`` per MAVLink network)."""
 
-    def __init__(
-        self, mission: Mission, status: FlightStatus, out_dir: Path | None, tlog: Any = None
-    ) -> None:
+    def __init__(self, mission: Mission, status: FlightStatus, out_dir: Path | None) -> None:
         self.mission = mission
         self.status = status
         self.out_dir = out_dir
-        self.tlog = tlog
+        self.tlogs: list[Any] = []
         self.log: Any = None
         self.ticks = 0
         #: Wall seconds between rebuilds of the per-vehicle status (view: 4 Hz, MQTT).
@@ -131,8 +130,8 @@ class FlightRecorder:
                 latency_ms=latency,
                 modes=[veh.mode for veh in vehicles],
             )
-        if self.tlog is not None:
-            self.tlog.flush()
+        for tlog in self.tlogs:
+            tlog.flush()
 
     # --- the status ---------------------------------------------------------------------
     def vehicle_rows(

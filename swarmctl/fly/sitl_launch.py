@@ -7,6 +7,8 @@ shared frame's origin, so the mission's coordinates are the SITL's.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from swarmctl.mission.schema import Mission
@@ -16,19 +18,38 @@ from swarmctl_sitl.config import SitlConfig
 from swarmctl_sitl.fleet import Dynamics
 
 
-def sitl_config(mission: Mission, port: int) -> SitlConfig:
-    """A SITL whose vehicles all send to 127.0.0.1:``port`` from one socket."""
+def sitl_config(
+    mission: Mission,
+    port: int,
+    first: int = 0,
+    count: int | None = None,
+    sysids: list[int] | None = None,
+) -> SitlConfig:
+    """A SITL whose vehicles all send to 127.0.0.1:``port`` from one socket.
+
+    With several MAVLink networks each has its own SITL: the one of slots ``first`` ..
+    ``first + count - 1``, its vehicles numbered ``sysids`` (default 1 ..), standing at
+    those slots' starts.
+    """
     s = mission.sitl
     assert s is not None
-    n = mission.formation.build().n
+    total = mission.formation.build().n
+    n = total - first if count is None else count
     offsets = None
     st = mission.start
     if st is not None and st.positions:
         offsets = [(float(p[0]), float(p[1])) for p in st.positions]
     elif st is not None and st.box is not None:
         box = StartBox(np.array(st.box.lower), np.array(st.box.upper), st.min_separation)
-        starts = random_starts(box, 1, n, np.random.default_rng(mission.sim.seed))[0]
+        starts = random_starts(box, 1, total, np.random.default_rng(mission.sim.seed))[0]
         offsets = [(float(p[0]), float(p[1])) for p in starts]
+    if offsets is None and n != total:
+        # Several networks share one grid of homes (each its own part), as one would
+        # lay out a swarm whose radios differ.
+        side = math.ceil(math.sqrt(total))
+        offsets = [((k // side) * s.spacing, (k % side) * s.spacing) for k in range(total)]
+    if offsets is not None:
+        offsets = offsets[first : first + n]
     pl = mission.plant
     # The stand-in's plant is horizontal (its vertical is the autopilot's own loop): a 3D
     # mission's plant gives it its [north, east] part.
@@ -44,6 +65,7 @@ def sitl_config(mission: Mission, port: int) -> SitlConfig:
         home=tuple(s.home),
         spacing=s.spacing,
         home_offsets=offsets,
+        sysids=None if sysids is None else list(sysids),
         speedup=s.speedup,
         boot=s.boot,
         ready_after=s.ready_after if s.boot == "fast" else None,

@@ -63,7 +63,7 @@ class Notice:
     kind: str
     message: str
     level: Level = "info"
-    sysid: int | None = None
+    sysid: int | str | None = None  # the vehicle's name (Policy.sysids)
     data: dict[str, Any] = field(default_factory=dict)
 
 
@@ -109,7 +109,9 @@ class Policy:
     """What the mission says the supervisor should do, and what each vehicle tolerates."""
 
     failsafe: FailsafeSpec
-    sysids: tuple[int, ...]
+    #: Each vehicle's name in notices and reports: its system id, or "net:sysid" when the
+    #: flight spans several MAVLink networks.
+    sysids: tuple[int | str, ...]
     #: Per vehicle: the mode that follows our setpoints, and how long it does so without one.
     velocity_mode: tuple[str, ...]
     setpoint_timeout: np.ndarray  # (n,) vehicle seconds
@@ -721,7 +723,7 @@ def to_bring_down(states: Sequence[VehicleState], armed: np.ndarray) -> list[int
 class VehicleEnd:
     """One vehicle at the end of a flight: the bridge's state and the telemetry's truth."""
 
-    sysid: int
+    sysid: int | str  # its name: the system id, or "net:sysid"
     state: VehicleState
     landed: bool  # on the ground and disarmed
     #: "on the ground", "in the air", "armed on the ground" or "unknown" (not heard).
@@ -743,7 +745,7 @@ class VehicleEnd:
 
 
 def end_report(
-    sysids: Sequence[int],
+    sysids: Sequence[int | str],
     states: Sequence[VehicleState],
     ever_armed: np.ndarray,
     armed: np.ndarray,

@@ -36,6 +36,9 @@ class Vehicle:
         if channel.heartbeat is None:
             raise ValueError("a vehicle is known only after its first HEARTBEAT")
         self.ch = channel
+        #: How every output names it: its system id, or ``"net:sysid"`` (set by a flight
+        #: over several MAVLink networks, where a system id is unique only per network).
+        self.id: int | str = channel.sysid
         self.dialect: Dialect = dialect_for(channel.heartbeat)
         self.telemetry: Telemetry = channel.telemetry
         self.telemetry.set_mode_names(self.dialect.mode_name)

@@ -62,8 +62,70 @@ class SigningSpec(Section):
         return key
 
 
+def _check_links(links: list[str]) -> list[str]:
+    from swarmctl.link.endpoint import Endpoint
+
+    for text in links:
+        Endpoint.parse(text)  # EndpointError is a ValueError: named by pydantic
+    return links
+
+
+def _check_unique(sysids: list[int] | None) -> list[int] | None:
+    if sysids is not None and len(set(sysids)) != len(sysids):
+        raise ValueError("a system id is listed twice")
+    return sysids
+
+
+#: A network's name: part of every vehicle's name (``"net:sysid"``) and of MQTT topics.
+NetworkName = Annotated[str, Field(pattern=r"^[A-Za-z0-9_-]{1,16}$")]
+
+
+class NetworkSpec(Section):
+    """One MAVLink network: its own links and its own system-id space (1..254).
+
+    A system id is one byte, so one network holds at most 254 vehicles; a larger swarm
+    flies on several networks (radios, routers), each with its own ids and key.
+    """
+
+    #: Its name in the vehicles' names (``"a:7"``); default: its position, 1-based.
+    name: NetworkName | None = None
+    #: Connection strings: udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, serial:DEVICE:BAUD.
+    links: Annotated[list[str], Field(min_length=1)] = ["udpin:0.0.0.0:14550"]
+    #: The expected system ids, in slot order; default: the first ``count`` to appear.
+    sysids: list[SysId] | None = None
+    #: How many vehicles to wait for when ``sysids`` is not given (default: one per slot).
+    count: Annotated[int, Field(ge=1, le=254)] | None = None
+    #: "auto" takes each vehicle's dialect from its HEARTBEAT; otherwise a mismatch is an error.
+    autopilot: Literal["auto", "px4", "ardupilot"] = "auto"
+    signing: SigningSpec | None = None
+
+    @field_validator("links")
+    @classmethod
+    def _links_parse(cls, links: list[str]) -> list[str]:
+        return _check_links(links)
+
+    @field_validator("sysids")
+    @classmethod
+    def _unique(cls, sysids: list[int] | None) -> list[int] | None:
+        return _check_unique(sysids)
+
+    @property
+    def size(self) -> int | None:
+        """How many vehicles it holds, if the mission says (sysids or count)."""
+        return len(self.sysids) if self.sysids is not None else self.count
+
+
+#: The fields of one network that the single-network form gives at the top of ``vehicles``.
+NETWORK_FIELDS = ("links", "sysids", "count", "autopilot", "signing")
+
+
 class VehiclesSpec(Section):
-    """Where the vehicles are and who they are."""
+    """Where the vehicles are and who they are.
+
+    One network (the common case) is given by ``links``, ``sysids``/``count``,
+    ``autopilot`` and ``signing`` here; several by ``networks``, a list of those
+    (slots are filled network by network, in order).
+    """
 
     #: Connection strings: udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, serial:DEVICE:BAUD.
     links: Annotated[list[str], Field(min_length=1)] = ["udpin:0.0.0.0:14550"]
@@ -74,6 +136,8 @@ class VehiclesSpec(Section):
     #: "auto" takes each vehicle's dialect from its HEARTBEAT; otherwise a mismatch is an error.
     autopilot: Literal["auto", "px4", "ardupilot"] = "auto"
     signing: SigningSpec | None = None
+    #: Several MAVLink networks, each with its own links, ids, autopilot and key.
+    networks: Annotated[list[NetworkSpec], Field(min_length=1)] | None = None
     connect_timeout: PositiveFloat = 30.0
     #: How long pre-flight waits for every vehicle to be ready (GPS, home, pre-arm checks).
     ready_timeout: PositiveFloat = 90.0
@@ -81,18 +145,43 @@ class VehiclesSpec(Section):
     @field_validator("links")
     @classmethod
     def _links_parse(cls, links: list[str]) -> list[str]:
-        from swarmctl.link.endpoint import Endpoint
-
-        for text in links:
-            Endpoint.parse(text)  # EndpointError is a ValueError: named by pydantic
-        return links
+        return _check_links(links)
 
     @field_validator("sysids")
     @classmethod
     def _unique(cls, sysids: list[int] | None) -> list[int] | None:
-        if sysids is not None and len(set(sysids)) != len(sysids):
-            raise ValueError("a system id is listed twice")
-        return sysids
+        return _check_unique(sysids)
+
+    @model_validator(mode="after")
+    def _one_form(self) -> VehiclesSpec:
+        if self.networks is None:
+            return self
+        given = [f for f in NETWORK_FIELDS if f in self.model_fields_set]
+        if given:
+            raise ValueError(
+                f"give either 'networks' or {', '.join(repr(f) for f in given)} "
+                "(a network's links, ids, autopilot and signing go in its entry)"
+            )
+        names = [net.name or str(k + 1) for k, net in enumerate(self.networks)]
+        twice = sorted({x for x in names if names.count(x) > 1})
+        if twice:
+            raise ValueError(f"network name(s) {', '.join(twice)} used twice")
+        return self
+
+    def network_list(self) -> list[NetworkSpec]:
+        """The networks, each named (the single-network form is one network named "1")."""
+        if self.networks is None:
+            one = {f: getattr(self, f) for f in NETWORK_FIELDS}
+            return [NetworkSpec(name="1", **one)]
+        return [
+            net if net.name else net.model_copy(update={"name": str(k + 1)})
+            for k, net in enumerate(self.networks)
+        ]
+
+    @property
+    def multi(self) -> bool:
+        """Whether there is more than one network (vehicles are then named ``net:sysid``)."""
+        return self.networks is not None and len(self.networks) > 1
 
 
 class FlightSpec(Section):

@@ -381,16 +381,40 @@ def flight_errors(mission: Mission, formation: Formation) -> list[tuple[str, str
     errors: list[tuple[str, str]] = []
     n = formation.n
     v = mission.vehicles
-    if v.sysids is not None and len(v.sysids) != n:
-        errors.append(("vehicles.sysids", f"{len(v.sysids)} system ids for {n} slots"))
-    if v.count is not None and v.count != n:
-        errors.append(("vehicles.count", f"{v.count} vehicles for {n} slots"))
+    if v.networks is None:
+        if v.sysids is not None and len(v.sysids) != n:
+            errors.append(("vehicles.sysids", f"{len(v.sysids)} system ids for {n} slots"))
+        if v.count is not None and v.count != n:
+            errors.append(("vehicles.count", f"{v.count} vehicles for {n} slots"))
+    else:
+        errors += network_errors(v.networks, n)
     if mission.flight.geodetic_waypoints is not None and mission.leader.waypoints is not None:
         errors.append(
             ("flight.geodetic_waypoints", "give either these or leader.waypoints, not both")
         )
     if mission.flight.geodetic_waypoints is not None and mission.leader.speed is None:
         errors.append(("leader.speed", "geodetic waypoints need a speed"))
+    return errors
+
+
+def network_errors(networks: list, n: int) -> list[tuple[str, str]]:
+    """Several networks: each says how many vehicles it holds, and they fill the slots."""
+    if len(networks) == 1:
+        size = networks[0].size
+        if size is not None and size != n:
+            return [("vehicles.networks[0]", f"{size} vehicles for {n} slots")]
+        return []
+    errors = []
+    for j, net in enumerate(networks):
+        if net.size is None:
+            errors.append(
+                (f"vehicles.networks[{j}]", "give 'sysids' or 'count' (there are several networks)")
+            )
+    if not errors:
+        total = sum(net.size for net in networks)
+        if total != n:
+            sizes = " + ".join(str(net.size) for net in networks)
+            errors.append(("vehicles.networks", f"{sizes} = {total} vehicles for {n} slots"))
     return errors
 
 
