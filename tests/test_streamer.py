@@ -2,19 +2,46 @@
 
 from __future__ import annotations
 
+from pymavlink.dialects.v20 import ardupilotmega as M
+
 from swarmctl.link.streamer import SetpointStreamer
 
 
+class FakeConnection:
+    """Records the velocity of each frame the streamer sends (decoded by pymavlink)."""
+
+    def __init__(self) -> None:
+        self.codec = M.MAVLink(None, 255, 190)
+        self.parser = M.MAVLink(None, 0, 0)
+        self.velocities: list[tuple] = []
+
+    def send_frames(self, frames, addresses) -> None:
+        for buf in frames:
+            m = self.parser.decode(bytearray(buf))
+            self.velocities.append((m.vx, m.vy, m.vz))
+
+
+class FakeChannel:
+    def __init__(self, connection: FakeConnection) -> None:
+        self.connection = connection
+        self.conflict = None
+        self.address = ("127.0.0.1", 1)
+
+
 class FakeVehicle:
+    sysid = 1
+    setpoint_time_ms = 0
+
     def __init__(self) -> None:
         self.velocity = (0.0, 0.0, 0.0)
         self.velocity_set_at = 0.0
         self.setpoint_sent_at = 0.0
         self.sent: list[tuple[float, tuple]] = []
         self.now = 0.0
+        self.ch = FakeChannel(FakeConnection())
 
-    def send_setpoint(self) -> None:
-        self.setpoint_sent_at = self.now
+    def note_sent(self, now: float) -> None:
+        self.setpoint_sent_at = now
         self.sent.append((self.now, self.velocity))
 
 
@@ -30,6 +57,8 @@ def test_a_velocity_not_renewed_is_replaced_by_zero() -> None:
     assert v.sent[-1][1] == (0.0, 0.0, 0.0)
     assert s.zeroed == 1
     assert all(vel == (3.0, 0.0, 0.0) for t, vel in v.sent if t <= 0.5)
+    # What went out on the link is what was recorded as sent.
+    assert v.ch.connection.velocities == [vel for _t, vel in v.sent]
 
 
 def test_re_sends_only_what_the_controller_did_not_send_and_scales_with_speedup() -> None:

@@ -76,6 +76,7 @@ from swarmctl.link.endpoint import Endpoint
 from swarmctl.link.errors import CommandRejected, ModeTimeout
 from swarmctl.link.frames import SharedFrame
 from swarmctl.link.streamer import SetpointStreamer
+from swarmctl.link.telemetry import USED_MESSAGES
 from swarmctl.link.vehicle import Vehicle
 from swarmctl.mission.schema import Mission
 
@@ -161,7 +162,9 @@ class Flight:
         self.status = FlightStatus(mission.name)
         self.port = FlightPort(self)
         self.clock = VehicleClock()
-        self.streamer = SetpointStreamer()
+        # Re-sends at the control rate (at least 5 Hz, at most MAVSDK's 20 Hz): a faster
+        # stream than the control would send every setpoint twice.
+        self.streamer = SetpointStreamer(period=min(0.2, max(0.05, 1.0 / mission.flight.rate)))
         self.connections: list[Connection] = []
         #: The connections of each network, in network order.
         self.network_connections: list[list[Connection]] = []
@@ -365,7 +368,7 @@ class Flight:
             tlog = self._tlog(net.name)
             conns: list[Connection] = []
             if self.use_sitl:
-                conn = Connection(Endpoint("udpin", "127.0.0.1", 0), signing_key=key, tlog=tlog)
+                conn = self._connection(Endpoint("udpin", "127.0.0.1", 0), key, tlog)
                 await conn.open()
                 conns.append(conn)
                 size = net.size if self.multi_network else self.n
@@ -376,13 +379,21 @@ class Flight:
                 first += size
             else:
                 for url in net.links:
-                    conn = Connection(Endpoint.parse(url), signing_key=key, tlog=tlog)
+                    conn = self._connection(Endpoint.parse(url), key, tlog)
                     await conn.open(must_connect=True)
                     conns.append(conn)
                     where = f"listening on {url}" if url.startswith("udpin") else url
                     self.emit("link", where if not self.multi_network else f"{net.name}: {where}")
             self.connections += conns
             self.network_connections.append(conns)
+
+    @staticmethod
+    def _connection(endpoint: Endpoint, key: bytes | None, tlog: Any) -> Connection:
+        """A connection on the bridge's hot path: frames of ids the bridge does not read
+        are dropped by their header, positions skip pymavlink (docs/link.md)."""
+        return Connection(
+            endpoint, signing_key=key, tlog=tlog, accept=USED_MESSAGES, fast_positions=True
+        )
 
     def _tlog(self, network: str) -> Any:
         """The tlog of one network (``flight.tlog``; ``flight-<net>.tlog`` with several)."""
@@ -781,9 +792,8 @@ class Flight:
         d = self.supervisor.decide(snap)
         for k in d.retired:
             self.streamer.remove(self.vehicles[k])
-        for j, k in enumerate(d.targets):
-            n, e, down = d.velocity[j]
-            self.vehicles[k].send_velocity(n, e, down)
+        if len(d.targets):
+            self.streamer.send_many([self.vehicles[k] for k in d.targets], d.velocity)
         sent = time.monotonic() if len(d.targets) else None
         self._report(d.notices)
         if d.phase is not None:

@@ -9,12 +9,15 @@ from typing import TYPE_CHECKING
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from swarmctl.link import codec
 from swarmctl.link.telemetry import Telemetry
 
 if TYPE_CHECKING:
     from swarmctl.link.connection import Address, Connection
 
 Predicate = Callable[[mavlink.MAVLink_message], bool]
+POSITION = "GLOBAL_POSITION_INT"
+POSITION_ID = mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT
 
 
 class Channel:
@@ -40,6 +43,9 @@ class Channel:
         self.latest[kind] = m
         self.telemetry.update(m, time.monotonic())
         self.counts[kind] = self.counts.get(kind, 0) + 1
+        self._notify(kind, m)
+
+    def _notify(self, kind: str, m: mavlink.MAVLink_message) -> None:
         for entry in list(self._waiters):
             want, pred, fut = entry
             if want == kind and not fut.done() and pred(m):
@@ -48,6 +54,24 @@ class Channel:
         for want, queue in self._streams:
             if want == kind:
                 queue.put_nowait(m)
+
+    def deliver_position(self, fields: tuple, frame: bytes) -> None:
+        """A GLOBAL_POSITION_INT from the fast path: its fields (``fastpath.unpack_position``)
+        go straight into the telemetry; a pymavlink message is built only for a waiter or
+        a stream that asked for positions (and kept as ``latest``, as :meth:`deliver`)."""
+        self.telemetry.position_fields(fields, time.monotonic())
+        self.counts[POSITION] = self.counts.get(POSITION, 0) + 1
+        if self._position_wanted():  # the rare path: a full pymavlink decode
+            m = self.connection.parser.decode(bytearray(frame))
+            if self.connection.signing_key is not None:
+                codec.mark_signed(m, frame)
+            self.latest[POSITION] = m
+            self._notify(POSITION, m)
+
+    def _position_wanted(self) -> bool:
+        return any(w[0] == POSITION for w in self._waiters) or any(
+            q[0] == POSITION for q in self._streams
+        )
 
     def check(self) -> None:
         """Raise if this system id turned out to be shared by two vehicles."""

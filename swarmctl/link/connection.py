@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from swarmctl.link import codec
+from swarmctl.link import codec, fastpath
 from swarmctl.link.channel import Channel
 from swarmctl.link.endpoint import Endpoint
 from swarmctl.link.errors import DuplicateSystemId, LinkOpenError
@@ -78,6 +78,9 @@ class Counters:
     #: correctly signed but not newer than its stream's last frame (a replay), or a
     #: new stream more than a minute older than our clock.
     replayed: int = 0
+    #: Frames of message ids the bridge does not use, dropped by their header before any
+    #: decoding (only with ``Connection(accept=...)``).
+    unused: int = 0
     #: TCP/serial: times the stream came back after it was lost.
     reconnects: int = 0
     #: TCP/serial: frames not sent because the stream was down or its backlog full.
@@ -101,6 +104,14 @@ class Connection(asyncio.DatagramProtocol):
 
     With a ``tlog``, every well-formed frame received (signing accepted, our own echo
     excepted) and every frame sent is logged; the caller flushes the log.
+
+    The bridge's hot path (``accept``, ``fast_positions``): with ``accept`` (message ids),
+    a frame of any other id is dropped by its header (counted ``unused``) before any
+    decoding, provided the frame is whole and delimited (the next byte starts a frame or
+    the datagram ends), so garbage still resynchronises byte by byte. With
+    ``fast_positions`` a GLOBAL_POSITION_INT is checked (CRC, then signature) and
+    unpacked by :mod:`swarmctl.link.fastpath` straight into the vehicle's telemetry,
+    with no pymavlink object (one is built only while someone waits for one).
     """
 
     def __init__(
@@ -109,8 +120,12 @@ class Connection(asyncio.DatagramProtocol):
         signing_key: bytes | None = None,
         heartbeat_period: float = 1.0,
         tlog: Tlog | None = None,
+        accept: frozenset[int] | None = None,
+        fast_positions: bool = False,
     ):
         self.endpoint = endpoint
+        self.accept = accept
+        self.fast_positions = fast_positions
         self.signing_key = signing_key
         self.heartbeat_period = heartbeat_period
         self.tlog = tlog
@@ -218,6 +233,22 @@ class Connection(asyncio.DatagramProtocol):
         pass
 
     def datagram_received(self, data: bytes, addr: Address) -> None:
+        if (
+            self.fast_positions
+            and data[:1] == b"\xfd"
+            and data[7:10] == _POSITION_ID
+            and len(data) == codec.frame_length(data, 0)
+            and fastpath.position_crc_ok(data)
+        ):
+            # The commonest datagram by far (PX4 sends each message in its own): one
+            # whole position frame, straight to its vehicle. (A bad CRC takes the
+            # general path: resynchronised byte by byte, a frame inside is not lost.)
+            self._one_position(data, addr)
+            return
+        if self.accept is not None:
+            data = self._drop_unused(data)
+            if not data:
+                return
         frames, _used, _junk, garbage = codec.split(data, self._decode, unknown_ids=True)
         c = self.counters
         c.garbage += garbage
@@ -229,19 +260,80 @@ class Connection(asyncio.DatagramProtocol):
             if self.signing_key is not None and not self._accept(frame, m):
                 continue
             c.received += 1
+            if m is POSITION:
+                if tlog is not None:
+                    tlog.write(frame, when)
+                self._route_position(frame, addr)
+                continue
             if tlog is not None and not _is_own(m):
                 tlog.write(frame, when)
             self._route(m, addr)
 
-    def _decode(self, frame: bytes) -> mavlink.MAVLink_message:
-        """The message of one frame (CRC, payload; no signing); raises if it is none."""
+    def _drop_unused(self, data: bytes) -> bytes:
+        """``data`` without its whole, delimited frames of ids not in ``accept`` (counted).
+
+        A datagram usually holds one frame: that case costs a header read. Bytes that are
+        not such a frame are left for :func:`codec.split` (garbage, a truncated frame).
+        """
+        accept, n = self.accept, len(data)
+        if n < 10:
+            return data
+        keep: list[bytes] | None = None
+        i = start = 0
+        while i + 10 <= n and data[i] in (codec.STX_V2, codec.STX_V1):
+            length = codec.frame_length(data, i)
+            end = i + length
+            if length < 0 or end > n or (end < n and data[end] not in (codec.STX_V2, codec.STX_V1)):
+                break
+            if codec.message_id(data, i) not in accept:
+                self.counters.unused += 1
+                if keep is None:
+                    keep = []
+                keep.append(data[start:i])
+                start = end
+            i = end
+        if keep is None:
+            return data
+        keep.append(data[start:])
+        return b"".join(keep)
+
+    def _decode(self, frame: bytes) -> mavlink.MAVLink_message | object | None:
+        """The message of one frame (CRC, payload; no signing); raises if it is none.
+
+        With ``fast_positions`` a GLOBAL_POSITION_INT is only CRC-checked here (POSITION,
+        or None when its CRC fails): it is unpacked once accepted.
+        """
+        if self.fast_positions and frame[0] == codec.STX_V2 and frame[7:10] == _POSITION_ID:
+            return POSITION if fastpath.position_crc_ok(frame) else None
         return self.parser.decode(bytearray(frame))
+
+    def _one_position(self, frame: bytes, addr: Address) -> None:
+        """A datagram that is one GLOBAL_POSITION_INT frame with a good CRC: what
+        :func:`codec.split` and the loop of :meth:`datagram_received` would do with it,
+        without them (signature, counters, tlog, the vehicle's telemetry)."""
+        c = self.counters
+        if self.signing_key is not None and not self._accept(frame, POSITION):
+            return
+        c.received += 1
+        if self.tlog is not None:
+            self.tlog.write(frame, time.time())
+        self._route_position(frame, addr)
+
+    def _route_position(self, frame: bytes, addr: Address) -> None:
+        """A CRC- and signature-checked GLOBAL_POSITION_INT into its vehicle's telemetry."""
+        sysid, compid = frame[5], frame[6]
+        if sysid == GCS_SYSID and compid == GCS_COMPID:
+            return  # our own echo
+        ch = self.channels.get(sysid)
+        if ch is not None and addr == ch.address:
+            ch.deliver_position(fastpath.unpack_position(frame), frame)
 
     def _accept(self, frame: bytes, m: mavlink.MAVLink_message) -> bool:
         """Whether a frame's signature and timestamp are good; counts the refused."""
         why = codec.verify(frame, self.signing_key, self.signing_state)
         if why is None:
-            codec.mark_signed(m, frame)
+            if m is not POSITION:
+                codec.mark_signed(m, frame)
             return True
         c = self.counters
         c.rejected_signature += 1
@@ -260,9 +352,20 @@ class Connection(asyncio.DatagramProtocol):
         tlog = self.tlog
         when = time.time()
         for frame, m in frames:
+            if self.accept is not None and codec.message_id(frame, 0) not in self.accept:
+                c.unused += 1
+                continue
             if self.signing_key is not None and not self._accept(frame, m):
                 continue
             c.received += 1
+            if m is POSITION:
+                if frame[5] == GCS_SYSID and frame[6] == GCS_COMPID:
+                    continue
+                if tlog is not None:
+                    tlog.write(frame, when)
+                self._check_sequence(frame, when)
+                self._route_position(frame, addr)
+                continue
             if _is_own(m):
                 continue
             if tlog is not None:
@@ -373,6 +476,51 @@ class Connection(asyncio.DatagramProtocol):
                 self.transport.sendto(buf, addr)
         self.counters.sent += 1
 
+    def send_frames(self, frames: list[bytes], addresses: list[Address]) -> None:
+        """Frames already packed with this connection's :attr:`codec` (its sequence
+        numbers and signing), frame i to the vehicle at ``addresses[i]``: a tick's
+        setpoints, encoded for all vehicles at once by
+        :func:`fastpath.encode_velocity_setpoints_from`.
+
+        Frames to one address (vehicles behind one port: a shared stand-in socket, a
+        router, a radio) go out together in datagrams of at most :data:`DATAGRAM_MAX`
+        bytes: MAVLink over UDP is parsed as a byte stream by PX4, ArduPilot and
+        MAVLink routers, and it saves a system call per vehicle.
+        """
+        tlog = self.tlog
+        if self.stream is not None:
+            for buf in frames:
+                if self.stream.connected and self.stream.write(buf):
+                    self.counters.sent += 1
+                    if tlog is not None:
+                        tlog.write(buf)
+                else:
+                    self.counters.unsent += 1
+            return
+        if self.transport is None:
+            return
+        if tlog is not None:
+            for buf in frames:
+                tlog.write(buf)
+        if self.endpoint.kind == "udpout":
+            addresses = [None] * len(frames)
+        if len(frames) == 1:
+            self._sendto(frames[0], addresses[0])
+        else:
+            pending: dict[Address | None, list[bytes]] = {}
+            for buf, addr in zip(frames, addresses, strict=True):
+                pending.setdefault(addr, []).append(buf)
+            for addr, bufs in pending.items():
+                for datagram in _datagrams(bufs):
+                    self._sendto(datagram, addr)
+        self.counters.sent += len(frames)
+
+    def _sendto(self, datagram: bytes, addr: Address | None) -> None:
+        if addr is None:
+            self.transport.sendto(datagram)
+        else:
+            self.transport.sendto(datagram, addr)
+
     def _send_stream(self, msg: mavlink.MAVLink_message) -> None:
         if not self.stream.connected:
             self.counters.unsent += 1
@@ -392,6 +540,33 @@ class Connection(asyncio.DatagramProtocol):
         while True:
             self.send(hb)
             await asyncio.sleep(self.heartbeat_period)
+
+
+#: What :meth:`Connection._decode` returns for a position frame left to the fast path.
+POSITION = object()
+_POSITION_ID = fastpath.POSITION_ID.to_bytes(3, "little")
+#: Largest datagram of coalesced frames (below the 1500-byte Ethernet MTU, as PX4's
+#: MAVLink UDP batching).
+DATAGRAM_MAX = 1400
+
+
+def _datagrams(frames: list[bytes]) -> list[bytes]:
+    """Whole frames joined into datagrams of at most DATAGRAM_MAX bytes (one frame each
+    when it alone is longer)."""
+    if len(frames) == 1:
+        return frames
+    out: list[bytes] = []
+    cur: list[bytes] = []
+    size = 0
+    for buf in frames:
+        if cur and size + len(buf) > DATAGRAM_MAX:
+            out.append(b"".join(cur))
+            cur, size = [], 0
+        cur.append(buf)
+        size += len(buf)
+    if cur:
+        out.append(b"".join(cur))
+    return out
 
 
 def _is_own(m: mavlink.MAVLink_message) -> bool:

@@ -83,6 +83,22 @@ class Telemetry:
         if convert is not None:
             convert(self, m, wall)
 
+    def position_fields(self, fields: tuple, wall: float) -> None:
+        """A GLOBAL_POSITION_INT as raw fields (time_boot_ms, lat, lon, alt, relative_alt,
+        vx, vy, vz, hdg: ``fastpath.unpack_position``), folded in as :meth:`update` would."""
+        ms, lat, lon, alt, rel, vx, vy, vz, _hdg = fields
+        self.position_at = wall
+        self.positions += 1
+        self.boot_time = ms / 1000.0
+        if lat == 0 and lon == 0:  # ArduCopter before its first fix
+            self.geodetic = None
+            self.relative_altitude = None
+            self.velocity = None
+            return
+        self.geodetic = (lat / 1e7, lon / 1e7, alt / 1000.0)
+        self.relative_altitude = rel / 1000.0
+        self.velocity = (vx / 100.0, vy / 100.0, vz / 100.0)
+
     def set_mode_names(self, mode_names: Callable[[int], str]) -> None:
         self.mode_names = mode_names
         self.mode = mode_names(self.custom_mode) if self.heartbeats else ""
@@ -115,17 +131,9 @@ def _heartbeat(t: Telemetry, m, wall: float) -> None:
 
 
 def _position(t: Telemetry, m, wall: float) -> None:
-    t.position_at = wall
-    t.positions += 1
-    t.boot_time = m.time_boot_ms / 1000.0
-    if m.lat == 0 and m.lon == 0:  # ArduCopter before its first fix
-        t.geodetic = None
-        t.relative_altitude = None
-        t.velocity = None
-        return
-    t.geodetic = (m.lat / 1e7, m.lon / 1e7, m.alt / 1000.0)
-    t.relative_altitude = m.relative_alt / 1000.0
-    t.velocity = (m.vx / 100.0, m.vy / 100.0, m.vz / 100.0)
+    t.position_fields(
+        (m.time_boot_ms, m.lat, m.lon, m.alt, m.relative_alt, m.vx, m.vy, m.vz, m.hdg), wall
+    )
 
 
 def _sys_status(t: Telemetry, m, wall: float) -> None:
@@ -162,6 +170,21 @@ def _ekf(t: Telemetry, m, wall: float) -> None:
     t.ekf_flags = m.flags
     t.ekf_at = wall
 
+
+#: The messages the bridge reads (the converters above, and the acknowledgements its
+#: commands wait for): a flight's connections drop every other id by its header.
+USED_MESSAGES = frozenset(
+    {
+        M.MAVLINK_MSG_ID_HEARTBEAT,
+        M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+        M.MAVLINK_MSG_ID_SYS_STATUS,
+        M.MAVLINK_MSG_ID_HOME_POSITION,
+        M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
+        M.MAVLINK_MSG_ID_STATUSTEXT,
+        M.MAVLINK_MSG_ID_EKF_STATUS_REPORT,
+        M.MAVLINK_MSG_ID_COMMAND_ACK,
+    }
+)
 
 _CONVERTERS: dict[str, Callable[[Telemetry, mavlink.MAVLink_message, float], None]] = {
     "HEARTBEAT": _heartbeat,

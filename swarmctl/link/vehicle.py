@@ -24,7 +24,8 @@ M = mavlink
 #: SET_POSITION_TARGET_LOCAL_NED: velocity only (ignore position, acceleration, yaw, yaw rate).
 VELOCITY_MASK = 0x0DC7
 FORCE = 21196
-#: Gaps between two setpoints longer than this (wall s) are remembered (see stream_gap).
+#: Gaps between two setpoints longer than this (wall s), and than three stream periods,
+#: are remembered (see stream_gap).
 GAP_NOTED = 0.05
 
 
@@ -192,12 +193,26 @@ class Vehicle:
         self.velocity_set_at = time.monotonic()
         self.send_setpoint()
 
+    def note_sent(self, now: float) -> None:
+        """Record a setpoint sent at ``now`` (wall): the gap since the last one is kept
+        when it is long (see :meth:`stream_gap`). Regular gaps of a period or two are
+        not kept: only a gap of several periods can matter to an autopilot's timeout,
+        and a short history keeps ``stream_gap`` cheap for a thousand vehicles."""
+        last = self.setpoint_sent_at
+        if last:
+            gap = now - last
+            if gap > GAP_NOTED and gap > 3.0 * self.streamer.period / self.streamer.rate:
+                self._gaps.append((now, gap))
+        self.setpoint_sent_at = now
+
+    @property
+    def setpoint_time_ms(self) -> int:
+        """The time_boot_ms a setpoint carries: the vehicle's latest clock reading."""
+        return int((self.telemetry.boot_time or 0.0) * 1000)
+
     def send_setpoint(self) -> None:
         t = self.telemetry.boot_time or 0.0
-        now = time.monotonic()
-        if self.setpoint_sent_at and now - self.setpoint_sent_at > GAP_NOTED:
-            self._gaps.append((now, now - self.setpoint_sent_at))
-        self.setpoint_sent_at = now
+        self.note_sent(time.monotonic())
         n, e, d = self.velocity
         self.ch.send(
             M.MAVLink_set_position_target_local_ned_message(

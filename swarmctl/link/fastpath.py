@@ -1,0 +1,436 @@
+"""A batched codec for the bridge's two hot messages, without pymavlink objects.
+
+At 1000 vehicles the bridge receives ``GLOBAL_POSITION_INT`` from each and sends each a
+velocity ``SET_POSITION_TARGET_LOCAL_NED`` on every tick. Building one pymavlink message
+object per frame (and decoding through ``MAVLink.decode``) costs several microseconds a
+frame; here the fixed layouts of these two messages are packed and unpacked directly:
+
+- decoding: :func:`crc_ok` / :func:`position_crc_ok` check a frame's X.25 CRC,
+  :func:`unpack_position` reads one frame's fields with a precompiled ``struct`` (the
+  per-datagram path) and :func:`decode_positions` reads many frames into one
+  :class:`PositionBatch` of numpy arrays (one ``np.frombuffer`` over the zero-padded
+  frames);
+- encoding: :func:`encode_velocity_setpoints` builds the frames of a whole tick, the
+  payloads and headers as one numpy array, then per frame only the CRC (fastcrc) and,
+  when signing, the HMAC. The result is byte for byte what :func:`codec.pack` (and so
+  pymavlink's ``msg.pack(mav)``) gives for the same messages packed one after another.
+
+Signatures are not checked here (the caller runs :func:`codec.verify`), but signed frames
+(incompatibility flag 0x01, 13 bytes after the CRC) decode like unsigned ones. Only
+MAVLink 2 frames are handled: the bridge speaks nothing else.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import struct
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from fastcrc.crc16 import mcrf4xx as _crc16
+
+from swarmctl.link import codec
+from swarmctl.link.codec import mavlink
+
+_POSITION = mavlink.MAVLink_global_position_int_message
+_SETPOINT = mavlink.MAVLink_set_position_target_local_ned_message
+
+#: GLOBAL_POSITION_INT: message id (33), CRC extra and full payload length (28).
+POSITION_ID: int = _POSITION.id
+POSITION_CRC_EXTRA: int = _POSITION.crc_extra
+POSITION_LEN: int = _POSITION.unpacker.size
+#: SET_POSITION_TARGET_LOCAL_NED: message id (84), CRC extra and full payload length (53).
+SETPOINT_ID: int = _SETPOINT.id
+SETPOINT_CRC_EXTRA: int = _SETPOINT.crc_extra
+SETPOINT_LEN: int = _SETPOINT.unpacker.size
+
+#: The bridge's velocity-only setpoint: ignore position, acceleration, yaw and yaw rate.
+VELOCITY_MASK = 0x0DC7
+MAV_FRAME_LOCAL_NED: int = mavlink.MAV_FRAME_LOCAL_NED
+
+_HEADER = 10  # MAVLink 2 header: STX, len, incompat, compat, seq, sysid, compid, id (3)
+_CRC = 2
+_SIG = codec.SIGNATURE_LEN  # 13: link id, 6-byte timestamp, 6-byte signature
+
+# The wire (size-sorted) order of GLOBAL_POSITION_INT, which here equals the declared
+# order; taken from pymavlink so that a dialect change cannot silently reorder fields.
+POSITION_FIELDS: tuple[str, ...] = tuple(_POSITION.ordered_fieldnames)
+_POSITION_STRUCT = struct.Struct(_POSITION.unpacker.format)  # "<IiiiihhhH"
+_NP_TYPE = {"I": "<u4", "i": "<i4", "H": "<u2", "h": "<i2", "B": "u1", "f": "<f4"}
+_POSITION_FORMATS = [_NP_TYPE[c] for c in _POSITION_STRUCT.format.lstrip("<")]
+# One record of decode_positions: the frame's header then its zero-padded payload.
+_POSITION_RECORD = np.dtype(
+    [
+        ("stx", "u1"),
+        ("len", "u1"),
+        ("incompat", "u1"),
+        ("compat", "u1"),
+        ("seq", "u1"),
+        ("sysid", "u1"),
+        ("compid", "u1"),
+        ("msgid_low", "<u2"),
+        ("msgid_high", "u1"),
+        *zip(POSITION_FIELDS, _POSITION_FORMATS, strict=True),
+    ]
+)
+assert _POSITION_RECORD.itemsize == _HEADER + POSITION_LEN
+_POSITION_ID_BYTES = POSITION_ID.to_bytes(3, "little")
+_POSITION_EXTRA = bytes([POSITION_CRC_EXTRA])
+# Zero padding that brings a truncated payload of each length back to 28 bytes.
+_PAD = [bytes(POSITION_LEN - n) for n in range(POSITION_LEN + 1)]
+_BLANK = bytes(_POSITION_RECORD.itemsize)
+# What a position frame's first 3 bytes (STX, payload length, incompatibility flags) may
+# be, each with where its payload ends and the frame's whole length.
+_POSITION_LAYOUT = {
+    bytes([codec.STX_V2, n, flags]): (_HEADER + n, _HEADER + n + _CRC + (_SIG if flags else 0))
+    for n in range(POSITION_LEN + 1)
+    for flags in (0, codec.SIGNED)
+}
+
+# The wire order of SET_POSITION_TARGET_LOCAL_NED: time_boot_ms, the 11 floats (x, y, z,
+# vx, vy, vz, afx, afy, afz, yaw, yaw_rate), type_mask, target_system, target_component,
+# coordinate_frame. Built from pymavlink's own field order and format.
+_SETPOINT_RECORD = np.dtype(
+    [
+        ("stx", "u1"),
+        ("len", "u1"),
+        ("incompat", "u1"),
+        ("compat", "u1"),
+        ("seq", "u1"),
+        ("sysid", "u1"),
+        ("compid", "u1"),
+        ("msgid_low", "<u2"),
+        ("msgid_high", "u1"),
+        *zip(
+            _SETPOINT.ordered_fieldnames,
+            [_NP_TYPE[c] for c in _SETPOINT.unpacker.format.lstrip("<")],
+            strict=True,
+        ),
+    ]
+)
+assert _SETPOINT_RECORD.itemsize == _HEADER + SETPOINT_LEN
+# encode_velocity_setpoints relies on this: a non-zero frame means nothing is stripped.
+assert _SETPOINT.ordered_fieldnames[-1] == "coordinate_frame"
+_SETPOINT_EXTRA = bytes([SETPOINT_CRC_EXTRA])
+# The signing block's first 7 bytes: link id and the low 6 bytes of the timestamp.
+_SIGN_PREFIX = np.dtype([("link_id", "u1"), ("timestamp", "<u8")])
+
+
+# --- decoding ----------------------------------------------------------------------------
+def crc_ok(frame: bytes, crc_extra: int) -> bool:
+    """Whether ``frame`` is one whole MAVLink 2 frame whose X.25 CRC (seeded with the
+    message's ``crc_extra``) matches.
+
+    The frame's length must be the one its header implies (header, payload, CRC and,
+    when the signing flag is set, the 13-byte signature after the CRC): the CRC covers
+    header and payload only, so a signed frame is checked the same way. An unknown
+    incompatibility flag means no frame we can read, so False. Any bytes-like ``frame``.
+    """
+    frame = bytes(frame)
+    n = len(frame)
+    if n < _HEADER + _CRC or frame[0] != codec.STX_V2:
+        return False
+    flags = frame[2]
+    if flags & ~codec.SIGNED:
+        return False
+    end = _HEADER + frame[1]
+    if n != end + _CRC + (_SIG if flags else 0):
+        return False
+    crc = _crc16(frame[1:end] + bytes([crc_extra]))
+    return crc == frame[end] | frame[end + 1] << 8
+
+
+def _position_ok(frame: bytes) -> bool:
+    """:func:`position_crc_ok`, with one dict look-up for the header checks (hot loop)."""
+    layout = _POSITION_LAYOUT.get(frame[:3])
+    if layout is None or frame[7:10] != _POSITION_ID_BYTES or len(frame) != layout[1]:
+        return False
+    end = layout[0]
+    return _crc16(frame[1:end] + _POSITION_EXTRA) == frame[end] | frame[end + 1] << 8
+
+
+def position_crc_ok(frame: bytes) -> bool:
+    """Whether ``frame`` is a whole, intact MAVLink 2 ``GLOBAL_POSITION_INT`` frame
+    (signed or not): id 33, a payload of at most 28 bytes, the length its header implies
+    and a matching CRC. The id is checked too because the CRC extra is per message: a
+    frame of another id cannot be judged with this message's. Any bytes-like ``frame``."""
+    return _position_ok(frame if type(frame) is bytes else bytes(frame))
+
+
+def unpack_position(frame: bytes) -> tuple[int, int, int, int, int, int, int, int, int]:
+    """The fields of one ``GLOBAL_POSITION_INT`` frame, in pymavlink's order
+    (:data:`POSITION_FIELDS`: time_boot_ms, lat, lon, alt, relative_alt, vx, vy, vz, hdg),
+    raw units (1e-7 deg, mm, cm/s, cdeg) exactly as pymavlink decodes them.
+
+    MAVLink 2 drops the payload's trailing zero bytes, so a shorter payload is padded with
+    zeros. Nothing is checked (call :func:`position_crc_ok` first): this is the
+    per-datagram path and a check is its caller's choice. Raises ``ValueError`` when the
+    header claims more payload than the message has. Any bytes-like ``frame``.
+    """
+    plen = frame[1]
+    if plen == POSITION_LEN:
+        return _POSITION_STRUCT.unpack_from(frame, _HEADER)
+    if plen > POSITION_LEN:
+        raise ValueError(f"GLOBAL_POSITION_INT payload of {plen} bytes (at most {POSITION_LEN})")
+    return _POSITION_STRUCT.unpack(bytes(frame[_HEADER : _HEADER + plen]) + _PAD[plen])
+
+
+@dataclass(frozen=True)
+class PositionBatch:
+    """Many decoded ``GLOBAL_POSITION_INT`` frames, one array element per frame, in the
+    order given; raw MAVLink units (the properties convert to SI).
+
+    ``ok`` is False for a frame that is not an intact position frame (bad CRC, other id,
+    wrong length); every other field of such a frame is 0, since its bytes cannot be
+    trusted. ``seq`` is the frame's sequence number (for loss counting).
+    """
+
+    ok: np.ndarray  # bool
+    sysid: np.ndarray  # uint8
+    compid: np.ndarray  # uint8
+    seq: np.ndarray  # uint8
+    time_boot_ms: np.ndarray  # uint32
+    lat: np.ndarray  # int32, 1e-7 deg
+    lon: np.ndarray  # int32, 1e-7 deg
+    alt: np.ndarray  # int32, mm above MSL
+    relative_alt: np.ndarray  # int32, mm above home
+    vx: np.ndarray  # int16, cm/s north
+    vy: np.ndarray  # int16, cm/s east
+    vz: np.ndarray  # int16, cm/s down
+    hdg: np.ndarray  # uint16, cdeg, 65535 when unknown
+
+    def __len__(self) -> int:
+        return len(self.ok)
+
+    @property
+    def lat_deg(self) -> np.ndarray:
+        return self.lat * 1e-7
+
+    @property
+    def lon_deg(self) -> np.ndarray:
+        return self.lon * 1e-7
+
+    @property
+    def alt_m(self) -> np.ndarray:
+        return self.alt * 1e-3
+
+    @property
+    def relative_alt_m(self) -> np.ndarray:
+        return self.relative_alt * 1e-3
+
+    @property
+    def velocity_ned(self) -> np.ndarray:
+        """(n, 3) north, east, down velocity in m/s."""
+        return np.stack([self.vx, self.vy, self.vz], axis=1) * 1e-2
+
+    @property
+    def hdg_deg(self) -> np.ndarray:
+        """Heading in degrees, NaN where the vehicle reports it unknown (65535)."""
+        return np.where(self.hdg == 0xFFFF, np.nan, self.hdg * 1e-2)
+
+
+def decode_positions(frames: Sequence[bytes]) -> PositionBatch:
+    """Decode many frames at once into a :class:`PositionBatch`.
+
+    Per frame only the checks and the CRC run in Python; each good frame's header and
+    zero-padded payload become one 38-byte record, and a single ``np.frombuffer`` with a
+    little-endian structured dtype reads all the fields of all the records. A frame that
+    fails :func:`position_crc_ok` becomes an all-zero record with ``ok`` False.
+    ``frames`` must be ``bytes`` (as :func:`codec.split` gives them), not bytearrays:
+    converting each would cost the hot loop; :func:`position_crc_ok` takes any.
+    """
+    ok = [_position_ok(f) for f in frames]
+    pad = _PAD
+    records = b"".join(
+        [
+            f[: _HEADER + f[1]] + pad[f[1]] if good else _BLANK
+            for f, good in zip(frames, ok, strict=True)
+        ]
+    )
+    rec = np.frombuffer(records, dtype=_POSITION_RECORD)
+    fields = {
+        name: rec[name].astype(rec.dtype[name].newbyteorder("="))
+        for name in ("sysid", "compid", "seq", *POSITION_FIELDS)
+    }
+    return PositionBatch(ok=np.array(ok, dtype=bool), **fields)
+
+
+# --- encoding ----------------------------------------------------------------------------
+def _as_range(values: np.ndarray, name: str, lo: int, hi: int) -> np.ndarray:
+    """``values`` as int64 (truncated toward zero, like ``int()``), refusing what the
+    wire field cannot hold: ``struct`` (and so :func:`codec.pack`) refuses it too."""
+    out = np.asarray(values).astype(np.int64)
+    if out.size and (out.min() < lo or out.max() > hi):
+        raise ValueError(f"{name} out of range {lo}..{hi}")
+    return out
+
+
+def _float32(values: np.ndarray) -> np.ndarray:
+    """``values`` rounded to float32 as ``struct.pack("f")`` rounds them (to nearest), and
+    like it refusing a finite value too large for a float32 (OverflowError) rather than
+    sending infinity."""
+    v = np.asarray(values, dtype=np.float64)
+    with np.errstate(over="ignore", invalid="ignore"):
+        out = v.astype(np.float32)
+    if np.any(np.isinf(out) & np.isfinite(v)):
+        raise OverflowError("velocity too large for a float32")
+    return out
+
+
+def encode_velocity_setpoints(
+    mav: mavlink.MAVLink,
+    target_system: np.ndarray,
+    time_boot_ms: np.ndarray,
+    velocity: np.ndarray,
+    *,
+    target_component: int = 1,
+    coordinate_frame: int = MAV_FRAME_LOCAL_NED,
+    type_mask: int = VELOCITY_MASK,
+) -> list[bytes]:
+    """The frames of one tick: a velocity ``SET_POSITION_TARGET_LOCAL_NED`` to each of n
+    vehicles, as a list of n ``bytes`` (one per vehicle, in order, ready for ``sendto``).
+
+    ``target_system`` (n,), ``time_boot_ms`` (n,) (truncated to int like ``int(ms)``) and
+    ``velocity`` (n, 3) north, east, down in m/s (rounded to float32); position,
+    acceleration, yaw and yaw rate are 0. Byte for byte what n calls of
+    ``codec.pack(MAVLink_set_position_target_local_ned_message(int(ms), target,
+    target_component, coordinate_frame, type_mask, 0, 0, 0, vn, ve, vd, 0, 0, 0, 0, 0),
+    mav)`` give, and ``mav`` advances the same way: ``mav.seq`` by n (mod 256) and, when
+    signing (``mav.signing.sign_outgoing`` with a key), the signing timestamp: frame i
+    is stamped ``max(timestamp, wall time) + i`` and ``timestamp`` ends one past the
+    last stamp, strictly increasing and never behind wall time. Wall time is read once
+    for the batch (the per-call reads of :func:`codec.pack` would differ only in being
+    later, and a tick is sent at once). Out-of-range integers raise ``ValueError``, a
+    finite velocity too large for a float32 ``OverflowError``; ``mav`` is then untouched.
+
+    MAVLink 2 strips a payload's trailing zero bytes. The payload ends with
+    ``coordinate_frame``, so with the bridge's ``MAV_FRAME_LOCAL_NED`` (1) nothing is ever
+    stripped; for other arguments each frame's length is still computed exactly.
+    """
+    n = len(np.asarray(velocity))
+    return encode_velocity_setpoints_from(
+        [mav],
+        np.zeros(n, dtype=np.int64),
+        target_system,
+        time_boot_ms,
+        velocity,
+        target_component=target_component,
+        coordinate_frame=coordinate_frame,
+        type_mask=type_mask,
+    )
+
+
+def encode_velocity_setpoints_from(
+    senders: Sequence[mavlink.MAVLink],
+    sender: np.ndarray,
+    target_system: np.ndarray,
+    time_boot_ms: np.ndarray,
+    velocity: np.ndarray,
+    *,
+    target_component: int = 1,
+    coordinate_frame: int = MAV_FRAME_LOCAL_NED,
+    type_mask: int = VELOCITY_MASK,
+) -> list[bytes]:
+    """:func:`encode_velocity_setpoints` for frames of several senders in one pass: frame
+    i is sent by ``senders[sender[i]]`` (each link has its own sequence numbers and
+    signing key and clock: a bridge with a port per vehicle has a sender per vehicle).
+    Each sender advances as if its frames, in order, had been packed by it alone."""
+    velocity = np.asarray(velocity)
+    n = len(velocity)
+    if velocity.shape != (n, 3):
+        raise ValueError(f"velocity must be (n, 3), not {velocity.shape}")
+    target = _as_range(target_system, "target_system", 0, 0xFF)
+    ms = _as_range(time_boot_ms, "time_boot_ms", 0, 0xFFFF_FFFF)
+    who = np.asarray(sender, dtype=np.int64)
+    if target.shape != (n,) or ms.shape != (n,) or who.shape != (n,):
+        raise ValueError("target_system, time_boot_ms and sender must be (n,) like velocity")
+    v32 = _float32(velocity)
+    if n == 0:
+        return []
+    # Each frame's rank among its sender's frames (the order they are packed in).
+    order = np.argsort(who, kind="stable")
+    sorted_who = who[order]
+    first = np.searchsorted(sorted_who, sorted_who, side="left")
+    rank = np.empty(n, dtype=np.int64)
+    rank[order] = np.arange(n) - first
+    used = np.unique(who).tolist()
+    count = np.bincount(who, minlength=len(senders))
+    keys = []
+    for mav in senders:
+        sig = mav.signing
+        keys.append(sig.secret_key if sig.sign_outgoing else None)
+    signed = np.array([keys[j] is not None for j in range(len(senders))])[who]
+    base_seq = np.array([mav.seq for mav in senders], dtype=np.int64)
+
+    rec = np.zeros(n, dtype=_SETPOINT_RECORD)
+    rec["stx"] = codec.STX_V2
+    rec["len"] = SETPOINT_LEN
+    rec["incompat"] = np.where(signed, codec.SIGNED, 0)
+    rec["seq"] = (base_seq[who] + rank) & 0xFF
+    rec["sysid"] = np.array([mav.srcSystem for mav in senders])[who]
+    rec["compid"] = np.array([mav.srcComponent for mav in senders])[who]
+    rec["msgid_low"] = SETPOINT_ID & 0xFFFF
+    rec["msgid_high"] = SETPOINT_ID >> 16
+    rec["time_boot_ms"] = ms
+    rec["vx"] = v32[:, 0]
+    rec["vy"] = v32[:, 1]
+    rec["vz"] = v32[:, 2]
+    rec["type_mask"] = type_mask
+    rec["target_system"] = target
+    rec["target_component"] = target_component
+    rec["coordinate_frame"] = coordinate_frame
+
+    size = _SETPOINT_RECORD.itemsize
+    starts = np.arange(n) * size
+    if coordinate_frame:
+        ends = starts + size  # the last payload byte is not zero: nothing stripped
+    else:
+        # Trailing-zero truncation, per frame: payload up to its last non-zero byte,
+        # at least one byte (as pymavlink keeps).
+        payload = rec.view(np.uint8).reshape(n, size)[:, _HEADER:]
+        nonzero = payload != 0
+        last = SETPOINT_LEN - np.argmax(nonzero[:, ::-1], axis=1)
+        plen = np.where(nonzero.any(axis=1), last, 1)
+        rec["len"] = plen
+        ends = starts + _HEADER + plen
+    flat = rec.tobytes()
+    for j in used:
+        senders[j].seq = (senders[j].seq + int(count[j])) & 0xFF
+
+    extra = _SETPOINT_EXTRA
+    crc16 = _crc16
+    if not signed.any():
+        out = []
+        for a, b in zip(starts.tolist(), ends.tolist(), strict=True):
+            body = flat[a:b]
+            out.append(body + crc16(body[1:] + extra).to_bytes(2, "little"))
+        return out
+
+    now = codec.signing_timestamp()
+    stamp0 = np.zeros(len(senders), dtype=np.uint64)
+    link = np.zeros(len(senders), dtype=np.uint8)
+    for j in used:
+        sig = senders[j].signing
+        if keys[j] is None:
+            continue
+        stamp = max(sig.timestamp, now)
+        sig.timestamp = stamp + int(count[j])
+        stamp0[j], link[j] = stamp, sig.link_id
+    prefix = np.zeros(n, dtype=_SIGN_PREFIX)
+    prefix["link_id"] = link[who]
+    # The wire keeps the low 48 bits (codec.pack: struct "<BQ" cut to 7 bytes).
+    prefix["timestamp"] = (stamp0[who] + rank.astype(np.uint64)) & 0xFFFF_FFFF_FFFF
+    prefixes = prefix.view(np.uint8).reshape(n, _SIGN_PREFIX.itemsize)[:, :7].tobytes()
+    sha256 = hashlib.sha256
+    out = []
+    for i, (a, b, j) in enumerate(zip(starts.tolist(), ends.tolist(), who.tolist(), strict=True)):
+        body = flat[a:b]
+        frame = body + crc16(body[1:] + extra).to_bytes(2, "little")
+        key = keys[j]
+        if key is None:
+            out.append(frame)
+            continue
+        frame += prefixes[7 * i : 7 * i + 7]
+        out.append(frame + sha256(key + frame).digest()[:6])
+    return out
