@@ -24,6 +24,17 @@ Once the client reports formation control (its JSON event ``control``), after
   a tick to the last setpoint sent; MAVSDK: the same span, to the last
   ``set_velocity_ned`` returned), and the achieved tick rate in vehicle Hz.
 
+The SITL's vehicles send what a real PX4 sends on its API link (``--px4-streams
+recorded``: ~260 messages a second each until the client turns them off; ``--quiet``:
+only what is asked for). With ``--networks K`` the N vehicles are K MAVLink networks
+of N/K (the same system ids in each), network j on UDP ``BASE + j`` (one shared port per
+network, as a radio or router), and the bridge flies them as ``vehicles.networks``;
+MAVSDK has no notion of networks and is not run then.
+
+After the table comes one JSON line per client: ``{"client", "vehicles", "networks",
+"rate_hz", "cpu_percent", "rss_mb", "p50_ms", "p99_ms", "max_setpoint_gap_s",
+"failsafes", ...}``.
+
 Then the client gets SIGINT (the bridge holds, then lands) and everything is stopped.
 Also shown, to check that both flew the same flight: the mean distance of a vehicle to
 its slot, the failsafes before the window's end (bridge: its failsafe events; MAVSDK:
@@ -34,6 +45,7 @@ per vehicle and second, the longest time any vehicle went without one (PX4 leave
 OFFBOARD after COM_OF_LOSS_T = 1 s) and the SITL's worst event-loop lag.
 
     python benchmarks/bench_bridge.py --vehicles 100 --seconds 30
+    python benchmarks/bench_bridge.py --vehicles 1000 --networks 4 --rate 10 --only bridge
     python benchmarks/bench_bridge.py --only mavsdk --mavsdk-api direct --layout shared
     python benchmarks/bench_bridge.py --only bridge --profile timers   # where its time goes
     python benchmarks/bench_bridge.py --only bridge --profile cprofile --top 40
@@ -66,7 +78,15 @@ ROOT = Path(__file__).resolve().parent.parent
 PEER = Path(__file__).resolve().parent / "mavsdk_peer.py"
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 CONTROL_PHASES = {"gather", "form", "trajectory", "hold"}
-TARGETS = {"cpu": 25.0, "rss": 150.0, "p99": 10.0}  # % of one core, MB, ms
+#: Issue 12's targets: (% of one core, RSS MB, p99 ms, longest setpoint gap s) by size.
+TARGETS = {
+    "small": {"cpu": 10.0, "rss": 120.0, "p99": 10.0, "gap": math.inf},  # N ≤ 100, 20 Hz
+    "large": {"cpu": 80.0, "rss": 300.0, "p99": 25.0, "gap": 0.3},  # N = 1000, 10 Hz, 4 nets
+}
+
+
+def targets_for(n: int) -> dict[str, float]:
+    return TARGETS["small" if n <= 100 else "large"]
 
 
 # --- /proc -------------------------------------------------------------------------------
@@ -200,7 +220,15 @@ def grid_shape(n: int) -> tuple[int, int]:
     return rows, n // rows
 
 
-def mission_dict(n: int, rate: float, links: list[str], min_separation: float) -> dict:
+def mission_dict(
+    n: int,
+    rate: float,
+    links: list[str],
+    min_separation: float,
+    networks: list[list[str]] | None = None,
+) -> dict:
+    """The benchmark's mission; with ``networks`` (each network's links) the N vehicles are
+    split evenly over them as ``vehicles.networks``."""
     rows, cols = grid_shape(n)
     if rows == 1 and n > 3:  # a prime N: the first N slots of a near-square grid
         side = math.ceil(math.sqrt(n))
@@ -209,6 +237,12 @@ def mission_dict(n: int, rate: float, links: list[str], min_separation: float) -
         formation = {"offsets": [[a - c[0], b - c[1]] for a, b in offsets]}
     else:
         formation = {"shape": "grid", "rows": rows, "cols": cols, "spacing": 5.0}
+    vehicles: dict = {"connect_timeout": 60 + n / 10, "ready_timeout": 120 + n / 5}
+    if networks is None:
+        vehicles.update(links=links, count=n)
+    else:
+        each = n // len(networks)
+        vehicles["networks"] = [{"links": ls, "count": each} for ls in networks]
     return {
         "name": f"bench-bridge-{n}",
         "description": "bench_bridge.py: a grid of N flies north-east at constant velocity",
@@ -221,13 +255,13 @@ def mission_dict(n: int, rate: float, links: list[str], min_separation: float) -
         # No leader.start: the formation forms about the vehicles' centroid, then the
         # leader flies at 1 m/s for as long as the benchmark runs (max_time below).
         "leader": {"velocity": [0.8, 0.6], "start_when": "start"},
-        "vehicles": {"links": links, "count": n, "connect_timeout": 60, "ready_timeout": 120},
+        "vehicles": vehicles,
         "flight": {
             "altitude": 10.0,
             "layer_step": 0.0,
             "rate": rate,
             "telemetry_rate": rate,
-            "takeoff_timeout": 120.0,
+            "takeoff_timeout": 120.0 + n / 10,
             "max_time": 3600.0,
             "hold_at_end": 1.0,
             "end": "land",
@@ -267,12 +301,44 @@ class Run:
     command: str = ""
     error: str | None = None
 
+    networks: int = 1
+    rate: float = 20.0
+
     def meets(self) -> dict[str, bool]:
+        t = targets_for(self.n)
         return {
-            "cpu": self.cpu <= TARGETS["cpu"],
-            "rss": max(self.rss_mb, self.hwm_mb) <= TARGETS["rss"],
-            "p99": self.p99 <= TARGETS["p99"],
+            "cpu": self.cpu <= t["cpu"],
+            "rss": max(self.rss_mb, self.hwm_mb) <= t["rss"],
+            "p99": self.p99 <= t["p99"],
+            "gap": not self.setpoint_gap > t["gap"],
+            "failsafes": self.failsafes == 0,
         }
+
+    def json_line(self) -> str:
+        """The run as one JSON line (the issue's fields first)."""
+        return json.dumps(
+            {
+                "client": self.client,
+                "vehicles": self.n,
+                "networks": self.networks,
+                "rate_hz": self.rate,
+                "cpu_percent": round(self.cpu, 2),
+                "rss_mb": round(max(self.rss_mb, self.hwm_mb), 1),
+                "p50_ms": _num(self.p50),
+                "p99_ms": _num(self.p99),
+                "max_setpoint_gap_s": _num(self.setpoint_gap),
+                "failsafes": self.failsafes,
+                "max_ms": _num(self.pmax),
+                "tick_hz": round(self.tick_hz, 3),
+                "sitl_cpu_percent": round(self.sitl_cpu, 1),
+                "sitl_sim_real": _num(self.sim_real),
+                "error": self.error,
+            }
+        )
+
+
+def _num(x: float, d: int = 3) -> float | None:
+    return None if x is None or not math.isfinite(x) else round(float(x), d)
 
 
 def start_sitl(a: argparse.Namespace, n: int, log_dir: Path) -> tuple[Proc, list[str], list[str]]:
@@ -284,25 +350,19 @@ def start_sitl(a: argparse.Namespace, n: int, log_dir: Path) -> tuple[Proc, list
         argv += [__file__, SITL_CHILD, str(log_dir / "sitl-probe.json"), "--"]
     else:
         argv += ["-m", "swarmctl_sitl"]
-    argv += [
-        "--count",
-        str(n),
-        "--autopilot",
-        "px4",
-        "--spacing",
-        "5",
-        "--ready-after",
-        "0.5",
-        "--speedup",
-        f"{a.speedup:g}",
-        "--F",
-        "0,0",
-        "--G",
-        "1",
-        "--gcs-port",
-        "0",
-    ]
-    if a.layout == "shared":
+    k = a.networks
+    argv += ["--count", str(n // k), "--autopilot", "px4", "--spacing", "5"]
+    argv += ["--ready-after", "0.5", "--speedup", f"{a.speedup:g}", "--F", "0,0", "--G", "1"]
+    argv += ["--gcs-port", "0", "--px4-streams", "minimal" if a.quiet else "recorded"]
+    if k > 1:
+        # One shared port per network (a radio, a router); network j on BASE + j.
+        port = free_port_range(k, 24550)
+        argv += ["--networks", str(k), "--layout", "shared", "--shared-port", str(port)]
+        if a.sitl_processes:
+            argv += ["--processes"]
+        bridge = [f"udpin:127.0.0.1:{port + j}" for j in range(k)]
+        mavsdk = [f"udpin://127.0.0.1:{port + j}" for j in range(k)]
+    elif a.layout == "shared":
         port = free_port_range(1, 24550)
         argv += ["--layout", "shared", "--shared-port", str(port)]
         bridge = [f"udpin:127.0.0.1:{port}"]
@@ -328,14 +388,16 @@ def percentile(x: np.ndarray, q: float) -> float:
 def measure(a: argparse.Namespace, client: str, n: int, tmp: Path) -> Run:
     run_dir = Path(tempfile.mkdtemp(prefix=f"{client}-", dir=tmp))
     sitl, bridge_links, mavsdk_links = start_sitl(a, n, run_dir)
-    r = Run(client, n, a.layout)
+    r = Run(client, n, a.layout if a.networks == 1 else "shared per network")
+    r.networks, r.rate = a.networks, a.rate
     proc: Proc | None = None
     m0 = m1 = 0.0
     try:
         out = run_dir / "out"
         mission = run_dir / "mission.yaml"
         links = bridge_links if client == "bridge" else ["udpin:127.0.0.1:14550"]
-        mission.write_text(yaml.safe_dump(mission_dict(n, a.rate, links, a.min_separation)))
+        nets = [[x] for x in bridge_links] if a.networks > 1 and client == "bridge" else None
+        mission.write_text(yaml.safe_dump(mission_dict(n, a.rate, links, a.min_separation, nets)))
         if client == "bridge":
             argv = [sys.executable]
             if a.profile:  # this script runs the bridge, profiling only the window
@@ -524,12 +586,12 @@ def run_sitl_probed(argv: list[str]) -> int:
     from swarmctl_sitl import cli
     from swarmctl_sitl.vehicle import Vehicle
 
-    arrivals: dict[int, list[float]] = {}
+    arrivals: dict[str, list[float]] = {}  # per vehicle (its id: sysids repeat across networks)
     lags: list[tuple[float, float]] = []
     on_local_target = Vehicle.on_local_target
 
     def probed_target(self, m, t):
-        arrivals.setdefault(self.sysid, []).append(time.monotonic())
+        arrivals.setdefault(f"{id(self)}", []).append(time.monotonic())
         return on_local_target(self, m, t)
 
     Vehicle.on_local_target = probed_target
@@ -562,6 +624,7 @@ TIMED = [
     ("swarmctl.link.connection", "Connection.datagram_received"),
     ("swarmctl.link.codec", "split"),
     ("swarmctl.link.connection", "Connection._route"),
+    ("swarmctl.link.connection", "Connection._route_position"),
     ("swarmctl.link.channel", "Channel.deliver"),
     ("swarmctl.link.telemetry", "Telemetry.update"),
     ("swarmctl.fly.flight", "Flight.tick"),
@@ -573,6 +636,8 @@ TIMED = [
     ("swarmctl.fly.formation_control", "FormationControl.step"),
     ("swarmctl.control.methods", "MapfAssigned.velocity"),
     ("swarmctl.fly.formation_control", "formation_status"),
+    ("swarmctl.link.streamer", "SetpointStreamer.send_many"),
+    ("swarmctl.link.connection", "Connection.send_setpoints"),
     ("swarmctl.link.vehicle", "Vehicle.send_velocity"),
     ("swarmctl.link.connection", "Connection.send"),
     ("swarmctl.fly.recording", "FlightRecorder.tick"),
@@ -731,12 +796,18 @@ def table(runs: list[Run]) -> str:
 
 
 def verdict(r: Run) -> str:
-    m = r.meets()
-    return (
-        f"{r.client}: CPU ≤ 25 %: {'yes' if m['cpu'] else 'NO'} ({r.cpu:.1f}); "
-        f"RSS ≤ 150 MB: {'yes' if m['rss'] else 'NO'} ({max(r.rss_mb, r.hwm_mb):.1f}); "
-        f"p99 ≤ 10 ms: {'yes' if m['p99'] else 'NO'} ({r.p99:.2f})"
-    )
+    m, t = r.meets(), targets_for(r.n)
+    parts = [
+        f"CPU ≤ {t['cpu']:g} %: {'yes' if m['cpu'] else 'NO'} ({r.cpu:.1f})",
+        f"RSS ≤ {t['rss']:g} MB: {'yes' if m['rss'] else 'NO'} ({max(r.rss_mb, r.hwm_mb):.1f})",
+        f"p99 ≤ {t['p99']:g} ms: {'yes' if m['p99'] else 'NO'} ({r.p99:.2f})",
+    ]
+    if math.isfinite(t["gap"]):
+        parts.append(
+            f"setpoint gap ≤ {t['gap']:g} s: {'yes' if m['gap'] else 'NO'} ({r.setpoint_gap:.2f})"
+        )
+    parts.append(f"no failsafe: {'yes' if m['failsafes'] else 'NO'} ({r.failsafes})")
+    return f"{r.client} (N={r.n}): " + "; ".join(parts)
 
 
 def git_state() -> str:
@@ -781,6 +852,23 @@ def main() -> None:
         help="px4: vehicle i on UDP port BASE + i, one link (MAVSDK connection) each;"
         " shared: every vehicle on one port",
     )
+    p.add_argument(
+        "--networks",
+        type=int,
+        default=1,
+        metavar="K",
+        help="K MAVLink networks of N/K vehicles, one shared UDP port each (bridge only)",
+    )
+    p.add_argument(
+        "--sitl-processes",
+        action="store_true",
+        help="with --networks: the SITL runs one process per network (no --probe then)",
+    )
+    p.add_argument(
+        "--quiet",
+        action="store_true",
+        help="the SITL's vehicles send only what is asked (default: PX4's recorded streams)",
+    )
     p.add_argument("--mavsdk-vehicles", type=int, help="N for MAVSDK if it cannot fly --vehicles")
     p.add_argument("--warmup", type=float, default=5.0, help="wall s after control starts")
     p.add_argument("--min-separation", type=float, default=0.5, help="failsafe; 0 disables")
@@ -802,6 +890,14 @@ def main() -> None:
     p.add_argument("--keep", action="store_true", help="keep (and name) each run's files")
     p.add_argument("--json", metavar="FILE", help="also write the results as JSON")
     a = p.parse_args()
+    if a.networks > 1:
+        if a.vehicles % a.networks:
+            p.error("--vehicles must be a multiple of --networks")
+        if a.only != "bridge":
+            print("--networks: MAVSDK has no networks; only the bridge is run", flush=True)
+            a.only = "bridge"
+        if a.sitl_processes:
+            a.probe = False
 
     cpu_model = "?"
     with contextlib.suppress(OSError), open("/proc/cpuinfo") as f:
@@ -815,6 +911,7 @@ def main() -> None:
         f"python {platform.python_version()}, pymavlink {pymavlink.__version__}, "
         f"mavsdk {mavsdk.__version__}; nproc {os.cpu_count()} ({cpu_model}); "
         f"N={a.vehicles}, {a.rate:g} Hz, speedup {a.speedup:g}, layout {a.layout}, "
+        f"networks {a.networks}, PX4 streams {'minimal' if a.quiet else 'recorded'}, "
         f"window {a.seconds:g} s after {a.warmup:g} s; load {os.getloadavg()[0]:.2f}",
         flush=True,
     )
@@ -855,6 +952,9 @@ def main() -> None:
     for r in runs:
         if r.error is None:
             print(verdict(r))
+    print()
+    for r in runs:
+        print(r.json_line(), flush=True)
     if a.json:
         Path(a.json).write_text(json.dumps([r.__dict__ for r in runs], indent=1, default=str))
 

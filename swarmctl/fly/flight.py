@@ -185,6 +185,7 @@ class Flight:
         self._ready_by = 0.0  # loop time by which every vehicle must be armable
         self._ref: tuple[int, int] | None = None  # (vehicle, position count) of the clock
         self._clock_task: asyncio.Task | None = None
+        self._velocity_modes = np.array([], dtype=object)
 
     # --- the port's side ----------------------------------------------------------------
     def plug(self, interface: Interface) -> None:
@@ -482,6 +483,10 @@ class Flight:
                         f"vehicle {v.id} is {v.dialect.name}, but {field} is {expect}"
                     )
         self.supervisor = Supervisor(self._policy())
+        #: Each vehicle's velocity mode (OFFBOARD, GUIDED), to compare its mode with.
+        self._velocity_modes = np.array(
+            [v.dialect.velocity_mode for v in self.vehicles], dtype=object
+        )
         self._clock_task = asyncio.create_task(self._watch_clock(), name="vehicle-clock")
         owner = [
             net.name if self.multi_network else None
@@ -815,11 +820,32 @@ class Flight:
         return d.outcome
 
     def snapshot(self, wall: float | None = None, since_last_tick: float = 0.0) -> Snapshot:
-        """The swarm now, for the supervisor (ages and gaps in vehicle seconds)."""
+        """The swarm now, for the supervisor (ages and gaps in vehicle seconds).
+
+        One pass over the vehicles' typed telemetry into arrays (a thousand vehicles
+        are read ten or twenty times a second); everything else is array arithmetic.
+        """
         wall = time.monotonic() if wall is None else wall
         rate = self.clock.rate
-        ned, has_fix = self.positions()
         tels = [v.telemetry for v in self.vehicles]
+        n = len(tels)
+        ned, has_fix = self.positions(telemetry=tels)
+        rows = np.array(
+            [
+                (
+                    _NAN if t.position_at is None else t.position_at,
+                    t.heartbeat_at,
+                    t.armed,
+                    _NAN if t.relative_altitude is None else t.relative_altitude,
+                    *(_NAN3 if t.velocity is None else t.velocity),
+                )
+                for t in tels
+            ],
+            dtype=float,
+        ).reshape(n, 7)
+        position_age = (wall - rows[:, 0]) * rate
+        position_age[np.isnan(position_age)] = np.inf
+        mode = tuple(t.mode for t in tels)
         lookback = wall - GAP_LOOKBACK / rate
         return Snapshot(
             t=self.mission_time(wall),
@@ -827,37 +853,31 @@ class Flight:
             rate=rate,
             ned=ned,
             has_fix=has_fix,
-            position_age=np.array(
-                [np.inf if t.position_at is None else (wall - t.position_at) * rate for t in tels]
-            ),
-            heartbeat_age=np.array([(wall - t.heartbeat_at) * rate for t in tels]),
-            armed=np.array([t.armed for t in tels], dtype=bool),
-            in_velocity_mode=np.array(
-                [
-                    t.mode == v.dialect.velocity_mode
-                    for t, v in zip(tels, self.vehicles, strict=True)
-                ],
-                dtype=bool,
-            ),
-            mode=tuple(t.mode for t in tels),
-            relative_altitude=np.array(
-                [np.nan if t.relative_altitude is None else t.relative_altitude for t in tels]
-            ),
+            position_age=position_age,
+            heartbeat_age=(wall - rows[:, 1]) * rate,
+            armed=rows[:, 2].astype(bool),
+            in_velocity_mode=np.array(mode, dtype=object) == self._velocity_modes,
+            mode=mode,
+            relative_altitude=rows[:, 3].copy(),
             stream_gap=np.array([v.stream_gap(lookback, wall) * rate for v in self.vehicles]),
-            velocity=np.array(
-                [(np.nan,) * 3 if t.velocity is None else t.velocity for t in tels], dtype=float
-            ).reshape(len(tels), 3),
+            velocity=rows[:, 4:7].copy(),
         )
 
-    def positions(self, frame: SharedFrame | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """NED positions ``(n, 3)`` in the shared frame (NaN where unknown) and a has-fix mask."""
+    def positions(
+        self, frame: SharedFrame | None = None, telemetry: list | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """NED positions ``(n, 3)`` in the shared frame (NaN where unknown) and a has-fix
+        mask: every vehicle's geodetic position converted in one array operation."""
         frame = frame or self.plan.frame
-        geo = [v.telemetry.geodetic for v in self.vehicles]
-        ok = np.array([g is not None for g in geo], dtype=bool)
-        ned = np.full((len(self.vehicles), 3), np.nan)
-        if ok.any():
-            lla = np.array([g for g in geo if g is not None])
-            ned[ok] = frame.to_ned(lla[:, 0], lla[:, 1], lla[:, 2])
+        tels = telemetry if telemetry is not None else [v.telemetry for v in self.vehicles]
+        lla = np.array([_NAN3 if t.geodetic is None else t.geodetic for t in tels], dtype=float)
+        lla = lla.reshape(len(tels), 3)
+        ok = ~np.isnan(lla[:, 0])
+        ned = np.full((len(tels), 3), np.nan)
+        if ok.all():
+            ned[:] = frame.to_ned(lla[:, 0], lla[:, 1], lla[:, 2])
+        elif ok.any():
+            ned[ok] = frame.to_ned(lla[ok, 0], lla[ok, 1], lla[ok, 2])
         return ned, ok
 
     def _refresh_status(self) -> None:
@@ -1028,6 +1048,10 @@ class Flight:
 
         results = await asyncio.gather(*(one(k) for k in ks))
         return dict(zip(ks, results, strict=True))
+
+
+_NAN = float("nan")
+_NAN3 = (_NAN, _NAN, _NAN)
 
 
 def _vehicle_list(vehicles: list[Vehicle], most: int = 40) -> str:
