@@ -473,6 +473,7 @@ class Flight:
             for ch in channels:
                 v = Vehicle(ch, self.streamer)
                 v.id = vehicle_id(net.name if self.multi_network else None, v.sysid)
+                v.poll = Vehicle.poll_for(self.n)
                 self.vehicles.append(v)
                 expect = net.autopilot
                 if expect != "auto" and v.dialect.name != expect:

@@ -33,6 +33,17 @@ class Vehicle:
     """``streamer`` is shared by a swarm; a vehicle alone gets its own (20 Hz wall), which
     keeps the last velocity until changed, as MAVSDK's offboard plugin does."""
 
+    #: Wall seconds between two looks at the telemetry while a verb waits for its effect.
+    #: A swarm of a thousand waiting at once would wake the event loop 50 000 times a
+    #: second at 20 ms: a flight sets it by the swarm's size (:meth:`poll_for`).
+    poll: float = 0.02
+
+    @classmethod
+    def poll_for(cls, n: int) -> float:
+        """The polling period for ``n`` vehicles waiting at once: 20 ms up to 400, then
+        growing so that they wake the loop at most 20 000 times a second (≤ 0.1 s)."""
+        return min(0.1, max(0.02, n / 20_000))
+
     def __init__(self, channel: Channel, streamer: SetpointStreamer | None = None) -> None:
         if channel.heartbeat is None:
             raise ValueError("a vehicle is known only after its first HEARTBEAT")
@@ -305,4 +316,4 @@ class Vehicle:
             self.ch.check()
             if loop.time() > deadline:
                 raise error
-            await asyncio.sleep(0.02)
+            await asyncio.sleep(self.poll)
