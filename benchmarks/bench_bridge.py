@@ -354,6 +354,8 @@ def start_sitl(a: argparse.Namespace, n: int, log_dir: Path) -> tuple[Proc, list
     argv += ["--count", str(n // k), "--autopilot", "px4", "--spacing", "5"]
     argv += ["--ready-after", "0.5", "--speedup", f"{a.speedup:g}", "--F", "0,0", "--G", "1"]
     argv += ["--gcs-port", "0", "--px4-streams", "minimal" if a.quiet else "recorded"]
+    if a.coalesce:
+        argv += ["--coalesce"]
     if k > 1:
         # One shared port per network (a radio, a router); network j on BASE + j.
         port = free_port_range(k, 24550)
@@ -865,6 +867,12 @@ def main() -> None:
         help="with --networks: the SITL runs one process per network (no --probe then)",
     )
     p.add_argument(
+        "--coalesce",
+        action="store_true",
+        help="the SITL packs each turn's frames into one datagram per peer, as PX4's MAVLink"
+        " UDP does (default: a datagram per frame, as the earlier tables)",
+    )
+    p.add_argument(
         "--quiet",
         action="store_true",
         help="the SITL's vehicles send only what is asked (default: PX4's recorded streams)",
@@ -912,6 +920,7 @@ def main() -> None:
         f"mavsdk {mavsdk.__version__}; nproc {os.cpu_count()} ({cpu_model}); "
         f"N={a.vehicles}, {a.rate:g} Hz, speedup {a.speedup:g}, layout {a.layout}, "
         f"networks {a.networks}, PX4 streams {'minimal' if a.quiet else 'recorded'}, "
+        f"{'coalesced' if a.coalesce else 'one frame per'} datagram, "
         f"window {a.seconds:g} s after {a.warmup:g} s; load {os.getloadavg()[0]:.2f}",
         flush=True,
     )

@@ -20,8 +20,35 @@ def _f(value: float | None, digits: int = 1) -> str:
     return "—" if value is None else f"{value:.{digits}f}"
 
 
+#: Rows the table shows at most; a larger swarm gets a count per state and these rows,
+#: the vehicles that need the operator first (lost, taken over, waiting, farthest from
+#: their slots).
+MAX_ROWS = 30
+#: States shown first, most urgent first.
+URGENT = ("lost", "taken-over", "stale", "connecting")
+
+
+def _priority(v) -> tuple:
+    urgent = URGENT.index(v.state) if v.state in URGENT else len(URGENT)
+    return (urgent, v.waiting is None, -(v.error or 0.0), v.slot)
+
+
+def shown_rows(vehicles: list, most: int = MAX_ROWS) -> tuple[list, str | None]:
+    """The vehicles to draw (all, in slot order, when they fit) and, for a larger swarm,
+    a line counting every vehicle by state."""
+    if len(vehicles) <= most:
+        return vehicles, None
+    counts: dict[str, int] = {}
+    for v in vehicles:
+        counts[v.state] = counts.get(v.state, 0) + 1
+    by_state = ", ".join(f"{k} {counts[k]}" for k in sorted(counts, key=lambda k: (-counts[k], k)))
+    rows = sorted(vehicles, key=_priority)[:most]
+    return rows, f"{len(vehicles)} vehicles: {by_state}; the {most} that need you first:"
+
+
 def render(status: FlightStatus, events: list[Event]) -> Group:
-    """The whole screen: a header line, a row per vehicle and the latest events."""
+    """The whole screen: a header line, a row per vehicle (at most :data:`MAX_ROWS`) and
+    the latest events."""
     head = Text.assemble(
         (f"{status.mission}  ", "bold"),
         ("phase ", "dim"),
@@ -37,7 +64,8 @@ def render(status: FlightStatus, events: list[Event]) -> Group:
     left = ("ap", "state", "mode")
     for col in ("sys", "ap", "state", "mode", "arm", "link", "batt", "north", "east", "up", "err"):
         table.add_column(col, justify="left" if col in left else "right", no_wrap=True)
-    for v in status.vehicles:
+    rows, counted = shown_rows(status.vehicles)
+    for v in rows:
         p = v.position or (None, None, None)
         style = "red" if v.state in ("lost", "taken-over") else ""
         table.add_row(
@@ -61,7 +89,8 @@ def render(status: FlightStatus, events: list[Event]) -> Group:
         )
         for e in events[-8:]
     ]
-    return Group(head, table, Text(""), *lines)
+    parts = [head] if counted is None else [head, Text(counted, style="dim")]
+    return Group(*parts, table, Text(""), *lines)
 
 
 class TerminalView:

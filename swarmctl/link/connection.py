@@ -197,6 +197,7 @@ class Connection(asyncio.DatagramProtocol):
                 await loop.create_datagram_endpoint(lambda: self, **{where: (ep.host, ep.port)})
             except OSError as exc:  # socket.gaierror is one too
                 raise LinkOpenError.because(ep, exc) from exc
+            _grow_buffers(self.transport.get_extra_info("socket"))
         self._tasks.append(asyncio.create_task(self._heartbeat(), name=f"gcs-heartbeat {ep}"))
 
     async def close(self) -> None:
@@ -548,6 +549,21 @@ _POSITION_ID = fastpath.POSITION_ID.to_bytes(3, "little")
 #: Largest datagram of coalesced frames (below the 1500-byte Ethernet MTU, as PX4's
 #: MAVLink UDP batching).
 DATAGRAM_MAX = 1400
+
+
+#: Socket buffers asked for (the kernel caps them at net.core.rmem_max / wmem_max): a
+#: link that carries hundreds of vehicles receives bursts (a vehicle's unasked streams
+#: before they are turned off, every vehicle's ACK at once) that the default ~200 kB
+#: would drop, taking COMMAND_ACKs with them.
+SOCKET_BUFFER = 4 * 1024 * 1024
+
+
+def _grow_buffers(sock) -> None:
+    import socket
+
+    for opt in (socket.SO_RCVBUF, socket.SO_SNDBUF):
+        with contextlib.suppress(OSError):
+            sock.setsockopt(socket.SOL_SOCKET, opt, SOCKET_BUFFER)
 
 
 def _datagrams(frames: list[bytes]) -> list[bytes]:

@@ -114,9 +114,7 @@ class Vehicle:
             if ack.result != M.MAV_RESULT_ACCEPTED:
                 raise CommandRejected(cmd, ack.result, what)
             return ack
-        raise CommandTimeout(
-            f"{what}: no COMMAND_ACK from vehicle {self.sysid} after {retries} tries"
-        )
+        raise CommandTimeout(f"{what}: no COMMAND_ACK from vehicle {self.id} after {retries} tries")
 
     async def request_streams(self, position_rate: float | None = None) -> None:
         """Ask for the telemetry the controller needs (ArduPilot sends none unless asked)
@@ -124,7 +122,9 @@ class Vehicle:
         streams = dict(self.dialect.streams)
         if position_rate is not None:
             streams[M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT] = position_rate
-        for msg_id, rate in streams.items():
+        # What is turned off first: on a link shared by hundreds of vehicles their
+        # unasked streams are a flood that delays every ACK until it stops.
+        for msg_id, rate in sorted(streams.items(), key=lambda item: item[1] > 0):
             interval = 1e6 / rate if rate > 0 else -1.0  # -1: stop sending it
             try:
                 await self.command(
@@ -142,7 +142,7 @@ class Vehicle:
         await self._until(
             lambda: self.mode == name,
             timeout,
-            ModeTimeout(f"vehicle {self.sysid} never showed {name}"),
+            ModeTimeout(f"vehicle {self.id} never showed {name}"),
         )
 
     @property
@@ -166,13 +166,13 @@ class Vehicle:
         if self.dialect.arm_mode is not None and self.mode != self.dialect.arm_mode:
             await self.set_mode(self.dialect.arm_mode)
         await self._until(
-            lambda: self.ready, timeout, TimeoutError(f"vehicle {self.sysid} never became ready")
+            lambda: self.ready, timeout, TimeoutError(f"vehicle {self.id} never became ready")
         )
 
     async def arm(self, force: bool = False, timeout: float = 5.0) -> None:
         await self.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1, FORCE if force else 0, what="arm")
         await self._until(
-            lambda: self.armed, timeout, ModeTimeout(f"vehicle {self.sysid} never showed armed")
+            lambda: self.armed, timeout, ModeTimeout(f"vehicle {self.id} never showed armed")
         )
 
     async def takeoff(self, altitude: float, timeout: float = 30.0) -> None:
@@ -191,7 +191,7 @@ class Vehicle:
         await self._until(
             lambda: (self.relative_altitude or 0.0) >= 0.9 * altitude,
             timeout,
-            TimeoutError(f"vehicle {self.sysid} did not reach {altitude} m"),
+            TimeoutError(f"vehicle {self.id} did not reach {altitude} m"),
         )
 
     @property
@@ -294,18 +294,18 @@ class Vehicle:
             M.MAV_CMD_NAV_LAND, 0, 0, 0, math.nan, math.nan, math.nan, math.nan, what="land"
         )
         await self._until(
-            lambda: self.mode == "LAND", 5.0, ModeTimeout(f"vehicle {self.sysid} never showed LAND")
+            lambda: self.mode == "LAND", 5.0, ModeTimeout(f"vehicle {self.id} never showed LAND")
         )
 
     async def return_to_launch(self) -> None:
         await self.command(M.MAV_CMD_NAV_RETURN_TO_LAUNCH, what="return to launch")
         await self._until(
-            lambda: self.mode == "RTL", 5.0, ModeTimeout(f"vehicle {self.sysid} never showed RTL")
+            lambda: self.mode == "RTL", 5.0, ModeTimeout(f"vehicle {self.id} never showed RTL")
         )
 
     async def wait_disarmed(self, timeout: float = 60.0) -> None:
         await self._until(
-            lambda: not self.armed, timeout, TimeoutError(f"vehicle {self.sysid} still armed")
+            lambda: not self.armed, timeout, TimeoutError(f"vehicle {self.id} still armed")
         )
 
     async def _until(self, done, timeout: float, error: Exception) -> None:
