@@ -36,12 +36,14 @@ def assignment_cost(costs: Array, assigned: np.ndarray) -> Array:
     return np.take_along_axis(costs, assigned[..., None], axis=-1)[..., 0].sum(axis=-1)
 
 
-def optimal_assignment(x: Array, slots: Array) -> np.ndarray:
+def optimal_assignment(x: Array, slots: Array, costs: Array | None = None) -> np.ndarray:
     """Slot index for every agent minimising the summed squared distance; ``(..., n)``.
 
-    Needs as many slots as agents or more.
+    Needs as many slots as agents or more. ``costs``: ``squared_costs(x, slots)`` when
+    the caller has them already (the same values: not computed again).
     """
-    costs = squared_costs(x, np.broadcast_to(slots, x.shape[:-2] + slots.shape[-2:]))
+    if costs is None:
+        costs = squared_costs(x, np.broadcast_to(slots, x.shape[:-2] + slots.shape[-2:]))
     n, m = costs.shape[-2:]
     if n == m and n <= BRUTE_FORCE_MAX:
         perms = _permutations(n)  # (P, n)

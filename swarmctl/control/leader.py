@@ -129,6 +129,9 @@ class ModifiedLeader:
     acceleration: Array = field(init=False)
     deadlocked: np.ndarray = field(init=False)
     _slow_for: Array = field(init=False)
+    #: (trajectory, tau, x^r) of the last scalar ``nominal`` call: a tick asks for the
+    #: same point up to three times (the step's error and pull-back, the logged nominal).
+    _nominal_memo: tuple | None = field(init=False, default=None, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         self.position = self.trajectory.position(np.zeros(self.batch_shape))
@@ -139,7 +142,13 @@ class ModifiedLeader:
 
     def nominal(self, tau: Array | float) -> Array:
         """``x^r`` at trajectory time ``tau``."""
-        return self.trajectory.position(tau)
+        if np.ndim(tau) != 0:
+            return self.trajectory.position(tau)
+        key = float(tau)
+        memo = self._nominal_memo
+        if memo is None or memo[0] is not self.trajectory or memo[1] != key:
+            memo = self._nominal_memo = (self.trajectory, key, self.trajectory.position(tau))
+        return memo[2].copy()
 
     def step(
         self, tau: Array | float, t: float, dt: float, released: np.ndarray | bool = True
@@ -152,9 +161,10 @@ class ModifiedLeader:
         tau = np.where(released, np.maximum(tau, 0.0), 0.0)
         nominal_v = self.trajectory.velocity_at(tau) * np.asarray(released)[..., None]
         f_c = obstacle_force(self.position, self.obstacles, t, p.k_c, p.rho0, p.s0, self.lam)
-        v = saturate(nominal_v + f_c - p.k_t * (self.position - self.nominal(tau)), p.speed_cap)
+        nominal = self.nominal(tau)
+        v = saturate(nominal_v + f_c - p.k_t * (self.position - nominal), p.speed_cap)
         # Deadlock: the leader has (nearly) stopped while far from where it should be.
-        lagging = np.linalg.norm(self.position - self.nominal(tau), axis=-1) > self.lam
+        lagging = np.linalg.norm(self.position - nominal, axis=-1) > self.lam
         slow = np.linalg.norm(v, axis=-1) < p.deadlock_ratio * p.speed_cap
         self._slow_for = np.where(slow & lagging, self._slow_for + dt, 0.0)
         self.deadlocked = self.deadlocked | (self._slow_for >= p.deadlock_time)

@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 from typing import ClassVar
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from swarmctl.control.assignment import assignment_cost, optimal_assignment, squared_costs
 from swarmctl.control.command import velocity_command
@@ -51,6 +52,9 @@ from swarmctl.control.tracking import (
 DENSE_MAX = 64
 #: exp(-r²/2) < 1e-6 beyond this distance: the local wells of eq. 12 are negligible.
 LOCAL_WELL_RANGE = 5.3
+#: Relative margin (far above rounding) of the bound that lets a renewal of the
+#: assignment be skipped when no assignment can be better (MapfAssigned._none_better).
+RENEW_MARGIN = 1e-9
 
 
 @dataclass(frozen=True)
@@ -272,9 +276,14 @@ class MapfAssigned(FormationController):
         due = switching | ((self.phase == 2) & (t >= self.next_renewal))
         if not due.any():
             return
+        if not switching.any() and self._none_better(x, slots):
+            # No assignment can be better by renew_gain: the one kept is what the
+            # Hungarian method's answer would have left (it is not computed).
+            self.next_renewal[due] = t + self.renew_period
+            return
         slots = np.broadcast_to(slots, x.shape[:-2] + slots.shape[-2:])[due]
-        best = optimal_assignment(x[due], slots)
         costs = squared_costs(x[due], slots)
+        best = optimal_assignment(x[due], slots, costs)
         better = assignment_cost(costs, best) < (1 - self.config.renew_gain) * assignment_cost(
             costs, self.assigned[due]
         )
@@ -282,6 +291,28 @@ class MapfAssigned(FormationController):
         chosen = np.where(take[..., None], best, self.assigned[due])
         self.assigned[due] = chosen
         self.next_renewal[due] = t + self.renew_period
+
+    def _none_better(self, x: Array, slots: Array) -> bool:
+        """Whether no assignment of one large swarm can beat the current one by
+        ``renew_gain`` (then a renewal keeps it, whatever the optimum is).
+
+        Every assignment costs at least the sum over agents of the squared distance to
+        the nearest slot (a k-d tree's); with margins far above rounding
+        (:data:`RENEW_MARGIN`), when that bound is not below ``(1 - renew_gain)`` times
+        the current cost, the renewal's test (optimal cost below it) is false. In doubt
+        (small or batched swarms, non-finite positions), False: the renewal is computed.
+        """
+        if x.ndim != 2 or x.shape[0] <= DENSE_MAX or slots.shape[0] < 2:
+            return False
+        if not (np.isfinite(x).all() and np.isfinite(slots).all()):
+            return False
+        nearest, _ = cKDTree(slots, balanced_tree=False, compact_nodes=False).query(x, k=1)
+        e = x - slots[self.assigned]
+        current = float(np.einsum("ij,ij->", e, e))
+        scale = 1.0 + max(float(np.abs(x).max()), float(np.abs(slots).max()))
+        slack = x.shape[0] * (RENEW_MARGIN * scale) ** 2
+        bound = float(np.dot(nearest, nearest)) * (1.0 - RENEW_MARGIN) - slack
+        return bound >= (1.0 - self.config.renew_gain) * current * (1.0 + RENEW_MARGIN)
 
     def velocity(
         self,

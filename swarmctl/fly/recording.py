@@ -88,17 +88,29 @@ class FlightRecorder:
         self.ticks += 1
         n = len(vehicles)
         unknown = np.isnan(ned).any(axis=1)
-        x = [None if u else p for u, p in zip(unknown, (ned * [1, 1, -1]).tolist(), strict=True)]
-        v: list = [None] * n
-        errors: list = [None] * n
-        active = [False] * n
-        for j, k in enumerate(commanded):
-            v[k] = list(vehicles[k].velocity)
-            active[k] = True
-            if step is not None and j < len(step.errors):
-                errors[k] = float(step.errors[j])
-        if step is not None and phase in TRACKED_PHASES:
-            self.tracking.add(str(phase), [e for e in errors if e is not None])
+        x = (ned * [1, 1, -1]).tolist()
+        if unknown.any():
+            x = [None if u else p for u, p in zip(unknown.tolist(), x, strict=True)]
+        commanded = list(commanded)
+        errs: list = []
+        if step is not None:
+            # The errors of the commanded vehicles (in their order), as Python floats.
+            errs = np.asarray(step.errors[: len(commanded)], dtype=float).tolist()
+        if commanded == list(range(n)):  # every vehicle, in slot order (the usual case)
+            v: list = [list(veh.velocity) for veh in vehicles]
+            active = [True] * n
+            errors: list = errs + [None] * (n - len(errs))
+        else:
+            v = [None] * n
+            errors = [None] * n
+            active = [False] * n
+            for k in commanded:
+                v[k] = list(vehicles[k].velocity)
+                active[k] = True
+            for k, e in zip(commanded, errs, strict=False):
+                errors[k] = e
+        if step is not None and phase in TRACKED_PHASES:  # figures: independent of order
+            self.tracking.add(str(phase), np.asarray(errs, dtype=float))
         sep = separation
         if sep is None:
             pts = ned[~unknown]
@@ -150,15 +162,21 @@ class FlightRecorder:
         if errors is None:
             errors = [r.error for r in rows]
         self._link_quality(vehicles, rate)
+        if ned is None:
+            positions: list = [None] * len(rows)
+        else:
+            ned = np.asarray(ned, dtype=float)
+            unknown = np.isnan(ned).any(axis=1).tolist()
+            positions = [
+                None if u else (p[0], p[1], -p[2])
+                for u, p in zip(unknown, ned.tolist(), strict=True)
+            ]
         for k, r in enumerate(rows):
             tel = vehicles[k].telemetry
             r.state = str(states[k])
             r.mode = tel.mode
             r.armed = tel.armed
-            p = None if ned is None else ned[k]
-            r.position = (
-                None if p is None or np.isnan(p).any() else (float(p[0]), float(p[1]), float(-p[2]))
-            )
+            r.position = positions[k]
             r.setpoint = None if v[k] is None else tuple(v[k])
             r.error = errors[k]
             if tel.geodetic is not None:

@@ -36,6 +36,7 @@ from dataclasses import dataclass, field, replace
 from typing import Any, Literal, Protocol
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from swarmctl.control.assignment import optimal_assignment
 from swarmctl.fly.geofence import Geofence
@@ -337,11 +338,8 @@ class Supervisor:
             seen = np.flatnonzero(commanded | self._visible(s, commanded))
             if len(seen) > 1:
                 pts = np.column_stack([ne[seen], up[seen]])
-                dist = np.linalg.norm(pts[:, None] - pts[None], axis=-1)
-                dist[np.diag_indices(len(seen))] = np.inf
-                d.separation = float(dist.min())
+                d.separation, a, b = closest_pair(pts)
                 if d.separation < fs.min_separation:
-                    a, b = np.unravel_index(dist.argmin(), dist.shape)
                     pair = [p.sysids[seen[a]], p.sysids[seen[b]]]
                     d.notice(
                         "separation",
@@ -445,11 +443,14 @@ class Supervisor:
     def _back(self, s: Snapshot, d: Decision) -> list[int]:
         p, fs = self.policy, self.policy.failsafe
         back = []
-        for k in range(s.n):
-            fresh = s.position_age[k] < fs.stale_after and s.heartbeat_age[k] < min(
-                fs.link_timeout, 2.0
-            )
-            if self.states[k] == VehicleState.LOST and fresh:
+        if VehicleState.LOST not in self.states:
+            return back
+        lost = [k for k, st in enumerate(self.states[: s.n]) if st == VehicleState.LOST]
+        fresh = (np.asarray(s.position_age) < fs.stale_after) & (
+            np.asarray(s.heartbeat_age) < min(fs.link_timeout, 2.0)
+        )
+        for k in lost:
+            if fresh[k]:
                 self.states[k] = VehicleState.BACK
                 back.append(k)
                 d.notice(
@@ -463,27 +464,32 @@ class Supervisor:
     def _judge_links(self, s: Snapshot, d: Decision) -> Outcome | None:
         p, fs = self.policy, self.policy.failsafe
         self._back(s, d)
-        for k in list(self.commanded):
-            if s.heartbeat_age[k] > fs.link_timeout or s.position_age[k] > fs.link_timeout:
-                what = "heartbeat" if s.heartbeat_age[k] > fs.link_timeout else "position"
-                self._retire(k, s, d, VehicleState.LOST)
-                d.notice(
-                    "vehicle-lost",
-                    f"vehicle {p.sysids[k]}: no {what} for {fs.link_timeout:g} s "
-                    f"(policy: {fs.on_link_loss})",
-                    "error",
-                    sysid=p.sysids[k],
-                )
-                if fs.on_link_loss == "hold":
-                    return Outcome.FAILSAFE_HOLD
-                if fs.on_link_loss == "land":
-                    return Outcome.LAND_ALL
+        silent = (np.asarray(s.heartbeat_age) > fs.link_timeout) | (
+            np.asarray(s.position_age) > fs.link_timeout
+        )
+        # Judged on the snapshot, each silent vehicle in commanded order (as it is met).
+        lost = [k for k in self.commanded if silent[k]] if silent.any() else []
+        for k in lost:
+            what = "heartbeat" if s.heartbeat_age[k] > fs.link_timeout else "position"
+            self._retire(k, s, d, VehicleState.LOST)
+            d.notice(
+                "vehicle-lost",
+                f"vehicle {p.sysids[k]}: no {what} for {fs.link_timeout:g} s "
+                f"(policy: {fs.on_link_loss})",
+                "error",
+                sysid=p.sysids[k],
+            )
+            if fs.on_link_loss == "hold":
+                return Outcome.FAILSAFE_HOLD
+            if fs.on_link_loss == "land":
+                return Outcome.LAND_ALL
         return self._judge_modes(s, d)
 
     def _judge_modes(self, s: Snapshot, d: Decision) -> Outcome | None:
         """Vehicles that left the velocity mode: our own failure, or a pilot's takeover."""
         p = self.policy
-        left = [k for k in self.commanded if not (s.in_velocity_mode[k] and s.armed[k])]
+        flying = np.asarray(s.in_velocity_mode, dtype=bool) & np.asarray(s.armed, dtype=bool)
+        left = [k for k in self.commanded if not flying[k]] if not flying.all() else []
         if not left:
             return None
         self._takeovers = [(k, t) for k, t in self._takeovers if s.t - t <= TOGETHER]
@@ -535,6 +541,49 @@ class Supervisor:
         d.retired.append(k)
         if self.commanded and self.control is not None:
             self.control.retire(j, x)
+
+
+#: Above this many points :func:`closest_pair` finds its candidates with a k-d tree.
+CLOSEST_PAIR_DENSE_MAX = 64
+#: Relative margin of the k-d tree's closest distance within which every pair is a
+#: candidate, its distance then computed exactly as the dense matrix computes it.
+NEAR_TIE = 1e-9
+
+
+def _pair_distances(pts: np.ndarray) -> np.ndarray:
+    """The dense ``(m, m)`` distance matrix, the diagonal infinite."""
+    dist = np.linalg.norm(pts[:, None] - pts[None], axis=-1)
+    dist[np.diag_indices(len(pts))] = np.inf
+    return dist
+
+
+def closest_pair(pts: np.ndarray) -> tuple[float, int, int]:
+    """``(distance, a, b)`` of the two closest of ``pts`` ``(m, 3)``, ``m ≥ 2``.
+
+    The dense matrix's values exactly: the distance is its ``min()`` and ``(a, b)`` the
+    first cell holding it (row-major: the smallest ``a``, then the smallest ``b > a``).
+    For many points a k-d tree finds the pairs within a hair (:data:`NEAR_TIE`) of the
+    closest distance and only their distances are computed, as the matrix does, so no
+    ``(m, m)`` matrix is built; non-finite coordinates take the dense way.
+    """
+    pts = np.asarray(pts, dtype=float)
+    m = len(pts)
+    if m <= CLOSEST_PAIR_DENSE_MAX or not np.isfinite(pts).all():
+        dist = _pair_distances(pts)
+        a, b = np.unravel_index(dist.argmin(), dist.shape)
+        return float(dist.min()), int(a), int(b)
+    tree = cKDTree(pts, balanced_tree=False, compact_nodes=False)
+    near, _ = tree.query(pts, k=2)
+    closest = float(near[:, 1].min())
+    scale = 1.0 + float(np.abs(pts).max())
+    radius = closest + NEAR_TIE * (closest + scale)
+    pairs = tree.query_pairs(radius, output_type="ndarray")  # i < j
+    i, j = pairs[:, 0], pairs[:, 1]
+    dist = np.linalg.norm(pts[i] - pts[j], axis=-1)
+    best = dist.min()
+    tied = np.flatnonzero(dist == best)
+    k = tied[np.lexsort((j[tied], i[tied]))[0]]
+    return float(best), int(i[k]), int(j[k])
 
 
 def altitude_hold(target: np.ndarray, up: np.ndarray, gain: float, max_climb: float) -> np.ndarray:
