@@ -40,6 +40,10 @@ class MqttSpec(Section):
     keepalive: Annotated[int, Field(ge=5)] = 30
     reconnect_min: PositiveFloat = 0.5
     reconnect_max: PositiveFloat = 10.0
+    #: ``schema`` in the mission: the payload schema. 1, a swarm message and one message
+    #: per vehicle per interval; 2, the whole swarm's telemetry as one message of
+    #: per-vehicle arrays (``docs/mqtt.md``). (Named apart from pydantic's ``schema``.)
+    payload_schema: Literal[1, 2] = Field(1, alias="schema")
 
     @model_validator(mode="after")
     def _password(self) -> MqttSpec:

@@ -6,6 +6,10 @@ reconnect; telemetry is a snapshot of the flight's status taken by this task at 
 own rate, and the snapshots missed while disconnected are dropped and counted; and the client reconnects with
 exponential backoff on its own. Commands are taken only from a fresh session
 (clean start, retained command messages ignored), so a command is never replayed.
+
+Telemetry follows ``mqtt.schema``: 1 publishes the swarm message and one message per
+vehicle each interval, 2 the whole swarm in the one swarm message (and no per-vehicle
+topic), which is what makes a thousand vehicles affordable.
 """
 
 from __future__ import annotations
@@ -34,6 +38,8 @@ class MqttInterface:
     def __init__(self, port: FlightPort, spec: MqttSpec, base: Path | None = None) -> None:
         self.port = port
         self.spec = spec
+        #: The payload schema (``mqtt.schema``): 2 publishes no per-vehicle topics.
+        self.schema = spec.payload_schema
         self.topics = Topics(spec.topic_prefix(port.mission_name))
         self.password = spec.password(base)
         self.base = base
@@ -98,7 +104,7 @@ class MqttInterface:
             "will": aiomqtt.Will(
                 self.topics.status,
                 payloads.status_payload(
-                    "offline", self.port.mission_name, reason="connection lost"
+                    "offline", self.port.mission_name, self.schema, reason="connection lost"
                 ),
                 qos=1,
                 retain=True,
@@ -132,7 +138,7 @@ class MqttInterface:
                     await client.subscribe(self.topics.command, qos=1)
                     await client.publish(
                         self.topics.status,
-                        payloads.status_payload("online", self.port.mission_name),
+                        payloads.status_payload("online", self.port.mission_name, self.schema),
                         qos=1,
                         retain=True,
                         timeout=PUBLISH_TIMEOUT,
@@ -158,13 +164,13 @@ class MqttInterface:
             await asyncio.sleep(backoff)
             if self.counters["connects"]:
                 missed = (asyncio.get_running_loop().time() - down_since) * self.spec.telemetry_rate
-                self.counters["dropped"] += round(missed) * (1 + len(self.port.status.vehicles))
+                self.counters["dropped"] += round(missed) * self._messages_per_snapshot()
             backoff = min(2 * backoff, self.spec.reconnect_max)
 
     async def _publish_event(self, client: aiomqtt.Client, e: Event) -> None:
         await client.publish(
             self.topics.events,
-            payloads.event_payload(e),
+            payloads.event_payload(e, self.schema),
             qos=self.spec.qos,
             timeout=PUBLISH_TIMEOUT,
         )
@@ -177,15 +183,31 @@ class MqttInterface:
     async def _publish_offline(self, client: aiomqtt.Client) -> None:
         await self._drain(client)
         await self._publish_state(client)
-        offline = payloads.status_payload("offline", self.port.mission_name, reason="ended")
+        offline = payloads.status_payload(
+            "offline", self.port.mission_name, self.schema, reason="ended"
+        )
         await client.publish(
             self.topics.status, offline, qos=1, retain=True, timeout=PUBLISH_TIMEOUT
         )
         self._closed.set()
 
+    def _messages_per_snapshot(self) -> int:
+        """Schema 1: the swarm and one per vehicle; schema 2: the swarm message alone."""
+        return 1 if self.schema == 2 else 1 + len(self.port.status.vehicles)
+
     async def _publish_state(self, client: aiomqtt.Client) -> None:
         status = self.port.status
         commanded = self.port.commanded
+        if self.schema == 2:  # the whole swarm in one message; no per-vehicle topics
+            await client.publish(
+                self.topics.swarm,
+                payloads.swarm_payload_v2(status, commanded),
+                qos=self.spec.qos,
+                retain=True,
+                timeout=PUBLISH_TIMEOUT,
+            )
+            self.counters["published"] += 1
+            return
         await client.publish(
             self.topics.swarm,
             payloads.swarm_payload(status, commanded),
@@ -195,7 +217,7 @@ class MqttInterface:
         )
         for v in status.vehicles:
             await client.publish(
-                self.topics.vehicle(v.sysid),
+                self.topics.vehicle(v.id),
                 payloads.vehicle_payload(v, status.t),
                 qos=self.spec.qos,
                 timeout=PUBLISH_TIMEOUT,
@@ -266,7 +288,7 @@ class MqttInterface:
         t = self.port.status.t
         await client.publish(
             self.topics.ack,
-            payloads.ack_payload(cid, name, accepted, reason, t),
+            payloads.ack_payload(cid, name, accepted, reason, t, self.schema),
             qos=1,
             timeout=PUBLISH_TIMEOUT,
         )

@@ -2,7 +2,9 @@
 
 It subscribes to the bridge's whole topic tree and rebuilds the same
 :class:`~swarmctl.fly.events.FlightStatus` and event list the bridge's own terminal
-view shows, so both operators see one picture.
+view shows, so both operators see one picture. It reads both payload schemas (told
+apart by each message's ``schema`` field): schema 1's per-vehicle topics and schema 2's
+whole swarm in the swarm message give the same table.
 """
 
 from __future__ import annotations
@@ -45,11 +47,15 @@ class MonitorState:
             st.min_separation = data.get("min_separation")
             st.leader = tuple(data["leader"]) if data.get("leader") else None
             st.ticks = data.get("ticks", st.ticks)
+            if data.get("schema", 1) >= 2:  # every vehicle's telemetry is in this message
+                st.vehicles = payloads.vehicles_from_v2(data)
         elif topic.startswith(f"{t.prefix}/vehicles/"):
             v = payloads.vehicle_from(data)
-            rows = {r.sysid: r for r in self.status.vehicles}
-            rows[v.sysid] = v
-            self.status.vehicles = [rows[k] for k in sorted(rows, key=lambda s: (rows[s].slot, s))]
+            rows = {r.id: r for r in self.status.vehicles}
+            rows[v.id] = v
+            self.status.vehicles = sorted(
+                rows.values(), key=lambda r: (r.slot, r.network or "", r.sysid)
+            )
         elif topic == t.events:
             self.events.append(payloads.event_from(data))
         elif topic == t.ack:
