@@ -7,13 +7,14 @@ whole swarm in one message) through a real mosquitto (its own process), with a
 subscriber process counting what arrives. For each run: the control tick's latency
 (from the flight log: reading the positions to the last setpoint sent), the achieved
 tick rate, the bridge's CPU, and the MQTT messages received per second. One MAVLink
-network holds at most 254 vehicles, so this mode is limited to that many until the
-stand-in serves several networks.
+network holds at most 254 vehicles: a larger N flies ``--networks`` networks (default
+ceil(N / 250); the stand-in's ``--networks``, one shared port each, coalesced datagrams).
 
     python benchmarks/bench_mqtt.py --vehicles 100 --seconds 30 --schema 1
+    python benchmarks/bench_mqtt.py --vehicles 1000 --control-rate 10 --rate 5 --schema 2
 
 Isolated mode (``--isolated``): the publishing cost alone, for swarms the stand-in cannot
-fly yet. For each case ``N:schema`` a fresh worker process runs the real
+fly (or to see the publishing alone). For each case ``N:schema`` a fresh worker process runs the real
 ``MqttInterface`` on a synthetic status of N vehicles (refreshed at the telemetry rate,
 as the bridge refreshes its own; ids ``"net:sysid"`` on ceil(N/254) networks), once
 without MQTT and once publishing to a real mosquitto, side by side; its CPU (% of one
@@ -26,9 +27,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -41,14 +42,9 @@ import yaml
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "tests"))
 from mqtt_broker import Broker  # noqa: E402  (the tests' broker helper: a real mosquitto)
+from udp_ports import free_udp_base  # noqa: E402
 
 PREFIX = "swarmctl/bench"
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def grid(n: int) -> tuple[int, int]:
@@ -57,8 +53,27 @@ def grid(n: int) -> tuple[int, int]:
     return rows, n // rows
 
 
-def mission(n: int, port: int, mqtt_port: int | None, rate: float, schema: int = 1) -> dict:
+def mission(
+    n: int,
+    port: int,
+    mqtt_port: int | None,
+    rate: float,
+    schema: int = 1,
+    networks: int = 1,
+    control_rate: float = 20.0,
+) -> dict:
+    """The flight; with ``networks`` > 1 the vehicles are that many MAVLink networks of
+    n / networks, network j on UDP ``port + j``."""
     rows, cols = grid(n)
+    if networks == 1:
+        vehicles: dict = {"links": [f"udpin:127.0.0.1:{port}"], "count": n}
+    else:
+        vehicles = {
+            "networks": [
+                {"links": [f"udpin:127.0.0.1:{port + j}"], "count": n // networks}
+                for j in range(networks)
+            ]
+        }
     data = {
         "name": "bench-mqtt",
         "formation": {"shape": "grid", "rows": rows, "cols": cols, "spacing": 5.0},
@@ -67,13 +82,14 @@ def mission(n: int, port: int, mqtt_port: int | None, rate: float, schema: int =
         "tolerance": 0.5,
         "plant": {"F": [0, 0], "G": [[1, 0], [0, 1]]},
         "leader": {"velocity": [0.5, 0.0], "start_when": "start"},
-        "vehicles": {
-            "links": [f"udpin:127.0.0.1:{port}"],
-            "count": n,
-            "connect_timeout": 60,
-            "ready_timeout": 60,
+        "vehicles": {**vehicles, "connect_timeout": 60 + n / 10, "ready_timeout": 60 + n / 5},
+        "flight": {
+            "altitude": 10,
+            "rate": control_rate,
+            "telemetry_rate": control_rate,
+            "max_time": 3600,
+            "takeoff_timeout": 60 + n / 10,
         },
-        "flight": {"altitude": 10, "rate": 20, "telemetry_rate": 20, "max_time": 3600},
         "failsafe": {"min_separation": 0.5, "link_timeout": 5.0, "stale_after": 1.0},
         "log": {"tlog": False, "plots": False},
     }
@@ -124,19 +140,27 @@ asyncio.run(main())
 
 
 def run_once(
-    n: int, seconds: float, rate: float, with_mqtt: bool, tmp: Path, schema: int = 1
+    n: int,
+    seconds: float,
+    rate: float,
+    with_mqtt: bool,
+    tmp: Path,
+    schema: int = 1,
+    networks: int = 1,
+    control_rate: float = 20.0,
 ) -> dict:
-    port = free_udp_port()
+    port = free_udp_base(networks)
     broker = Broker(tmp / ("broker" if with_mqtt else "none")).start() if with_mqtt else None
-    sitl = subprocess.Popen(
-        [sys.executable, "-m", "swarmctl_sitl", "--count", str(n), "--layout", "shared"]
-        + ["--shared-port", str(port), "--spacing", "5", "--ready-after", "0.5"]
-        + ["--F", "0,0", "--G", "1", "--position-rate", "20"],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
+    argv = [sys.executable, "-m", "swarmctl_sitl", "--count", str(n // networks)]
+    argv += ["--layout", "shared", "--shared-port", str(port), "--spacing", "5"]
+    argv += ["--ready-after", "0.5", "--F", "0,0", "--G", "1"]
+    argv += ["--position-rate", f"{control_rate:g}"]
+    if networks > 1:
+        argv += ["--networks", str(networks), "--coalesce"]
+    sitl = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     path = tmp / f"mission-{'mqtt' if with_mqtt else 'plain'}.yaml"
-    path.write_text(yaml.safe_dump(mission(n, port, broker.port if broker else None, rate, schema)))
+    spec = mission(n, port, broker.port if broker else None, rate, schema, networks, control_rate)
+    path.write_text(yaml.safe_dump(spec))
     out = tmp / f"out-{'mqtt' if with_mqtt else 'plain'}"
     bridge = subprocess.Popen(
         [sys.executable, "-m", "swarmctl", "fly", "--mission", str(path), "--no-sitl", "--json"]
@@ -186,6 +210,8 @@ def run_once(
     return {
         "mode": "flight",
         "vehicles": n,
+        "networks": networks,
+        "control_rate_hz": control_rate,
         "schema": schema,
         "rate_hz": rate,
         "mqtt": with_mqtt,
@@ -327,6 +353,12 @@ def main() -> None:
         default="1000:2,100:1",
         help="isolated mode: N:schema,... (default 1000:2,100:1)",
     )
+    ap.add_argument(
+        "--networks", type=int, help="flight mode: MAVLink networks (default: ceil(N / 250))"
+    )
+    ap.add_argument(
+        "--control-rate", type=float, default=20.0, help="flight mode: control and position Hz"
+    )
     args = ap.parse_args()
     if args.isolated:
         cases = [tuple(int(x) for x in c.split(":")) for c in args.cases.split(",")]
@@ -334,16 +366,27 @@ def main() -> None:
             raise SystemExit("--cases: schema 1 or 2")
         isolated(cases, args.rate, args.seconds)
         return
-    if args.vehicles > 254:
-        raise SystemExit("flight mode: one MAVLink network holds at most 254 vehicles")
+    networks = args.networks or math.ceil(args.vehicles / 250)
+    if args.vehicles % networks or args.vehicles // networks > 254:
+        raise SystemExit("flight mode: N / networks vehicles per network, at most 254 each")
     with tempfile.TemporaryDirectory(prefix="bench-mqtt-") as d:
         tmp = Path(d)
         rows = [
-            run_once(args.vehicles, args.seconds, args.rate, m, tmp, args.schema)
+            run_once(
+                args.vehicles,
+                args.seconds,
+                args.rate,
+                m,
+                tmp,
+                args.schema,
+                networks,
+                args.control_rate,
+            )
             for m in (False, True)
         ]
     print(
-        f"bridge flying {args.vehicles} SITL vehicles at 20 Hz, {args.seconds:g} s window, "
+        f"bridge flying {args.vehicles} SITL vehicles on {networks} network(s) at "
+        f"{args.control_rate:g} Hz, {args.seconds:g} s window, "
         f"MQTT schema {args.schema} at {args.rate:g} Hz"
     )
     print(
