@@ -18,6 +18,25 @@ A run is real time when sim/real and the position rate are both ≥ ``--toleranc
     python benchmarks/bench_sitl.py --profile 25          # cProfile, the 25 top functions
     python benchmarks/bench_sitl.py --coalesce            # several frames per datagram
     python benchmarks/bench_sitl.py --find-max --speedups 1 10 --window 8
+
+Several networks (``--networks K``): K networks of ``--count`` vehicles each, every
+network on the ``shared`` layout (one port per network, ``SitlNetworks``), either all
+in one stand-in process (the default) or one process per network (``--processes``).
+A listener process binds every network's port and counts the frames of each network
+and the GLOBAL_POSITION_INT of each (network, sysid). It reports the CPU of every
+stand-in process (% of one core, from its own ``time.process_time()``), each network's
+sim/real and the position rate received per vehicle (mean and worst vehicle):
+
+    python benchmarks/bench_sitl.py --networks 4 --count 250 --coalesce
+    python benchmarks/bench_sitl.py --networks 4 --count 250 --coalesce --processes
+    python benchmarks/bench_sitl.py --networks 4 --count 250 --coalesce --per-message  # before
+    # with a bridge's load: a velocity setpoint to every vehicle at 10 Hz
+    python benchmarks/bench_sitl.py --networks 4 --count 250 --coalesce --setpoints 10
+    # PX4's recorded unasked streams (~260 msg/s a vehicle) from the start, turned off
+    # (SET_MESSAGE_INTERVAL -1, all but position and attitude) after 5 s: how long until
+    # the stand-in is back in real time
+    python benchmarks/bench_sitl.py --networks 4 --count 250 --coalesce \
+        --px4-streams recorded --streams-off 5
 """
 
 from __future__ import annotations
@@ -222,6 +241,317 @@ async def measure(
             gcs_sock.close()
 
 
+# --- several networks --------------------------------------------------------------------
+def _net_listener(
+    base: int, k: int, conn, ready, setpoint_rate: float = 0.0, sysids: list | None = None
+) -> None:
+    """Bind base .. base+k-1 (network j's shared port is base + j) and count frames.
+
+    With ``setpoint_rate``, also send every vehicle of every network a velocity
+    SET_POSITION_TARGET_LOCAL_NED at that rate (one frame a datagram), as a bridge does.
+
+    "snap" answers (t, [(datagrams, frames, positions, per-sysid positions)] per network);
+    ("off", [msg ids]) sends every network SET_MESSAGE_INTERVAL -1 for each id (to all
+    vehicles: target_system 0), from the port its vehicles send to.
+    """
+    from pymavlink.dialects.v20 import common as mavlink
+
+    sel = selectors.DefaultSelector()
+    socks = []
+    for j in range(k):
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
+        s.bind(("127.0.0.1", base + j))
+        s.setblocking(False)
+        sel.register(s, selectors.EVENT_READ, j)
+        socks.append(s)
+    ready.set()
+    datagrams = [0] * k
+    frames = [0] * k
+    positions = [[0] * 256 for _ in range(k)]
+    sources: list = [None] * k
+    mav = mavlink.MAVLink(None, 255, mavlink.MAV_COMP_ID_MISSIONPLANNER)
+    setpoints = [
+        mavlink.MAVLink_set_position_target_local_ned_message(
+            0,
+            s,
+            1,
+            mavlink.MAV_FRAME_LOCAL_NED,
+            0b0000_1111_1100_0111,
+            0,
+            0,
+            0,
+            1,
+            0,
+            0,
+            0,
+            0,
+            0,
+            0,
+            0,
+        ).pack(mav)
+        for s in (sysids or [])
+    ]
+    next_setpoints = time.monotonic()
+    while True:
+        if setpoint_rate and time.monotonic() >= next_setpoints:
+            next_setpoints += 1.0 / setpoint_rate
+            for j, s in enumerate(socks):
+                if sources[j] is not None:
+                    for frame in setpoints:
+                        s.sendto(frame, sources[j])
+        for key, _ in sel.select(timeout=0.01 if setpoint_rate else 0.02):
+            s, j = key.fileobj, key.data
+            pos = positions[j]
+            while True:
+                try:
+                    data, addr = s.recvfrom(4096)
+                except BlockingIOError:
+                    break
+                sources[j] = addr
+                datagrams[j] += 1
+                i, n = 0, len(data)
+                while i + 10 <= n and data[i] == 0xFD:
+                    frames[j] += 1
+                    if data[i + 7] == GLOBAL_POSITION_INT and not data[i + 8] | data[i + 9]:
+                        pos[data[i + 5]] += 1
+                    i += 12 + data[i + 1] + (13 if data[i + 2] & 1 else 0)
+        while conn.poll():
+            cmd = conn.recv()
+            if cmd == "snap":
+                conn.send(
+                    (
+                        time.monotonic(),
+                        [
+                            (datagrams[j], frames[j], sum(positions[j]), list(positions[j]))
+                            for j in range(k)
+                        ],
+                    )
+                )
+            elif isinstance(cmd, tuple) and cmd[0] == "off":
+                for j, s in enumerate(socks):
+                    if sources[j] is None:
+                        continue
+                    for msg_id in cmd[1]:
+                        m = mavlink.MAVLink_command_long_message(
+                            0, 0, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msg_id, -1, 0, 0, 0, 0, 0
+                        )
+                        s.sendto(m.pack(mav), sources[j])
+                conn.send("sent")
+            else:
+                for s in socks:
+                    s.close()
+                return
+
+
+def _standin(cfgs: list, conn, ready, fast: bool = True) -> None:
+    """Run ``SitlNetworks(configs=cfgs)`` in this process; answer "snap" until "stop".
+
+    "snap" answers (process CPU s, wall s, [(sim_time, lag s, sent, setpoints received)
+    per network]).
+    ``fast`` False: every message through pymavlink (``Sitl.fast_telemetry``).
+    """
+    from swarmctl_sitl.networks import SitlNetworks
+
+    Sitl.fast_telemetry = fast
+
+    async def run() -> None:
+        loop = asyncio.get_running_loop()
+        async with SitlNetworks(configs=cfgs) as nets:
+            ready.set()
+            while True:
+                await asyncio.sleep(0.02)
+                while conn.poll():
+                    if conn.recv() != "snap":
+                        return
+                    conn.send(
+                        (
+                            time.process_time(),
+                            loop.time(),
+                            [
+                                (
+                                    s.sim_time,
+                                    s._target_time(loop) - s.sim_time,
+                                    s.counters().get("sent", 0),
+                                    sum(v.counters["setpoints"] for v in s.vehicles),
+                                )
+                                for s in nets
+                            ],
+                        )
+                    )
+
+    asyncio.run(run())
+
+
+@dataclass
+class NetworkResult:
+    networks: int
+    count: int
+    processes: int
+    window: float
+    cpu: list[float]  # per stand-in process, fraction of one core
+    sim_ratio: list[float]  # per network
+    pos_mean: list[float]  # per network: received / expected, mean over vehicles
+    pos_worst: list[float]  # per network: the worst vehicle's
+    frames_per_s: float
+    setpoints_per_s: float  # received by the stand-ins (all networks)
+    recovery: float | None = None  # s from streams off to real time (lag < 2 steps)
+    #: --streams-off: (worst sim/real, lag s, frames/s received) before the streams went off
+    overload: tuple[float, float, float] | None = None
+
+    def realtime(self, tol: float) -> bool:
+        return min(self.sim_ratio) >= tol and min(self.pos_mean) >= tol
+
+    def lines(self) -> list[str]:
+        how = "1 process" if self.processes == 1 else f"{self.processes} processes"
+        out = [
+            f"{self.networks} networks x {self.count} vehicles, {how}: CPU "
+            + " + ".join(f"{100 * c:.1f}" for c in self.cpu)
+            + f" = {100 * sum(self.cpu):.1f} % of a core; sim/real min {min(self.sim_ratio):.3f};"
+            f" position rate mean {sum(self.pos_mean) / len(self.pos_mean):.3f}, worst vehicle"
+            f" {min(self.pos_worst):.3f}; {self.frames_per_s:.0f} frames/s received"
+            + (f"; {self.setpoints_per_s:.0f} setpoints/s handled" if self.setpoints_per_s else "")
+        ]
+        for j in range(self.networks):
+            out.append(
+                f"  network {j}: sim/real {self.sim_ratio[j]:.3f}  position rate mean"
+                f" {self.pos_mean[j]:.3f} worst {self.pos_worst[j]:.3f}"
+            )
+        if self.overload is not None:
+            ratio, lag, fps = self.overload
+            out.append(
+                f"  recorded streams on: sim/real {ratio:.3f}, {lag:.1f} s behind when turned off,"
+                f" {fps:.0f} frames/s received"
+            )
+        if self.recovery is not None:
+            out.append(
+                f"  back in real time {self.recovery:.1f} s after the streams were turned off"
+            )
+        return out
+
+
+def measure_networks(a: argparse.Namespace) -> NetworkResult:
+    k, n = a.networks, a.count
+    base = free_port_range(k)
+    cfg = SitlConfig(
+        count=n,
+        autopilot="px4",
+        layout="shared",
+        shared_port=base,
+        speedup=a.speedup,
+        physics_rate=a.physics_rate,
+        position_rate=a.position_rate,
+        ready_after=0.5,
+        coalesce=a.coalesce,
+        px4_streams=a.px4_streams,
+    )
+    from swarmctl_sitl.networks import network_configs
+
+    cfgs = network_configs(cfg, k)
+    groups = [[c] for c in cfgs] if a.processes else [cfgs]
+    lconn, lchild = mp.Pipe()
+    lready = mp.Event()
+    listener = mp.Process(
+        target=_net_listener,
+        args=(base, k, lchild, lready, a.setpoints, cfg.sysids or list(range(1, n + 1))),
+        daemon=True,
+    )
+    listener.start()
+    procs = []
+    try:
+        if not lready.wait(30):
+            raise RuntimeError("listener did not start")
+        for g in groups:
+            conn, child = mp.Pipe()
+            ready = mp.Event()
+            proc = mp.Process(
+                target=_standin, args=(g, child, ready, not a.per_message), daemon=True
+            )
+            proc.start()
+            procs.append((proc, conn, ready))
+        for _proc, _c, ready in procs:
+            if not ready.wait(60):
+                raise RuntimeError("stand-in did not start")
+
+        def snap() -> tuple:
+            for _p, conn, _r in procs:
+                conn.send("snap")
+            lconn.send("snap")
+            return [conn.recv() for _p, conn, _r in procs], lconn.recv()
+
+        recovery = overload = None
+        t_start = time.monotonic()
+        if a.streams_off is not None:
+            from swarmctl_sitl import telemetry as tm
+
+            before, (q0, m0) = snap()
+            time.sleep(a.streams_off)
+            during, (q1, m1) = snap()
+            overload = (
+                min(
+                    (y[0] - x[0]) / ((d1[1] - d0[1]) * a.speedup)
+                    for d0, d1 in zip(before, during, strict=True)
+                    for x, y in zip(d0[2], d1[2], strict=True)
+                ),
+                max(y[1] for d in during for y in d[2]),
+                sum(m1[j][1] - m0[j][1] for j in range(k)) / (q1 - q0),
+            )
+            keep = {33, 32, 30, 0}  # position, local position, attitude, heartbeat
+            lconn.send(("off", [m for m in tm.PX4_RECORDED_RATES if m not in keep]))
+            lconn.recv()
+            t_off = time.monotonic()
+            while time.monotonic() - t_off < 120:
+                time.sleep(0.1)
+                stand, _l = snap()
+                lag = max(x[1] for s in stand for x in s[2])
+                if lag < 2.0 / a.physics_rate:
+                    recovery = time.monotonic() - t_off
+                    break
+            warm = a.warmup
+        else:
+            warm = max(0.0, a.warmup - (time.monotonic() - t_start))
+        time.sleep(warm)
+        stand0, (r0, l0) = snap()
+        time.sleep(a.window)
+        stand1, (r1, l1) = snap()
+        cpu = [(s1[0] - s0[0]) / (s1[1] - s0[1]) for s0, s1 in zip(stand0, stand1, strict=True)]
+        sims = []
+        for s0, s1 in zip(stand0, stand1, strict=True):
+            wall = s1[1] - s0[1]
+            sims += [
+                (b[0] - a0[0]) / (wall * a.speedup) for a0, b in zip(s0[2], s1[2], strict=True)
+            ]
+        dt = r1 - r0
+        expected = a.position_rate * a.speedup * dt
+        mean, worst = [], []
+        sysids = cfg.sysids or list(range(1, n + 1))
+        for j in range(k):
+            per = [(l1[j][3][s] - l0[j][3][s]) / expected for s in sysids]
+            mean.append(sum(per) / len(per))
+            worst.append(min(per))
+        frames = sum(l1[j][1] - l0[j][1] for j in range(k)) / dt
+        setpoints = sum(
+            (y[3] - x[3]) / (s1[1] - s0[1])
+            for s0, s1 in zip(stand0, stand1, strict=True)
+            for x, y in zip(s0[2], s1[2], strict=True)
+        )
+        return NetworkResult(
+            k, n, len(procs), dt, cpu, sims, mean, worst, frames, setpoints, recovery, overload
+        )
+    finally:
+        for _proc, conn, _r in procs:
+            with contextlib.suppress(Exception):
+                conn.send("stop")
+        for proc, _c, _r in procs:
+            proc.join(10)
+            if proc.is_alive():
+                proc.kill()
+        lconn.send("stop")
+        listener.join(5)
+        if listener.is_alive():
+            listener.kill()
+
+
 def find_max(args: argparse.Namespace, speedup: float) -> tuple[int, list[Result]]:
     """Largest N that stays real time: double until it fails, then bisect."""
     results: list[Result] = []
@@ -274,6 +604,36 @@ def main() -> None:
     )
     p.add_argument("--resolution", type=int, default=10, help="find-max: stop bisecting at")
     p.add_argument("--tolerance", type=float, default=0.97, help="real time: both ratios ≥ this")
+    p.add_argument(
+        "--networks", type=int, metavar="K", help="K networks (shared layout, one port each)"
+    )
+    p.add_argument(
+        "--processes", action="store_true", help="networks: one stand-in process per network"
+    )
+    p.add_argument(
+        "--px4-streams",
+        choices=["recorded", "minimal"],
+        default="minimal",
+        help="networks: PX4's unasked streams (recorded: ~260 msg/s a vehicle)",
+    )
+    p.add_argument(
+        "--streams-off",
+        type=float,
+        metavar="S",
+        help="networks: after S s turn all but the position streams off; time the recovery",
+    )
+    p.add_argument(
+        "--per-message",
+        action="store_true",
+        help="networks: build every message with pymavlink (Sitl.fast_telemetry off)",
+    )
+    p.add_argument(
+        "--setpoints",
+        type=float,
+        default=0.0,
+        metavar="HZ",
+        help="networks: the listener sends every vehicle a velocity setpoint at HZ, as a bridge",
+    )
     a = p.parse_args()
     Link.coalesce = a.coalesce
 
@@ -286,6 +646,12 @@ def main() -> None:
         f"{a.physics_rate:g} Hz physics, {a.position_rate:g} Hz position telemetry, "
         f"GCS link {'on' if a.gcs else 'off'}, coalescing {'on' if a.coalesce else 'off'}"
     )
+    if a.networks:
+        r = measure_networks(a)
+        for line in r.lines():
+            print(line, flush=True)
+        print(f"real time: {'yes' if r.realtime(a.tolerance) else 'NO'} (tolerance {a.tolerance})")
+        return
     if a.find_max:
         summary = []
         for s in a.speedups:

@@ -5,15 +5,18 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import re
 import signal
+import subprocess
 import sys
 from collections.abc import Sequence
 
 import numpy as np
 
-from swarmctl_sitl.config import SitlConfig
+from swarmctl_sitl.config import PX4_STREAMS, SitlConfig
 from swarmctl_sitl.faults import apply_schedule
 from swarmctl_sitl.fleet import Dynamics
+from swarmctl_sitl.networks import network_configs
 from swarmctl_sitl.server import Sitl
 
 
@@ -42,7 +45,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--position-rate",
         type=float,
-        help="PX4 position and attitude rate (Hz; default 10 fast, as recorded realistic)",
+        help="PX4 position and attitude rate (Hz; default 10 with the minimal streams, as"
+        " recorded with --px4-streams recorded)",
     )
     p.add_argument(
         "--layout",
@@ -110,6 +114,41 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--faults", metavar="FILE", help="JSON or YAML fault schedule (see docs/sitl.md)"
     )
+    p.add_argument(
+        "--px4-streams",
+        choices=list(PX4_STREAMS),
+        help="PX4's unasked streams: recorded (what the recorded firmware sends, ~260 msg/s"
+        " a vehicle) or minimal (default: recorded with the realistic boot, minimal with"
+        " the fast one)",
+    )
+    p.add_argument(
+        "--networks",
+        type=int,
+        default=1,
+        metavar="K",
+        help="serve K MAVLink networks of --count vehicles each (the same sysids in each;"
+        " network j's ports are network 0's + j x --network-stride)",
+    )
+    p.add_argument(
+        "--network-stride",
+        type=int,
+        metavar="S",
+        help="ports between networks (default: 1 with --layout shared, 1000 for PX4's"
+        " per-vehicle ports, 10 x count for ArduPilot's)",
+    )
+    p.add_argument(
+        "--network-index",
+        type=int,
+        metavar="J",
+        help="serve only network J of --networks (its ports, homes and seed): one process"
+        " per network",
+    )
+    p.add_argument(
+        "--processes",
+        action="store_true",
+        help="with --networks K: run each network in a process of its own"
+        " (as K invocations with --network-index j)",
+    )
 
 
 def config_from_args(a: argparse.Namespace) -> SitlConfig:
@@ -147,6 +186,7 @@ def config_from_args(a: argparse.Namespace) -> SitlConfig:
         dynamics=dyn,
         dynamics_model=a.dynamics,
         coalesce=a.coalesce,
+        px4_streams=a.px4_streams,
     )
 
 
@@ -156,30 +196,116 @@ async def serve(
     latency: float = 0.0,
     jitter: float = 0.0,
     faults_file: str | None = None,
+    *,
+    networks: int = 1,
+    stride: int | None = None,
+    index: int | None = None,
 ) -> None:
+    """Serve ``networks`` networks (or only network ``index`` of them) until a signal."""
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
         with contextlib.suppress(NotImplementedError):
             loop.add_signal_handler(sig, stop.set)
-    async with Sitl(cfg) as sitl:
-        for v in sitl.vehicles:
-            v.faults.loss = loss / 100
-            v.faults.latency = latency / 1000
-            v.faults.jitter = jitter / 1000
-        if faults_file:
-            apply_schedule(sitl.vehicles, _read_schedule(faults_file))
-        print(f"SITL: {cfg.count} {cfg.autopilot} vehicles, speedup {cfg.speedup}", flush=True)
-        for entry in sitl.ports():
-            links = ", ".join(
-                f"{b[0]}:{b[1]} -> {r[0]}:{r[1]}" for b, r in entry["links"] if r is not None
-            )
-            print(f"  sysid {entry['sysid']}: {links}", flush=True)
-        if sitl.tcp is not None:
-            host, port = sitl.tcp.bind
-            print(f"  every vehicle: TCP server on {host}:{port} (tcp:{host}:{port})", flush=True)
+    if index is None:
+        configs = list(enumerate(network_configs(cfg, networks, stride)))
+    else:
+        configs = [(index, network_configs(cfg, networks, stride)[index])]
+    schedule = _read_schedule(faults_file) if faults_file else None
+    sitls = [Sitl(c) for _j, c in configs]
+    try:
+        for sitl in sitls:
+            await sitl.start()
+            for v in sitl.vehicles:
+                v.faults.loss = loss / 100
+                v.faults.latency = latency / 1000
+                v.faults.jitter = jitter / 1000
+            if schedule:
+                apply_schedule(sitl.vehicles, schedule)
+        head = f"{cfg.count} {cfg.autopilot} vehicles, speedup {cfg.speedup}"
+        if networks == 1 and index is None:
+            print(f"SITL: {head}", flush=True)
+            _print_vehicles(sitls[0])
+        else:
+            if index is None:
+                print(f"SITL: {networks} networks of {head}", flush=True)
+            else:
+                print(f"SITL: network {index} of {networks}: {head}", flush=True)
+            few = len(sitls) * cfg.count <= PER_VEHICLE_LINES
+            for (j, _c), sitl in zip(configs, sitls, strict=True):
+                print(f"  network {j}: {_network_summary(sitl)}", flush=True)
+                if few:
+                    _print_vehicles(sitl, indent="    ")
         await stop.wait()
         print("SITL: stopping", flush=True)
+    finally:
+        for sitl in sitls:
+            await sitl.stop()
+
+
+#: Several networks: per-vehicle port lines only up to this many vehicles in all.
+PER_VEHICLE_LINES = 32
+
+
+def _print_vehicles(sitl: Sitl, indent: str = "  ") -> None:
+    for entry in sitl.ports():
+        links = ", ".join(
+            f"{b[0]}:{b[1]} -> {r[0]}:{r[1]}" for b, r in entry["links"] if r is not None
+        )
+        print(f"{indent}sysid {entry['sysid']}: {links}", flush=True)
+    if sitl.tcp is not None:
+        host, port = sitl.tcp.bind
+        print(f"{indent}every vehicle: TCP server on {host}:{port} (tcp:{host}:{port})", flush=True)
+
+
+def _span(values: list[int]) -> str:
+    lo, hi = min(values), max(values)
+    return str(lo) if lo == hi else f"{lo}..{hi}"
+
+
+def _network_summary(sitl: Sitl) -> str:
+    """One line of a network's ports: sysids, then each kind of link's port ranges."""
+    sysids = [v.sysid for v in sitl.vehicles]
+    kinds: dict[str, list] = {}
+    for link in sitl.links:
+        if link is sitl.tcp or link.remote is None:
+            continue
+        kinds.setdefault(re.sub(r"[\d-]+$", "", link.name), []).append(link)
+    parts = []
+    for kind, links in kinds.items():
+        host = links[0].bind[0]
+        binds = _span([lk.bind[1] for lk in links])
+        remotes = _span([lk.remote[1] for lk in links])
+        parts.append(f"{kind} {host}:{binds} -> {links[0].remote[0]}:{remotes}")
+    if sitl.tcp is not None:
+        host, port = sitl.tcp.bind
+        parts.append(f"TCP server on {host}:{port}")
+    return f"sysids {_span(sysids)}: " + ", ".join(parts)
+
+
+def _serve_processes(argv: list[str], networks: int) -> int:
+    """Run network j of ``networks`` in child process j (``--network-index j``) until a signal."""
+    children = [
+        subprocess.Popen([sys.executable, "-m", "swarmctl_sitl", *argv, "--network-index", str(j)])
+        for j in range(networks)
+    ]
+
+    def forward(signum: int, _frame: object) -> None:
+        for c in children:
+            if c.poll() is None:
+                c.send_signal(signum)
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, forward)
+    rc = 0
+    for c in children:
+        while True:
+            try:
+                rc = max(rc, c.wait())
+                break
+            except KeyboardInterrupt:  # pragma: no cover
+                forward(signal.SIGINT, None)
+    return rc
 
 
 def _read_schedule(path: str) -> list:
@@ -196,7 +322,32 @@ def main(argv: Sequence[str] | None = None, prog: str = "python -m swarmctl_sitl
     p = argparse.ArgumentParser(prog=prog, description="Simulated PX4/ArduPilot swarm")
     add_arguments(p)
     a = p.parse_args(argv)
-    asyncio.run(serve(config_from_args(a), a.loss, a.latency, a.jitter, a.faults))
+    if a.networks < 1:
+        p.error("--networks must be at least 1")
+    if a.network_index is not None and not 0 <= a.network_index < a.networks:
+        p.error("--network-index must be in 0 .. --networks - 1")
+    cfg = config_from_args(a)
+    try:
+        network_configs(cfg, a.networks, a.network_stride)
+    except ValueError as exc:
+        p.error(str(exc))
+    if a.processes and a.network_index is None and a.networks > 1:
+        args = list(sys.argv[1:] if argv is None else argv)
+        args = [x for x in args if x != "--processes"]
+        print(f"SITL: {a.networks} networks, one process each", flush=True)
+        return _serve_processes(args, a.networks)
+    asyncio.run(
+        serve(
+            cfg,
+            a.loss,
+            a.latency,
+            a.jitter,
+            a.faults,
+            networks=a.networks,
+            stride=a.network_stride,
+            index=a.network_index,
+        )
+    )
     return 0
 
 

@@ -6,6 +6,9 @@ from dataclasses import dataclass, field, replace
 
 from swarmctl_sitl.fleet import DYNAMICS_MODELS, RESPONSES, Dynamics
 
+#: ``SitlConfig.px4_streams``: PX4's unasked stream sets.
+PX4_STREAMS = ("recorded", "minimal")
+
 
 @dataclass
 class SitlConfig:
@@ -22,8 +25,8 @@ class SitlConfig:
     physics_rate: float = 50.0
     logic_rate: float = 10.0
     #: PX4's unasked rate (Hz, simulated time) of GLOBAL_POSITION_INT, LOCAL_POSITION_NED
-    #: and ATTITUDE. None: 10 Hz with the fast boot, the recorded rates (20, 20, 10 Hz)
-    #: with the realistic one.
+    #: and ATTITUDE. None: 10 Hz with the minimal streams (fast boot), the recorded rates
+    #: (20, 20, 10 Hz) with the recorded ones (realistic boot); see ``px4_streams``.
     position_rate: float | None = None
     host: str = "127.0.0.1"
     #: "default": per-vehicle ports as PX4/ArduPilot SITL; "shared": one socket for all.
@@ -51,6 +54,11 @@ class SitlConfig:
     #: Fast boot only: simulated seconds from start until GPS fix (half of it) and
     #: armable (None: 2 s). Setting it without ``boot`` selects the fast boot.
     ready_after: float | None = None
+    #: PX4's unasked stream set: "recorded" is what the recorded firmware streams on its
+    #: API link (``telemetry.PX4_RECORDED_RATES``, about 260 messages a second), "minimal"
+    #: the fast boot's few streams. None: follows ``boot`` ("recorded" with the realistic
+    #: boot, "minimal" with the fast one). ArduCopter streams nothing unasked either way.
+    px4_streams: str | None = None
     signing_key: bytes | None = None
     #: Send the frames of one event-loop turn as one datagram (as PX4 does); fewer syscalls.
     coalesce: bool = False
@@ -80,6 +88,10 @@ class SitlConfig:
             raise ValueError("ready_after is the fast boot's; say boot='fast' to use it")
         if self.boot == "fast" and self.ready_after is None:
             self.ready_after = 2.0
+        if self.px4_streams is None:
+            self.px4_streams = "recorded" if self.boot == "realistic" else "minimal"
+        if self.px4_streams not in PX4_STREAMS:
+            raise ValueError(f"px4_streams is one of {PX4_STREAMS}, not {self.px4_streams!r}")
 
     def sysid(self, i: int) -> int:
         return self.sysids[i] if self.sysids else i + 1

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import asyncio
 import re
+import socket
 import weakref
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -104,6 +105,7 @@ class Link(asyncio.DatagramProtocol):
     link_id: int = 1
     _encoders: dict[int, mavlink.MAVLink] = field(default_factory=dict)
     _queue: list[bytes] = field(default_factory=list, repr=False)
+    _reader: socket.socket | None = field(default=None, repr=False)
     #: Send the frames queued during one event-loop iteration as few datagrams (up to
     #: MAX_DATAGRAM bytes each), as PX4's MAVLink UDP does, instead of one datagram per
     #: frame. Fewer system calls (the costliest part of sending); receivers must parse
@@ -135,8 +137,44 @@ class Link(asyncio.DatagramProtocol):
         pass
 
     def close(self) -> None:
+        if self._reader is not None:
+            self._reader.close()
+            self._reader = None
         if self.transport is not None:
             self.transport.close()
+
+    def drain(self, most: int = 10_000) -> int:
+        """Read every datagram waiting on the socket now (at most ``most``); how many.
+
+        asyncio reads one datagram per socket per turn of the event loop, and a turn of
+        an overloaded stand-in lasts its whole physics budget (20 ms): a link that serves
+        hundreds of vehicles would then read 50 datagrams a second and answer commands
+        seconds late. A firmware reads its link at its own pace; the stand-in calls this
+        between physics budgets so that it does too.
+        """
+        tr = self.transport
+        if tr is None or tr.is_closing():
+            return 0
+        sock = self._reader
+        if sock is None:
+            # A duplicate of the transport's descriptor (asyncio hands out no reading
+            # socket): the same socket, non-blocking like the original.
+            ts = tr.get_extra_info("socket")
+            if ts is None:
+                return 0
+            sock = self._reader = ts.dup()
+            sock.setblocking(False)
+        n = 0
+        while n < most:
+            try:
+                data, addr = sock.recvfrom(65536)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:  # ICMP errors surface here; asyncio would ignore them too
+                break
+            n += 1
+            self.on_datagram(data, addr[:2])
+        return n
 
     # --- receiving --------------------------------------------------------------------
     def on_datagram(self, data: bytes, addr: Address) -> None:

@@ -13,6 +13,7 @@ import asyncio
 import contextlib
 import math
 import random
+import socket
 import time
 from collections.abc import Iterable
 
@@ -31,6 +32,8 @@ from swarmctl_sitl.vehicle import Vehicle
 M = mavlink
 #: Wall-clock period of the tickers at most this often (substeps catch up at speedups).
 MIN_WALL_PERIOD = 0.005
+#: Receive buffer (bytes) of a UDP socket that serves several vehicles (shared layout).
+SHARED_RCVBUF = 1 << 20
 
 
 def grid_homes(cfg: SitlConfig, rng: np.random.Generator) -> np.ndarray:
@@ -87,6 +90,7 @@ class Sitl:
         #: The TCP server link when ``tcp_port`` is set (its ``bind`` is where it listens).
         self.tcp: TcpLink | None = None
         self.links_of: dict[int, list[Link]] = {v.sysid: [] for v in self.vehicles}
+        self._served_by: dict[int, tuple[Link, list[Vehicle], frozenset[int]]] = {}
         self.geo = tm.Geodetic(self.homes)
         self.sim_time = 0.0
         self.next_due = np.zeros((config.count, len(tm.STREAMED)))
@@ -107,9 +111,10 @@ class Sitl:
     def _default_intervals(self) -> dict[int, float]:
         """Streams a fresh link gets: PX4 streams by itself; ArduCopter waits to be asked.
 
-        PX4 with the realistic boot streams what the recorded firmware streamed unasked
-        on its API link (``tm.PX4_RECORDED_RATES``); with the fast boot, the few streams
-        below. ``position_rate`` (if set) overrides the position and attitude rates.
+        PX4 with ``px4_streams="recorded"`` (the realistic boot's default) streams what
+        the recorded firmware streamed unasked on its API link (``tm.PX4_RECORDED_RATES``);
+        with "minimal" (the fast boot's), the few streams below. ``position_rate`` (if
+        set) overrides the position and attitude rates.
         """
         off = math.inf
         intervals = {m: off for m in tm.STREAMED}
@@ -117,7 +122,7 @@ class Sitl:
         if isinstance(self.autopilot, ArduCopter):
             return intervals
         position = (M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, M.MAVLINK_MSG_ID_LOCAL_POSITION_NED)
-        if self.cfg.boot == "realistic":
+        if self.cfg.px4_streams == "recorded":
             intervals.update({m: 1.0 / hz for m, hz in tm.PX4_RECORDED_RATES.items()})
             if self.cfg.position_rate is not None:
                 for m in (*position, M.MAVLINK_MSG_ID_ATTITUDE):
@@ -175,8 +180,15 @@ class Sitl:
         await loop.create_datagram_endpoint(lambda: link, local_addr=(self.cfg.host, bind))
         link.bind = link.transport.get_extra_info("sockname")[:2]
         self.links.append(link)
+        sysids = list(sysids)
         for s in sysids:
             self.links_of[s].append(link)
+        sock = link.transport.get_extra_info("socket")
+        if len(sysids) > 1 and sock is not None:
+            # One socket for many vehicles: room for a bridge's burst of setpoints to all
+            # of them (the default ~200 datagrams would drop the rest of a burst).
+            with contextlib.suppress(OSError):
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, SHARED_RCVBUF)
         return link
 
     async def _open_links(self, loop: asyncio.AbstractEventLoop) -> None:
@@ -234,6 +246,11 @@ class Sitl:
                     for v in self.vehicles:
                         v.periodic(self.sim_time)
             behind = self.sim_time + dt <= self._target_time(loop)
+            if behind:
+                # asyncio reads one datagram per socket per turn, and this turn took the
+                # whole budget: read what waits, as a firmware reads its link.
+                for link in self.links:
+                    link.drain()
             await asyncio.sleep(0 if behind else period)  # behind: just let the sockets in
 
     def step(self, dt: float) -> None:
@@ -252,8 +269,19 @@ class Sitl:
             self.vehicles[i].on_touchdown(self.sim_time)
 
     # --- telemetry ------------------------------------------------------------------------
+    #: Build the position streams (GLOBAL_POSITION_INT, LOCAL_POSITION_NED, ATTITUDE) of
+    #: all due vehicles from the fleet's arrays at once (``tm.FastStream``) instead of one
+    #: pymavlink message each; the frames are byte for byte the same. Only unsigned, and
+    #: only for vehicles without link faults (the others take the per-message path).
+    fast_telemetry: bool = True
+
     def send_due_telemetry(self) -> None:
-        """Send every stream that is due at the current simulated time (and queued one-shots)."""
+        """Send every stream that is due at the current simulated time (and queued one-shots).
+
+        A vehicle's due streams go out in the order of ``tm.STREAMED`` (one stream of
+        every vehicle, then the next), so each vehicle's frames and sequence numbers are
+        as when sent vehicle by vehicle.
+        """
         t = self.sim_time
         intervals = self.interval_table
         due = (self.next_due <= t + 1e-9) & np.isfinite(intervals)
@@ -267,15 +295,87 @@ class Sitl:
         self.next_due = np.where(due, np.maximum(self.next_due + intervals, t), self.next_due)
         noise = self._gps_noise()
         lla = self.geo.update(self.fleet, t, noise)
-        for i, k in zip(*np.nonzero(due), strict=True):
-            v = self.vehicles[i]
-            try:
-                msg = self._build(v, tm.STREAMED[k], t, lla)
-                if msg is not None:
-                    self.send(v, msg)
-            except (ValueError, OverflowError) as exc:  # one broken vehicle must not stop the rest
-                self.telemetry_errors += 1
-                self.last_error = exc
+        fast = self.fast_telemetry and self.cfg.signing_key is None and tm.FAST_PACK
+        classes = None
+        for k in np.flatnonzero(due.any(axis=0)).tolist():
+            rows = np.flatnonzero(due[:, k])
+            msg_id = tm.STREAMED[k]
+            if fast and msg_id in tm.FAST_STREAMS:
+                if classes is None:
+                    classes = self._fast_classes(t)
+                rows = self._send_fast(msg_id, rows, classes, t, lla)
+            for i in rows.tolist():
+                v = self.vehicles[i]
+                try:
+                    msg = self._build(v, msg_id, t, lla)
+                    if msg is not None:
+                        self.send(v, msg)
+                except (ValueError, OverflowError) as exc:  # one broken vehicle: not the rest
+                    self.telemetry_errors += 1
+                    self.last_error = exc
+
+    def _fast_classes(self, t: float) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+        """Per fast stream, which vehicles send it from arrays and which send nothing now.
+
+        A vehicle with any link fault, ``gps_lost``, a fault schedule or before its boot
+        initialised takes the per-message path (``_build`` decides); so does a vehicle
+        whose GLOBAL_POSITION_INT is not the one with a fix (nothing before the fix on
+        PX4, zeros on ArduCopter).
+        """
+        n = len(self.vehicles)
+        quiet = np.zeros(n, bool)
+        fix = np.zeros(n, bool)
+        local = np.zeros(n, bool)
+        need_position = self.realistic and not isinstance(self.autopilot, ArduCopter)
+        for i, v in enumerate(self.vehicles):
+            fa, boot = v.faults, v.boot
+            if fa.schedule or fa.gps_lost or fa.active or not boot.initialised(t):
+                continue
+            quiet[i] = True
+            fix[i] = boot.gps(t) and (boot.position(t) if need_position else True)
+            local[i] = boot.local_position(t)
+        none = np.zeros(n, bool)
+        return {
+            M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: (fix, none),
+            M.MAVLINK_MSG_ID_LOCAL_POSITION_NED: (quiet & local, quiet & ~local),
+            M.MAVLINK_MSG_ID_ATTITUDE: (quiet, none),
+        }
+
+    def _send_fast(
+        self,
+        msg_id: int,
+        rows: np.ndarray,
+        classes: dict[int, tuple[np.ndarray, np.ndarray]],
+        t: float,
+        lla: np.ndarray,
+    ) -> np.ndarray:
+        """Send ``msg_id`` of the due vehicles ``rows`` from arrays; returns the rows left
+        to the per-message path (see ``_fast_classes``; numbers out of range)."""
+        fast_mask, nothing = classes[msg_id]
+        ok = fast_mask[rows]
+        slow = rows[~ok & ~nothing[rows]]
+        idx = rows[ok]
+        if not len(idx):
+            return slow
+        stream = tm.FAST_STREAMS[msg_id]
+        good = stream.valid(idx, self.fleet, lla)
+        if not good.all():
+            slow = np.concatenate([slow, idx[~good]])  # the per-message path decides
+            idx = idx[good]
+        payloads = stream.payloads(idx, self.fleet, lla, self.homes, int(t * 1000))
+        header, crc16 = tm.HEADER_V2.pack, tm.crc16
+        crc_extra, lo, hi = stream.crc_extra, msg_id & 0xFFFF, msg_id >> 16
+        vehicles, links_of = self.vehicles, self.links_of
+        for i, payload in zip(idx.tolist(), payloads, strict=True):
+            sysid = vehicles[i].sysid
+            n = len(payload)
+            for link in links_of[sysid]:
+                mav = link._encoders.get(sysid) or link.encoder(sysid)
+                seq = mav.seq
+                mav.seq = (seq + 1) & 0xFF
+                body = header(0xFD, n, 0, 0, seq, sysid, mav.srcComponent, lo, hi) + payload
+                link.send_bytes(body + crc16(body[1:] + crc_extra).to_bytes(2, "little"))
+        return slow
 
     def _gps_noise(self) -> np.ndarray:
         sig = np.array([v.faults.gps_noise for v in self.vehicles])
@@ -392,12 +492,24 @@ class Sitl:
                     link.send_bytes(buf)
 
     # --- receiving -------------------------------------------------------------------------
+    def _served(self, link: Link) -> tuple[list[Vehicle], frozenset[int]]:
+        """The vehicles ``link`` serves and their sysids (cached: links are fixed once
+        started; a shared link serves every vehicle, and a look-up per received message
+        would cost as much as the message)."""
+        key = id(link)
+        hit = self._served_by.get(key)
+        if hit is None or hit[0] is not link:
+            served = [v for s, v in self.by_sysid.items() if link in self.links_of[s]]
+            hit = (link, served, frozenset(v.sysid for v in served))
+            self._served_by[key] = hit
+        return hit[1], hit[2]
+
     def _on_message(self, link: Link, m: mavlink.MAVLink_message, addr: Address) -> None:
         target = getattr(m, "target_system", 0)
-        served = [s for s in self.by_sysid if link in self.links_of[s]]
+        served, sysids = self._served(link)
         if target == 0:
-            recipients = [self.by_sysid[s] for s in served]
-        elif target in served:
+            recipients = served
+        elif target in sysids:
             recipients = [self.by_sysid[target]]
         else:
             link.counters.not_for_us += 1

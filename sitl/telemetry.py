@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import struct
 
 import numpy as np
 import pymap3d
@@ -443,3 +444,140 @@ def gps_global_origin(home: np.ndarray, usec: int) -> M.MAVLink_message:
     return M.MAVLink_gps_global_origin_message(
         int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)), usec
     )
+
+
+# --- the position streams of many vehicles at once -----------------------------------------
+try:
+    from fastcrc.crc16 import mcrf4xx as crc16
+except ImportError:  # pragma: no cover - fastcrc is a dependency
+    crc16 = None
+
+#: Whether :data:`FAST_STREAMS` can pack (needs fastcrc).
+FAST_PACK = crc16 is not None
+#: MAVLink 2 header: STX, length, flags, compat flags, seq, sysid, compid, id (24 bits).
+HEADER_V2 = struct.Struct("<BBBBBBBHB")
+_NUMPY_TYPES = {
+    "B": "u1",
+    "b": "i1",
+    "H": "<u2",
+    "h": "<i2",
+    "I": "<u4",
+    "i": "<i4",
+    "Q": "<u8",
+    "q": "<i8",
+    "f": "<f4",
+    "d": "<f8",
+}
+
+
+class FastStream:
+    """One stream's payloads for many vehicles, built from the fleet's arrays with the
+    arithmetic of the per-message builder above (so the bytes are the same), packed
+    as MAVLink 2 frames without a pymavlink message object (unsigned only)."""
+
+    def __init__(self, cls: type, fill) -> None:
+        self.msg_id = cls.id
+        self.crc_extra = bytes([cls.crc_extra])
+        fmt = cls.unpacker.format.lstrip("<")
+        if not fmt.isalpha():  # pragma: no cover - arrays are not needed here
+            raise ValueError(f"{cls.__name__}: only scalar fields")
+        self.dtype = np.dtype(
+            [(n, _NUMPY_TYPES[c]) for n, c in zip(cls.ordered_fieldnames, fmt, strict=True)]
+        )
+        self.fill = fill
+
+    def valid(self, idx: np.ndarray, fleet: Fleet, lla: np.ndarray) -> np.ndarray:
+        """Rows whose numbers fit (finite, integer fields in range); the rest take the
+        per-message path, which raises as ``struct`` does."""
+        pos, vel = fleet.pos[idx], fleet.vel[idx]
+        ok = np.isfinite(pos).all(axis=1) & np.isfinite(vel).all(axis=1)
+        ok &= np.isfinite(fleet.yaw[idx]) & np.isfinite(fleet.yaw_rate[idx])
+        ok &= np.isfinite(lla[idx]).all(axis=1)
+        ok &= (np.abs(vel) < 300).all(axis=1) & (np.abs(lla[idx, 2]) < 2e6)
+        return ok
+
+    def payloads(
+        self, idx: np.ndarray, fleet: Fleet, lla: np.ndarray, homes: np.ndarray, ms: int
+    ) -> list[bytes]:
+        """The payload (trailing zeros stripped, as MAVLink 2 sends it) of each row."""
+        rec = np.zeros(len(idx), self.dtype)
+        self.fill(rec, idx, fleet, lla, homes, ms)
+        buf = rec.tobytes()
+        size = self.dtype.itemsize
+        out = []
+        for o in range(0, len(buf), size):
+            p = buf[o : o + size]
+            out.append(p.rstrip(b"\0") or p[:1])
+        return out
+
+    def frame(self, payload: bytes, mav: mavlink.MAVLink) -> bytes:
+        """One unsigned MAVLink 2 frame from ``mav``'s system and sequence (bumped), as
+        ``swarmctl.link.codec.pack`` gives for the same message."""
+        seq = mav.seq
+        mav.seq = (seq + 1) & 0xFF
+        msg_id = self.msg_id
+        body = (
+            HEADER_V2.pack(
+                0xFD,
+                len(payload),
+                0,
+                0,
+                seq,
+                mav.srcSystem,
+                mav.srcComponent,
+                msg_id & 0xFFFF,
+                msg_id >> 16,
+            )
+            + payload
+        )
+        return body + crc16(body[1:] + self.crc_extra).to_bytes(2, "little")
+
+
+def _fill_global_position(rec, idx, fleet, lla, homes, ms) -> None:
+    # As global_position (with a fix): round() is round-half-even like np.rint, int() of
+    # a float truncates like np.trunc.
+    p = lla[idx]
+    v = fleet.vel[idx]
+    rec["time_boot_ms"] = ms
+    rec["lat"] = np.rint(p[:, 0] * 1e7)
+    rec["lon"] = np.rint(p[:, 1] * 1e7)
+    rec["alt"] = np.rint(p[:, 2] * 1000)
+    rec["relative_alt"] = np.rint((p[:, 2] - homes[idx, 2]) * 1000)
+    vi = np.trunc(v * 100)
+    rec["vx"], rec["vy"], rec["vz"] = vi[:, 0], vi[:, 1], vi[:, 2]
+    rec["hdg"] = np.trunc(np.degrees(fleet.yaw[idx]) % 360 * 100)
+
+
+def _fill_local_position(rec, idx, fleet, lla, homes, ms) -> None:
+    p, v = fleet.pos[idx], fleet.vel[idx]
+    rec["time_boot_ms"] = ms
+    rec["x"], rec["y"], rec["z"] = p[:, 0], p[:, 1], p[:, 2]
+    rec["vx"], rec["vy"], rec["vz"] = v[:, 0], v[:, 1], v[:, 2]
+
+
+def _fill_attitude(rec, idx, fleet, lla, homes, ms) -> None:
+    # As attitude(); cos and sin from math (numpy's may differ in the last bit).
+    v = fleet.vel[idx]
+    yaw = fleet.yaw[idx]
+    ys = yaw.tolist()
+    c = np.array([math.cos(y) for y in ys])
+    s = np.array([math.sin(y) for y in ys])
+    forward = c * v[:, 0] + s * v[:, 1]
+    right = -s * v[:, 0] + c * v[:, 1]
+    rec["time_boot_ms"] = ms
+    rec["roll"] = 0.02 * right
+    rec["pitch"] = -0.02 * forward
+    rec["yaw"] = (yaw + math.pi) % (2 * math.pi) - math.pi
+    rec["yawspeed"] = fleet.yaw_rate[idx]
+
+
+#: The streams :meth:`swarmctl_sitl.server.Sitl.send_due_telemetry` builds from arrays.
+FAST_STREAMS = {
+    M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: FastStream(
+        M.MAVLink_global_position_int_message, _fill_global_position
+    ),
+    M.MAVLINK_MSG_ID_LOCAL_POSITION_NED: FastStream(
+        M.MAVLink_local_position_ned_message, _fill_local_position
+    ),
+    M.MAVLINK_MSG_ID_ATTITUDE: FastStream(M.MAVLink_attitude_message, _fill_attitude),
+}
