@@ -388,3 +388,29 @@ def test_cli_many_vehicles_one_line_per_network() -> None:
             s.close()
     assert lines[0] == "SITL: 3 networks of 100 px4 vehicles, speedup 1.0"
     assert len(lines) == 4 and "sysids 1..100" in lines[3], lines
+
+
+def test_an_overloaded_stand_in_drains_its_socket_in_one_go() -> None:
+    """asyncio reads one datagram per socket per turn of the loop; an overloaded
+    stand-in's turn is a whole physics budget. ``Link.drain`` reads every waiting
+    datagram at once, each handled as ``datagram_received`` would."""
+
+    async def main() -> None:
+        got: list[int] = []
+        sitl_side = Link("drain", ("127.0.0.1", 0), None, lambda _l, m, _a: got.append(m.get_seq()))
+        loop = asyncio.get_running_loop()
+        await loop.create_datagram_endpoint(lambda: sitl_side, local_addr=("127.0.0.1", 0))
+        port = sitl_side.transport.get_extra_info("sockname")[1]
+        gcs = mavlink.MAVLink(None, 255, 190)
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            for _ in range(200):
+                hb = mavlink.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3)
+                s.sendto(bytes(hb.pack(gcs)), ("127.0.0.1", port))
+                gcs.seq = (gcs.seq + 1) & 0xFF
+            time.sleep(0.05)  # all queued in the kernel; the event loop has not run
+            assert sitl_side.drain() == 200
+        assert got == [k & 0xFF for k in range(200)]
+        assert sitl_side.counters.received == 200 and sitl_side.drain() == 0
+        sitl_side.close()
+
+    asyncio.run(main())
