@@ -230,7 +230,21 @@ def mission_dict(
     """The benchmark's mission; with ``networks`` (each network's links) the N vehicles are
     split evenly over them as ``vehicles.networks``."""
     rows, cols = grid_shape(n)
-    if rows == 1 and n > 3:  # a prime N: the first N slots of a near-square grid
+    if networks is not None:
+        # The stand-in's layout of several networks (sitl/networks.py): each network's
+        # grid of homes (ceil √(N/K) columns, 5 m) north of the previous one's. The
+        # formation is that layout, so the vehicles gather where they stand and do not
+        # cross a thousand paths (which would only measure the repulsion).
+        each = n // len(networks)
+        side = math.ceil(math.sqrt(each))
+        offsets = [
+            [5.0 * (j * side + k // side), 5.0 * (k % side)]
+            for j in range(len(networks))
+            for k in range(each)
+        ]
+        c = np.mean(offsets, axis=0).tolist()
+        formation = {"offsets": [[a - c[0], b - c[1]] for a, b in offsets]}
+    elif rows == 1 and n > 3:  # a prime N: the first N slots of a near-square grid
         side = math.ceil(math.sqrt(n))
         offsets = [[5.0 * (k // side), 5.0 * (k % side)] for k in range(n)]
         c = np.mean(offsets, axis=0)
