@@ -220,6 +220,24 @@ def grid_shape(n: int) -> tuple[int, int]:
     return rows, n // rows
 
 
+def network_layout(n: int, k: int, spacing: float = 5.0) -> list[list[float]]:
+    """Formation offsets that are the stand-in's layout of ``k`` networks of n/k
+    (sitl/networks.py): each network's grid of homes (ceil √(n/k) columns) north of the
+    previous one's, re-centred. The vehicles then gather where they stand: a gather
+    across a thousand paths would measure the repulsion (and trip the separation
+    failsafe), not the link."""
+    each = n // k
+    side = math.ceil(math.sqrt(each))
+    spots = np.array(
+        [
+            [spacing * (j * side + i // side), spacing * (i % side)]
+            for j in range(k)
+            for i in range(each)
+        ]
+    )
+    return (spots - spots.mean(axis=0)).tolist()
+
+
 def mission_dict(
     n: int,
     rate: float,
@@ -231,19 +249,7 @@ def mission_dict(
     split evenly over them as ``vehicles.networks``."""
     rows, cols = grid_shape(n)
     if networks is not None:
-        # The stand-in's layout of several networks (sitl/networks.py): each network's
-        # grid of homes (ceil √(N/K) columns, 5 m) north of the previous one's. The
-        # formation is that layout, so the vehicles gather where they stand and do not
-        # cross a thousand paths (which would only measure the repulsion).
-        each = n // len(networks)
-        side = math.ceil(math.sqrt(each))
-        offsets = [
-            [5.0 * (j * side + k // side), 5.0 * (k % side)]
-            for j in range(len(networks))
-            for k in range(each)
-        ]
-        c = np.mean(offsets, axis=0).tolist()
-        formation = {"offsets": [[a - c[0], b - c[1]] for a, b in offsets]}
+        formation = {"offsets": network_layout(n, len(networks))}
     elif rows == 1 and n > 3:  # a prime N: the first N slots of a near-square grid
         side = math.ceil(math.sqrt(n))
         offsets = [[5.0 * (k // side), 5.0 * (k % side)] for k in range(n)]

@@ -41,6 +41,7 @@ import yaml
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "tests"))
+from bench_bridge import network_layout  # noqa: E402  (the stand-in's layout of networks)
 from mqtt_broker import Broker  # noqa: E402  (the tests' broker helper: a real mosquitto)
 from udp_ports import free_udp_base  # noqa: E402
 
@@ -65,6 +66,9 @@ def mission(
     """The flight; with ``networks`` > 1 the vehicles are that many MAVLink networks of
     n / networks, network j on UDP ``port + j``."""
     rows, cols = grid(n)
+    formation = {"shape": "grid", "rows": rows, "cols": cols, "spacing": 5.0}
+    if networks > 1:
+        formation = {"offsets": network_layout(n, networks)}
     if networks == 1:
         vehicles: dict = {"links": [f"udpin:127.0.0.1:{port}"], "count": n}
     else:
@@ -76,7 +80,7 @@ def mission(
         }
     data = {
         "name": "bench-mqtt",
-        "formation": {"shape": "grid", "rows": rows, "cols": cols, "spacing": 5.0},
+        "formation": formation,
         "method": "mapf-assigned",
         "limits": {"s_max": 3.0},
         "tolerance": 0.5,
