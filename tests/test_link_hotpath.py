@@ -291,6 +291,8 @@ def test_on_connect_the_stand_ins_px4_streams_stop_except_what_the_bridge_reads(
             unused, positions = conn.counters.unused, [ch.telemetry.positions for ch in channels]
             await asyncio.sleep(1.0)
             assert conn.counters.unused == unused
-            assert all(ch.telemetry.positions > p + 5 for ch, p in zip(channels, positions, strict=True))
+            assert all(
+                ch.telemetry.positions > p + 5 for ch, p in zip(channels, positions, strict=True)
+            )
 
     asyncio.run(main())
