@@ -258,7 +258,12 @@ def test_a_vehicle_lost_then_heard_again_during_the_end_is_landed_too(tmp_path) 
 def test_pilot_takeover_stops_commanding_that_vehicle_and_the_rest_fly_on(
     autopilot, tmp_path
 ) -> None:
-    m = mission(sitl={"autopilot": autopilot})
+    # Speedup 5, not 10: a mode left within 5 vehicle seconds of a setpoint gap of half
+    # the autopilot's timeout (0.5 s on PX4) is judged our own stream's fault, not a
+    # pilot's. At speedup 10 that is a 50 ms stall of the event loop, which a loaded
+    # machine produces (an injected 60 ms stall turns the verdict into "stream-gap");
+    # at 5 it takes 100 ms.
+    m = mission(sitl={"autopilot": autopilot, "speedup": 5.0})
 
     async def take_over(flight: Flight) -> None:
         await wait_phase(flight, "trajectory")
