@@ -7,8 +7,8 @@ For N vehicles one tick is:
   :func:`fastpath.encode_velocity_setpoints` for the whole tick;
 * decode: one ``GLOBAL_POSITION_INT`` frame from each vehicle, either through
   pymavlink's ``MAVLink.decode`` (CRC check and a message object), or
-  :func:`fastpath.position_crc_ok` + :func:`fastpath.unpack_position` per frame, or
-  :func:`fastpath.decode_positions` on all frames at once (CRC included).
+  :func:`fastpath.position_crc_ok` + :func:`fastpath.unpack_position` per frame (what
+  the bridge does as each datagram arrives).
 
 Each case, unsigned and signed (signature checking is not part of decoding in either
 path: the bridge runs :func:`codec.verify` separately), is timed with
@@ -107,14 +107,10 @@ def decode_cases(n: int, signed: bool, rng: np.random.Generator) -> dict[str, Ca
         ok, unpack = fastpath.position_crc_ok, fastpath.unpack_position
         return [unpack(f) for f in frames if ok(f)]
 
-    def batch() -> fastpath.PositionBatch:
-        return fastpath.decode_positions(frames)
-
-    assert fastpath.decode_positions(frames).ok.all()
+    assert all(fastpath.position_crc_ok(f) for f in frames)
     return {
         "pymavlink MAVLink.decode": pymavlink_decode,
         "crc_ok + unpack_position": per_frame,
-        "decode_positions": batch,
     }
 
 

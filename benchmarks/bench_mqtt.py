@@ -143,6 +143,17 @@ asyncio.run(main())
 """
 
 
+def start_subscriber(port: int, seconds: float) -> subprocess.Popen:
+    """The subscriber process (SUBSCRIBER), once it is subscribed."""
+    sub = subprocess.Popen(
+        [sys.executable, "-c", SUBSCRIBER, str(port), PREFIX, str(seconds)],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    sub.stdout.readline()  # "ready"
+    return sub
+
+
 def run_once(
     n: int,
     seconds: float,
@@ -180,12 +191,7 @@ def run_once(
                 break
         time.sleep(3.0)  # settle
         if broker is not None:
-            sub = subprocess.Popen(
-                [sys.executable, "-c", SUBSCRIBER, str(broker.port), PREFIX, str(seconds)],
-                stdout=subprocess.PIPE,
-                text=True,
-            )
-            sub.stdout.readline()
+            sub = start_subscriber(broker.port, seconds)
         w0, c0 = time.monotonic(), cpu_seconds(bridge.pid)
         t_start = time.time()
         time.sleep(seconds)
@@ -274,12 +280,7 @@ def isolated_once(n: int, schema: int, rate: float, seconds: float, mqtt: bool, 
     sub = None
     try:
         if broker is not None:
-            sub = subprocess.Popen(
-                [sys.executable, "-c", SUBSCRIBER, str(broker.port), PREFIX, str(seconds)],
-                stdout=subprocess.PIPE,
-                text=True,
-            )
-            sub.stdout.readline()
+            sub = start_subscriber(broker.port, seconds)
         worker = subprocess.Popen(
             [sys.executable, "-c", WORKER, str(n), str(schema), str(rate), str(seconds)]
             + [str(broker.port if broker else 0), PREFIX],

@@ -37,6 +37,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from bench_bridge import mission_dict
 
 from swarmctl.fly import recording as recording_mod
 from swarmctl.fly.events import FlightStatus, VehicleStatus
@@ -50,50 +51,6 @@ from swarmctl.mission.load import parse_mission
 from swarmctl.record import flightlog as flightlog_mod
 
 ORIGIN = (47.397742, 8.545594, 488.0)
-
-
-# --- the mission of benchmarks/bench_bridge.py (copied: this bench must not depend on it) --
-def grid_shape(n: int) -> tuple[int, int]:
-    rows = math.isqrt(n)
-    while n % rows:
-        rows -= 1
-    return rows, n // rows
-
-
-def mission_dict(n: int, rate: float, links: list[str], min_separation: float) -> dict:
-    """bench_bridge.py's mission: a grid of N flies north-east at constant velocity."""
-    rows, cols = grid_shape(n)
-    if rows == 1 and n > 3:  # a prime N: the first N slots of a near-square grid
-        side = math.ceil(math.sqrt(n))
-        offsets = [[5.0 * (k // side), 5.0 * (k % side)] for k in range(n)]
-        c = np.mean(offsets, axis=0)
-        formation: dict = {"offsets": [[a - c[0], b - c[1]] for a, b in offsets]}
-    else:
-        formation = {"shape": "grid", "rows": rows, "cols": cols, "spacing": 5.0}
-    return {
-        "name": f"bench-bridge-{n}",
-        "description": "bench_bridge.py: a grid of N flies north-east at constant velocity",
-        "units": "si",
-        "formation": formation,
-        "method": "mapf-assigned",
-        "limits": {"s_max": 3.0},
-        "tolerance": 0.5,
-        "plant": {"F": [0.0, 0.0], "G": [[1.0, 0.0], [0.0, 1.0]]},
-        "leader": {"velocity": [0.8, 0.6], "start_when": "start"},
-        "vehicles": {"links": links, "count": n, "connect_timeout": 60, "ready_timeout": 120},
-        "flight": {
-            "altitude": 10.0,
-            "layer_step": 0.0,
-            "rate": rate,
-            "telemetry_rate": rate,
-            "takeoff_timeout": 120.0,
-            "max_time": 3600.0,
-            "hold_at_end": 1.0,
-            "end": "land",
-        },
-        "failsafe": {"min_separation": min_separation, "min_battery": 0},
-        "log": {"tlog": False, "plots": False},
-    }
 
 
 # --- the flight's compute objects ---------------------------------------------------------

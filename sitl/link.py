@@ -45,8 +45,6 @@ from swarmctl.link.codec import Rejection, SigningState, signing_timestamp
 
 Address = tuple[str, int]
 
-#: Coalesced datagrams stay under a typical MTU (PX4 batches up to about this much).
-MAX_DATAGRAM = 1400
 #: Bytes waiting for a TCP client beyond which frames to it are dropped (whole frames).
 MAX_BACKLOG = 256 * 1024
 
@@ -107,7 +105,7 @@ class Link(asyncio.DatagramProtocol):
     _queue: list[bytes] = field(default_factory=list, repr=False)
     _reader: socket.socket | None = field(default=None, repr=False)
     #: Send the frames queued during one event-loop iteration as few datagrams (up to
-    #: MAX_DATAGRAM bytes each), as PX4's MAVLink UDP does, instead of one datagram per
+    #: ``codec.DATAGRAM_MAX`` bytes each), as PX4's MAVLink UDP does, instead of one datagram per
     #: frame. Fewer system calls (the costliest part of sending); receivers must parse
     #: several frames per datagram (pymavlink, MAVSDK, QGroundControl, MAVProxy do).
     #: Off by default; set on the class or on one link.
@@ -287,16 +285,7 @@ class Link(asyncio.DatagramProtocol):
         transport = self.transport
         if not frames or transport is None or transport.is_closing():
             return
-        datagrams: list[bytes] = []
-        batch: list[bytes] = []
-        size = 0
-        for f in frames:
-            if batch and size + len(f) > MAX_DATAGRAM:
-                datagrams.append(b"".join(batch))
-                batch, size = [], 0
-            batch.append(f)
-            size += len(f)
-        datagrams.append(b"".join(batch))
+        datagrams = codec.datagrams(frames)
         sendto = transport.sendto
         for peer in self.peers:
             for d in datagrams:

@@ -317,8 +317,6 @@ def test_decode_matches_pymavlink(signed):
     frames = pack_positions(rows, signed, rng)
     assert any(f[1] < 28 for f in frames) and any(f[1] == 28 for f in frames)
     assert any(f[1] <= 4 for f in frames)
-    batch = fastpath.decode_positions(frames)
-    assert len(batch) == 400 and batch.ok.all()
     for i, frame in enumerate(frames):
         msg = pymavlink_decode(frame)
         expected = tuple(getattr(msg, name) for name in FIELDS)
@@ -326,34 +324,6 @@ def test_decode_matches_pymavlink(signed):
         assert fastpath.position_crc_ok(frame)
         assert fastpath.crc_ok(frame, fastpath.POSITION_CRC_EXTRA)
         assert fastpath.unpack_position(frame) == expected
-        got = tuple(int(getattr(batch, name)[i]) for name in FIELDS)
-        assert got == expected
-        header = msg.get_header()
-        assert (batch.sysid[i], batch.compid[i], batch.seq[i]) == (
-            header.srcSystem,
-            header.srcComponent,
-            header.seq,
-        )
-
-
-def test_decode_dtypes_and_si_units():
-    mav = make_mav(system=7, component=1)
-    frames = [
-        M.MAVLink_global_position_int_message(
-            1000, -473977420, 85455940, 488123, 10250, -150, 230, -5, 9000
-        ).pack(mav),
-        M.MAVLink_global_position_int_message(0, 1, 2, 3, 4, 5, 6, 7, 65535).pack(mav),
-    ]
-    batch = fastpath.decode_positions(frames)
-    assert batch.lat.dtype == np.int32 and batch.vx.dtype == np.int16
-    assert batch.hdg.dtype == np.uint16 and batch.time_boot_ms.dtype == np.uint32
-    assert batch.lat_deg[0] == pytest.approx(-47.397742)
-    assert batch.lon_deg[0] == pytest.approx(8.545594)
-    assert batch.alt_m[0] == pytest.approx(488.123)
-    assert batch.relative_alt_m[0] == pytest.approx(10.25)
-    np.testing.assert_allclose(batch.velocity_ned[0], [-1.5, 2.3, -0.05])
-    assert batch.hdg_deg[0] == pytest.approx(90.0)
-    assert np.isnan(batch.hdg_deg[1])
 
 
 @pytest.mark.parametrize("signed", [False, True])
@@ -361,17 +331,12 @@ def test_corrupted_byte_is_not_ok(signed):
     rng = np.random.default_rng(5)
     (frame,) = pack_positions([(123456, -1, 2, -3, 4, -5, 6, -7, 8)], signed, rng)
     covered = len(frame) - (13 if signed else 0)  # the CRC covers all but the signature
-    corrupted = []
+    assert fastpath.position_crc_ok(frame) and fastpath.unpack_position(frame)[1] == -1
     for i in range(covered):
         bad = bytearray(frame)
         bad[i] ^= 0x10
-        corrupted.append(bytes(bad))
         assert not fastpath.position_crc_ok(bytes(bad)), i
         assert not fastpath.crc_ok(bytes(bad), fastpath.POSITION_CRC_EXTRA), i
-    batch = fastpath.decode_positions([frame, *corrupted])
-    assert batch.ok.tolist() == [True] + [False] * covered
-    assert not batch.lat[1:].any() and not batch.sysid[1:].any()
-    assert batch.lat[0] == -1
 
 
 def test_signature_bytes_are_not_the_crc_check():
@@ -405,10 +370,9 @@ def test_other_messages_and_broken_frames_are_not_ok():
         b"",
         bytes(odd_flag),
     ]
+    assert fastpath.position_crc_ok(good)
     for frame in broken:
         assert not fastpath.position_crc_ok(frame), frame
-    batch = fastpath.decode_positions([good, *broken])
-    assert batch.ok.tolist() == [True] + [False] * len(broken)
 
 
 def test_overlong_payload_with_a_valid_crc_is_not_ok():
@@ -418,7 +382,6 @@ def test_overlong_payload_with_a_valid_crc_is_not_ok():
     frame = body + crc
     assert fastpath.crc_ok(frame, fastpath.POSITION_CRC_EXTRA)
     assert not fastpath.position_crc_ok(frame)
-    assert fastpath.decode_positions([frame]).ok.tolist() == [False]
 
 
 def test_unpack_position_refuses_an_impossible_length():
@@ -438,11 +401,6 @@ def test_single_frame_functions_take_any_bytes_like(kind):
     assert fastpath.position_crc_ok(kind(frame))
     assert fastpath.crc_ok(kind(frame), fastpath.POSITION_CRC_EXTRA)
     assert fastpath.unpack_position(kind(frame)) == (1, -2, 3, -4, 5, -6, 7, 0, 0)
-
-
-def test_decode_nothing():
-    batch = fastpath.decode_positions([])
-    assert len(batch) == 0 and batch.lat.dtype == np.int32
 
 
 def test_position_layout_is_pymavlinks():

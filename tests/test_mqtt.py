@@ -404,17 +404,24 @@ def test_the_last_will_marks_the_bridge_offline_when_it_is_killed(broker, tmp_pa
     assert statuses[-1]["state"] == "offline" and statuses[-1]["reason"] == "connection lost"
 
 
-def test_monitor_rebuilds_the_flight_view_from_mqtt_alone(broker, tmp_path):
-    m = mission(mqtt=mqtt_section(broker))
-    c = Collector(broker.port)
+def start_monitor(port: int) -> subprocess.Popen:
+    """``swarmctl monitor --json --until-offline`` on the broker at ``port``, connected
+    before it returns (so that it sees the flight from its start)."""
     proc = subprocess.Popen(
         [sys.executable, "-m", "swarmctl", "monitor", "--mqtt", "127.0.0.1"]
-        + ["--port", str(broker.port), "--prefix", PREFIX, "--json", "--until-offline"],
+        + ["--port", str(port), "--prefix", PREFIX, "--json", "--until-offline"],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
     )
     time.sleep(1.0)  # the monitor connects first (a retained status would do too)
+    return proc
+
+
+def test_monitor_rebuilds_the_flight_view_from_mqtt_alone(broker, tmp_path):
+    m = mission(mqtt=mqtt_section(broker))
+    c = Collector(broker.port)
+    proc = start_monitor(broker.port)
     result, flight = fly_with(m, tmp_path, c)
     out, err = proc.communicate(timeout=30)
     assert proc.returncode == 0, err

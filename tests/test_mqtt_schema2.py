@@ -11,15 +11,13 @@ import asyncio
 import io
 import json
 import math
-import subprocess
-import sys
 import time
 
 import pytest
 from mqtt_broker import Broker
 from rich.console import Console
 from test_fly import mission
-from test_mqtt import PREFIX, Collector, fly_with, mqtt_section
+from test_mqtt import PREFIX, Collector, fly_with, mqtt_section, start_monitor
 
 from swarmctl.fly.events import FlightStatus, VehicleStatus
 from swarmctl.fly.flight import Outcome
@@ -265,14 +263,7 @@ def test_a_real_flight_under_schema2_and_the_monitor_reading_it(tmp_path):
     with Broker(tmp_path / "broker") as broker:
         m = mission(mqtt=mqtt_section(broker, schema=2, telemetry_rate=8.0))
         c = Collector(broker.port)
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "swarmctl", "monitor", "--mqtt", "127.0.0.1"]
-            + ["--port", str(broker.port), "--prefix", PREFIX, "--json", "--until-offline"],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-        )
-        time.sleep(1.0)  # the monitor connects first
+        proc = start_monitor(broker.port)
         result, flight = fly_with(m, tmp_path, c)
         out, err = proc.communicate(timeout=30)
     assert result.outcome == Outcome.DONE

@@ -469,12 +469,13 @@ class Flight:
                 raise MissingVehicles(self._missing(found, sizes, timeout))
             await asyncio.sleep(0.05)
         self.vehicles = []
+        self.status.vehicles = []
         for net, (channels, _seen) in zip(self.networks, found, strict=True):
+            owner = net.name if self.multi_network else None
             for ch in channels:
                 v = Vehicle(ch, self.streamer)
-                v.id = vehicle_id(net.name if self.multi_network else None, v.sysid)
+                v.id = vehicle_id(owner, v.sysid)
                 v.poll = Vehicle.poll_for(self.n)
-                self.vehicles.append(v)
                 expect = net.autopilot
                 if expect != "auto" and v.dialect.name != expect:
                     field = (
@@ -483,21 +484,17 @@ class Flight:
                     raise WrongAutopilot(
                         f"vehicle {v.id} is {v.dialect.name}, but {field} is {expect}"
                     )
+                slot = len(self.vehicles)
+                self.vehicles.append(v)
+                self.status.vehicles.append(
+                    VehicleStatus(v.sysid, slot, v.dialect.name, network=owner)
+                )
         self.supervisor = Supervisor(self._policy())
         #: Each vehicle's velocity mode (OFFBOARD, GUIDED), to compare its mode with.
         self._velocity_modes = np.array(
             [v.dialect.velocity_mode for v in self.vehicles], dtype=object
         )
         self._clock_task = asyncio.create_task(self._watch_clock(), name="vehicle-clock")
-        owner = [
-            net.name if self.multi_network else None
-            for net, (channels, _s) in zip(self.networks, found, strict=True)
-            for _ in channels
-        ]
-        self.status.vehicles = [
-            VehicleStatus(v.sysid, k, v.dialect.name, network=owner[k])
-            for k, v in enumerate(self.vehicles)
-        ]
         self.emit(
             "connected",
             "vehicles " + _vehicle_list(self.vehicles),
@@ -707,11 +704,14 @@ class Flight:
 
     def _network_rows(self) -> list[dict[str, Any]]:
         """Each network's name and vehicles (in slot order), for the log header."""
-        rows = []
-        for net, conns in zip(self.networks, self.network_connections, strict=True):
-            mine = [v.id for v in self.vehicles if v.ch.connection in conns]
-            rows.append({"name": net.name, "vehicles": mine})
-        return rows
+        only = None if self.multi_network else self.networks[0].name
+        return [
+            {
+                "name": net.name,
+                "vehicles": [r.id for r in self.status.vehicles if (r.network or only) == net.name],
+            }
+            for net in self.networks
+        ]
 
     def _velocity_loop(self) -> VelocityLoop:
         """The vehicles' velocity loop, for the tracking law: their autopilot's (the

@@ -15,6 +15,8 @@ else of ``swarmctl``), so that ``sitl/`` uses the very same code as the bridge:
   make every genuine frame of that stream a "replay".
 - :func:`pack` packs a frame byte for byte as ``msg.pack(mav)`` does (about three
   times faster with fastcrc), signing it with a signing clock kept at least wall time.
+- :func:`datagrams` joins whole frames into datagrams below the Ethernet MTU, as PX4's
+  MAVLink UDP batches them (every MAVLink receiver parses a datagram as a byte stream).
 
 Signing rules (MAVLink 2): a frame is accepted if its signature is valid and its
 timestamp is newer than the last accepted one of its stream (link id, system,
@@ -174,6 +176,29 @@ def split(
         garbage += 1
         junk = False
     return out, i, junk, garbage
+
+
+#: Largest datagram of joined frames (below the 1500-byte Ethernet MTU, as PX4's MAVLink
+#: UDP batching).
+DATAGRAM_MAX = 1400
+
+
+def datagrams(frames: list[bytes], most: int = DATAGRAM_MAX) -> list[bytes]:
+    """Whole frames, in order, joined into datagrams of at most ``most`` bytes (a frame
+    alone longer than that is a datagram of its own)."""
+    if len(frames) <= 1:
+        return list(frames)
+    out: list[bytes] = []
+    batch: list[bytes] = []
+    size = 0
+    for f in frames:
+        if batch and size + len(f) > most:
+            out.append(b"".join(batch))
+            batch, size = [], 0
+        batch.append(f)
+        size += len(f)
+    out.append(b"".join(batch))
+    return out
 
 
 # --- signing ------------------------------------------------------------------------------

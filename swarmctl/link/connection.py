@@ -484,8 +484,8 @@ class Connection(asyncio.DatagramProtocol):
         :func:`fastpath.encode_velocity_setpoints_from`.
 
         Frames to one address (vehicles behind one port: a shared stand-in socket, a
-        router, a radio) go out together in datagrams of at most :data:`DATAGRAM_MAX`
-        bytes: MAVLink over UDP is parsed as a byte stream by PX4, ArduPilot and
+        router, a radio) go out together in datagrams of at most :data:`codec.DATAGRAM_MAX`
+        bytes (:func:`codec.datagrams`): MAVLink over UDP is parsed as a byte stream by PX4, ArduPilot and
         MAVLink routers, and it saves a system call per vehicle.
         """
         tlog = self.tlog
@@ -512,7 +512,7 @@ class Connection(asyncio.DatagramProtocol):
             for buf, addr in zip(frames, addresses, strict=True):
                 pending.setdefault(addr, []).append(buf)
             for addr, bufs in pending.items():
-                for datagram in _datagrams(bufs):
+                for datagram in codec.datagrams(bufs):
                     self._sendto(datagram, addr)
         self.counters.sent += len(frames)
 
@@ -546,11 +546,6 @@ class Connection(asyncio.DatagramProtocol):
 #: What :meth:`Connection._decode` returns for a position frame left to the fast path.
 POSITION = object()
 _POSITION_ID = fastpath.POSITION_ID.to_bytes(3, "little")
-#: Largest datagram of coalesced frames (below the 1500-byte Ethernet MTU, as PX4's
-#: MAVLink UDP batching).
-DATAGRAM_MAX = 1400
-
-
 #: Socket buffers asked for (the kernel caps them at net.core.rmem_max / wmem_max): a
 #: link that carries hundreds of vehicles receives bursts (a vehicle's unasked streams
 #: before they are turned off, every vehicle's ACK at once) that the default ~200 kB
@@ -564,25 +559,6 @@ def _grow_buffers(sock) -> None:
     for opt in (socket.SO_RCVBUF, socket.SO_SNDBUF):
         with contextlib.suppress(OSError):
             sock.setsockopt(socket.SOL_SOCKET, opt, SOCKET_BUFFER)
-
-
-def _datagrams(frames: list[bytes]) -> list[bytes]:
-    """Whole frames joined into datagrams of at most DATAGRAM_MAX bytes (one frame each
-    when it alone is longer)."""
-    if len(frames) == 1:
-        return frames
-    out: list[bytes] = []
-    cur: list[bytes] = []
-    size = 0
-    for buf in frames:
-        if cur and size + len(buf) > DATAGRAM_MAX:
-            out.append(b"".join(cur))
-            cur, size = [], 0
-        cur.append(buf)
-        size += len(buf)
-    if cur:
-        out.append(b"".join(cur))
-    return out
 
 
 def _is_own(m: mavlink.MAVLink_message) -> bool:

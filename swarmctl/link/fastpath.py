@@ -5,11 +5,10 @@ velocity ``SET_POSITION_TARGET_LOCAL_NED`` on every tick. Building one pymavlink
 object per frame (and decoding through ``MAVLink.decode``) costs several microseconds a
 frame; here the fixed layouts of these two messages are packed and unpacked directly:
 
-- decoding: :func:`crc_ok` / :func:`position_crc_ok` check a frame's X.25 CRC,
-  :func:`unpack_position` reads one frame's fields with a precompiled ``struct`` (the
-  per-datagram path) and :func:`decode_positions` reads many frames into one
-  :class:`PositionBatch` of numpy arrays (one ``np.frombuffer`` over the zero-padded
-  frames);
+- decoding: :func:`crc_ok` / :func:`position_crc_ok` check a frame's X.25 CRC and
+  :func:`unpack_position` reads its fields with a precompiled ``struct``, as each
+  datagram arrives (a position must be in the vehicle's telemetry with its arrival
+  time: gathering them for a batch decode at the tick would only delay them);
 - encoding: :func:`encode_velocity_setpoints` builds the frames of a whole tick, the
   payloads and headers as one numpy array, then per frame only the CRC (fastcrc) and,
   when signing, the HMAC. The result is byte for byte what :func:`codec.pack` (and so
@@ -25,7 +24,6 @@ from __future__ import annotations
 import hashlib
 import struct
 from collections.abc import Sequence
-from dataclasses import dataclass
 
 import numpy as np
 from fastcrc.crc16 import mcrf4xx as _crc16
@@ -58,28 +56,10 @@ _SIG = codec.SIGNATURE_LEN  # 13: link id, 6-byte timestamp, 6-byte signature
 POSITION_FIELDS: tuple[str, ...] = tuple(_POSITION.ordered_fieldnames)
 _POSITION_STRUCT = struct.Struct(_POSITION.unpacker.format)  # "<IiiiihhhH"
 _NP_TYPE = {"I": "<u4", "i": "<i4", "H": "<u2", "h": "<i2", "B": "u1", "f": "<f4"}
-_POSITION_FORMATS = [_NP_TYPE[c] for c in _POSITION_STRUCT.format.lstrip("<")]
-# One record of decode_positions: the frame's header then its zero-padded payload.
-_POSITION_RECORD = np.dtype(
-    [
-        ("stx", "u1"),
-        ("len", "u1"),
-        ("incompat", "u1"),
-        ("compat", "u1"),
-        ("seq", "u1"),
-        ("sysid", "u1"),
-        ("compid", "u1"),
-        ("msgid_low", "<u2"),
-        ("msgid_high", "u1"),
-        *zip(POSITION_FIELDS, _POSITION_FORMATS, strict=True),
-    ]
-)
-assert _POSITION_RECORD.itemsize == _HEADER + POSITION_LEN
 _POSITION_ID_BYTES = POSITION_ID.to_bytes(3, "little")
 _POSITION_EXTRA = bytes([POSITION_CRC_EXTRA])
 # Zero padding that brings a truncated payload of each length back to 28 bytes.
 _PAD = [bytes(POSITION_LEN - n) for n in range(POSITION_LEN + 1)]
-_BLANK = bytes(_POSITION_RECORD.itemsize)
 # What a position frame's first 3 bytes (STX, payload length, incompatibility flags) may
 # be, each with where its payload ends and the frame's whole length.
 _POSITION_LAYOUT = {
@@ -174,86 +154,6 @@ def unpack_position(frame: bytes) -> tuple[int, int, int, int, int, int, int, in
     if plen > POSITION_LEN:
         raise ValueError(f"GLOBAL_POSITION_INT payload of {plen} bytes (at most {POSITION_LEN})")
     return _POSITION_STRUCT.unpack(bytes(frame[_HEADER : _HEADER + plen]) + _PAD[plen])
-
-
-@dataclass(frozen=True)
-class PositionBatch:
-    """Many decoded ``GLOBAL_POSITION_INT`` frames, one array element per frame, in the
-    order given; raw MAVLink units (the properties convert to SI).
-
-    ``ok`` is False for a frame that is not an intact position frame (bad CRC, other id,
-    wrong length); every other field of such a frame is 0, since its bytes cannot be
-    trusted. ``seq`` is the frame's sequence number (for loss counting).
-    """
-
-    ok: np.ndarray  # bool
-    sysid: np.ndarray  # uint8
-    compid: np.ndarray  # uint8
-    seq: np.ndarray  # uint8
-    time_boot_ms: np.ndarray  # uint32
-    lat: np.ndarray  # int32, 1e-7 deg
-    lon: np.ndarray  # int32, 1e-7 deg
-    alt: np.ndarray  # int32, mm above MSL
-    relative_alt: np.ndarray  # int32, mm above home
-    vx: np.ndarray  # int16, cm/s north
-    vy: np.ndarray  # int16, cm/s east
-    vz: np.ndarray  # int16, cm/s down
-    hdg: np.ndarray  # uint16, cdeg, 65535 when unknown
-
-    def __len__(self) -> int:
-        return len(self.ok)
-
-    @property
-    def lat_deg(self) -> np.ndarray:
-        return self.lat * 1e-7
-
-    @property
-    def lon_deg(self) -> np.ndarray:
-        return self.lon * 1e-7
-
-    @property
-    def alt_m(self) -> np.ndarray:
-        return self.alt * 1e-3
-
-    @property
-    def relative_alt_m(self) -> np.ndarray:
-        return self.relative_alt * 1e-3
-
-    @property
-    def velocity_ned(self) -> np.ndarray:
-        """(n, 3) north, east, down velocity in m/s."""
-        return np.stack([self.vx, self.vy, self.vz], axis=1) * 1e-2
-
-    @property
-    def hdg_deg(self) -> np.ndarray:
-        """Heading in degrees, NaN where the vehicle reports it unknown (65535)."""
-        return np.where(self.hdg == 0xFFFF, np.nan, self.hdg * 1e-2)
-
-
-def decode_positions(frames: Sequence[bytes]) -> PositionBatch:
-    """Decode many frames at once into a :class:`PositionBatch`.
-
-    Per frame only the checks and the CRC run in Python; each good frame's header and
-    zero-padded payload become one 38-byte record, and a single ``np.frombuffer`` with a
-    little-endian structured dtype reads all the fields of all the records. A frame that
-    fails :func:`position_crc_ok` becomes an all-zero record with ``ok`` False.
-    ``frames`` must be ``bytes`` (as :func:`codec.split` gives them), not bytearrays:
-    converting each would cost the hot loop; :func:`position_crc_ok` takes any.
-    """
-    ok = [_position_ok(f) for f in frames]
-    pad = _PAD
-    records = b"".join(
-        [
-            f[: _HEADER + f[1]] + pad[f[1]] if good else _BLANK
-            for f, good in zip(frames, ok, strict=True)
-        ]
-    )
-    rec = np.frombuffer(records, dtype=_POSITION_RECORD)
-    fields = {
-        name: rec[name].astype(rec.dtype[name].newbyteorder("="))
-        for name in ("sysid", "compid", "seq", *POSITION_FIELDS)
-    }
-    return PositionBatch(ok=np.array(ok, dtype=bool), **fields)
 
 
 # --- encoding ----------------------------------------------------------------------------

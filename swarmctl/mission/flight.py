@@ -12,7 +12,7 @@ import os
 from pathlib import Path
 from typing import Annotated, Literal
 
-from pydantic import Field, PositiveFloat, PositiveInt, field_validator, model_validator
+from pydantic import Field, PositiveFloat, field_validator, model_validator
 
 from swarmctl.mission.schema_base import NonNegFloat, Section
 
@@ -62,38 +62,20 @@ class SigningSpec(Section):
         return key
 
 
-def _check_links(links: list[str]) -> list[str]:
-    from swarmctl.link.endpoint import Endpoint
-
-    for text in links:
-        Endpoint.parse(text)  # EndpointError is a ValueError: named by pydantic
-    return links
-
-
-def _check_unique(sysids: list[int] | None) -> list[int] | None:
-    if sysids is not None and len(set(sysids)) != len(sysids):
-        raise ValueError("a system id is listed twice")
-    return sysids
-
-
 #: A network's name: part of every vehicle's name (``"net:sysid"``) and of MQTT topics.
 NetworkName = Annotated[str, Field(pattern=r"^[A-Za-z0-9_-]{1,16}$")]
 
 
-class NetworkSpec(Section):
-    """One MAVLink network: its own links and its own system-id space (1..254).
+class _Network(Section):
+    """What one MAVLink network is: its links, its system ids, its autopilot, its key.
+    Both a listed network and the single-network form of ``vehicles`` are one."""
 
-    A system id is one byte, so one network holds at most 254 vehicles; a larger swarm
-    flies on several networks (radios, routers), each with its own ids and key.
-    """
-
-    #: Its name in the vehicles' names (``"a:7"``); default: its position, 1-based.
-    name: NetworkName | None = None
     #: Connection strings: udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, serial:DEVICE:BAUD.
     links: Annotated[list[str], Field(min_length=1)] = ["udpin:0.0.0.0:14550"]
     #: The expected system ids, in slot order; default: the first ``count`` to appear.
     sysids: list[SysId] | None = None
-    #: How many vehicles to wait for when ``sysids`` is not given (default: one per slot).
+    #: How many vehicles to wait for when ``sysids`` is not given (default: one per slot);
+    #: one network holds at most 254.
     count: Annotated[int, Field(ge=1, le=254)] | None = None
     #: "auto" takes each vehicle's dialect from its HEARTBEAT; otherwise a mismatch is an error.
     autopilot: Literal["auto", "px4", "ardupilot"] = "auto"
@@ -102,12 +84,18 @@ class NetworkSpec(Section):
     @field_validator("links")
     @classmethod
     def _links_parse(cls, links: list[str]) -> list[str]:
-        return _check_links(links)
+        from swarmctl.link.endpoint import Endpoint
+
+        for text in links:
+            Endpoint.parse(text)  # EndpointError is a ValueError: named by pydantic
+        return links
 
     @field_validator("sysids")
     @classmethod
     def _unique(cls, sysids: list[int] | None) -> list[int] | None:
-        return _check_unique(sysids)
+        if sysids is not None and len(set(sysids)) != len(sysids):
+            raise ValueError("a system id is listed twice")
+        return sysids
 
     @property
     def size(self) -> int | None:
@@ -115,11 +103,22 @@ class NetworkSpec(Section):
         return len(self.sysids) if self.sysids is not None else self.count
 
 
-#: The fields of one network that the single-network form gives at the top of ``vehicles``.
-NETWORK_FIELDS = ("links", "sysids", "count", "autopilot", "signing")
+#: The fields of one network, which the single-network form gives at the top of ``vehicles``.
+NETWORK_FIELDS = tuple(_Network.model_fields)
 
 
-class VehiclesSpec(Section):
+class NetworkSpec(_Network):
+    """One MAVLink network: its own links and its own system-id space (1..254).
+
+    A system id is one byte, so one network holds at most 254 vehicles; a larger swarm
+    flies on several networks (radios, routers), each with its own ids and key.
+    """
+
+    #: Its name in the vehicles' names (``"a:7"``); default: its position, 1-based.
+    name: NetworkName | None = None
+
+
+class VehiclesSpec(_Network):
     """Where the vehicles are and who they are.
 
     One network (the common case) is given by ``links``, ``sysids``/``count``,
@@ -127,30 +126,11 @@ class VehiclesSpec(Section):
     (slots are filled network by network, in order).
     """
 
-    #: Connection strings: udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, serial:DEVICE:BAUD.
-    links: Annotated[list[str], Field(min_length=1)] = ["udpin:0.0.0.0:14550"]
-    #: The expected system ids, in slot order; default: the first ``count`` to appear.
-    sysids: list[SysId] | None = None
-    #: How many vehicles to wait for when ``sysids`` is not given (default: one per slot).
-    count: PositiveInt | None = None
-    #: "auto" takes each vehicle's dialect from its HEARTBEAT; otherwise a mismatch is an error.
-    autopilot: Literal["auto", "px4", "ardupilot"] = "auto"
-    signing: SigningSpec | None = None
     #: Several MAVLink networks, each with its own links, ids, autopilot and key.
     networks: Annotated[list[NetworkSpec], Field(min_length=1)] | None = None
     connect_timeout: PositiveFloat = 30.0
     #: How long pre-flight waits for every vehicle to be ready (GPS, home, pre-arm checks).
     ready_timeout: PositiveFloat = 90.0
-
-    @field_validator("links")
-    @classmethod
-    def _links_parse(cls, links: list[str]) -> list[str]:
-        return _check_links(links)
-
-    @field_validator("sysids")
-    @classmethod
-    def _unique(cls, sysids: list[int] | None) -> list[int] | None:
-        return _check_unique(sysids)
 
     @model_validator(mode="after")
     def _one_form(self) -> VehiclesSpec:

@@ -196,25 +196,20 @@ class MqttInterface:
         return 1 if self.schema == 2 else 1 + len(self.port.status.vehicles)
 
     async def _publish_state(self, client: aiomqtt.Client) -> None:
+        """The swarm message; under schema 1 also one message per vehicle (schema 2 carries
+        the vehicles in the swarm message, as arrays)."""
         status = self.port.status
-        commanded = self.port.commanded
-        if self.schema == 2:  # the whole swarm in one message; no per-vehicle topics
-            await client.publish(
-                self.topics.swarm,
-                payloads.swarm_payload_v2(status, commanded),
-                qos=self.spec.qos,
-                retain=True,
-                timeout=PUBLISH_TIMEOUT,
-            )
-            self.counters["published"] += 1
-            return
+        swarm = payloads.swarm_payload_v2 if self.schema == 2 else payloads.swarm_payload
         await client.publish(
             self.topics.swarm,
-            payloads.swarm_payload(status, commanded),
+            swarm(status, self.port.commanded),
             qos=self.spec.qos,
             retain=True,
             timeout=PUBLISH_TIMEOUT,
         )
+        self.counters["published"] += 1
+        if self.schema == 2:
+            return
         for v in status.vehicles:
             await client.publish(
                 self.topics.vehicle(v.id),
@@ -222,7 +217,7 @@ class MqttInterface:
                 qos=self.spec.qos,
                 timeout=PUBLISH_TIMEOUT,
             )
-        self.counters["published"] += 1 + len(status.vehicles)
+        self.counters["published"] += len(status.vehicles)
 
     async def _publish_loop(self, client: aiomqtt.Client) -> None:
         period = 1.0 / self.spec.telemetry_rate
