@@ -48,10 +48,10 @@ def mission(port: int) -> dict:
         "tolerance": 1.0,
         "plant": {"F": [0.0, 0.0], "G": [[1.0, 0.0], [0.0, 1.0]]},
         # The grid (25 north × 12 east, as the launch blocks) forms about the vehicles'
-        # centroid, then moves 5 m north and holds.
+        # centroid, then moves 2 m north and holds.
         "leader": {
             "start": centre,
-            "waypoints": [[centre[0] + 5.0, centre[1]]],
+            "waypoints": [[centre[0] + 2.0, centre[1]]],
             "speed": 1.0,
         },
         "vehicles": {
