@@ -181,13 +181,18 @@ EXIT_PREFLIGHT = 6
 
 
 def plug_interfaces(flight, mission: Mission, mission_path: Path | None) -> list:
-    """The interfaces a mission asks for, plugged into the flight's port (MQTT today)."""
+    """The interfaces a mission asks for, plugged into the flight's port: MQTT, the
+    ground stations (``gcs:``), the RTK corrections (``rtk:``)."""
     plugged = []
+    base = None if mission_path is None else mission_path.parent
     if mission.mqtt is not None:
         from swarmctl.mqtt.interface import MqttInterface
 
-        base = None if mission_path is None else mission_path.parent
         plugged.append(MqttInterface(flight.port, mission.mqtt, base))
+    if mission.gcs is not None:
+        from swarmctl.gcs.forwarder import GcsForwarder
+
+        plugged.append(GcsForwarder(flight.port, mission.gcs, base))
     for interface in plugged:
         flight.plug(interface)
     return plugged
@@ -206,6 +211,31 @@ def freeze_gc_at_control(port) -> None:
     port.subscribe(on_event)
 
 
+def with_command_line(mission: Mission, args: argparse.Namespace) -> Mission:
+    """The mission with ``--gcs`` (added to ``gcs.endpoints``); a bad value is a
+    :class:`MissionError` naming the option."""
+    from pydantic import ValidationError
+
+    from swarmctl.mission.gcs import GcsSpec
+
+    def build(option: str, make):
+        try:
+            return make()
+        except ValidationError as exc:
+            problems = [(option, e["msg"].removeprefix("Value error, ")) for e in exc.errors()]
+        except ValueError as exc:
+            problems = [(option, str(exc))]
+        raise MissionError(args.mission, problems)
+
+    update: dict = {}
+    if getattr(args, "gcs", None):
+        gcs = mission.gcs
+        urls = list(dict.fromkeys([*(gcs.endpoints if gcs is not None else []), *args.gcs]))
+        fields = gcs.model_dump(exclude={"endpoints"}) if gcs is not None else {}
+        update["gcs"] = build("--gcs", lambda: GcsSpec(endpoints=urls, **fields))
+    return mission.model_copy(update=update) if update else mission
+
+
 def cmd_fly(args: argparse.Namespace) -> int:
     import asyncio
     import signal
@@ -216,7 +246,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
     from swarmctl.link.errors import LinkOpenError
     from swarmctl.view import JsonEvents, TerminalView
 
-    mission = _load(args.mission)
+    mission = with_command_line(_load(args.mission), args)
     problems = prepare_flight(mission, Path(args.mission))
     if problems:
         raise MissionError(args.mission, problems)
@@ -419,6 +449,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--json", action="store_true", help="print events as JSON lines instead of the live view"
     )
     f.add_argument("--no-plots", action="store_true")
+    f.add_argument(
+        "--gcs",
+        action="append",
+        metavar="URL",
+        help="forward to a ground station: udpout:|udpin:|tcp:|tcpin:HOST:PORT (repeatable)",
+    )
     f.set_defaults(func=cmd_fly)
 
     pl = sub.add_parser("plot", help="the paper-style figures of a flight log")

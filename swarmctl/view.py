@@ -90,7 +90,30 @@ def render(status: FlightStatus, events: list[Event]) -> Group:
         for e in events[-8:]
     ]
     parts = [head] if counted is None else [head, Text(counted, style="dim")]
+    parts += [Text(line, style="dim") for line in interface_lines(status.interfaces)]
     return Group(*parts, table, Text(""), *lines)
+
+
+def interface_lines(interfaces: dict[str, dict]) -> list[str]:
+    """One line per plugged interface's report: its figures that say something (zero
+    counters and empty values left out), numbers shortened."""
+    out = []
+    for name, figures in interfaces.items():
+        shown = []
+        for key, value in figures.items():
+            if value is None or value == 0 or value == [] or value is False or value != value:
+                continue  # (value != value: NaN)
+            label = key.replace("_", " ")
+            if value is True:
+                shown.append(label)
+                continue
+            if isinstance(value, float):
+                value = f"{value:.0f}" if abs(value) >= 100 else f"{value:.3g}"
+            elif isinstance(value, list):
+                value = ", ".join(map(str, value))
+            shown.append(f"{label} {value}")
+        out.append(f"{name}: " + " · ".join(shown) if shown else f"{name}: —")
+    return out
 
 
 class TerminalView:

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 import yaml
 
-from swarmctl.cli import freeze_gc_at_control
+from swarmctl.cli import freeze_gc_at_control, plug_interfaces
 from swarmctl.control.obstacles import Ball
 from swarmctl.fly.errors import MissingVehicles
 from swarmctl.fly.flight import Flight, FlightResult, Outcome
@@ -86,15 +86,18 @@ def mission(**changes: Any):
     return parse_mission(data)
 
 
-def fly(m, tmp_path: Path, during=None, truth_out: dict | None = None):
+def fly(m, tmp_path: Path, during=None, truth_out: dict | None = None, plug: bool = False):
     """Fly ``m``; ``during(flight)`` runs alongside; returns the result, the flight and the
-    SITL's ground truth (also in ``truth_out["truth"]``, for a flight that raises)."""
+    SITL's ground truth (also in ``truth_out["truth"]``, for a flight that raises). With
+    ``plug`` the interfaces of the mission's sections are plugged, as ``swarmctl fly`` does."""
     truth: dict = {}
     if truth_out is not None:
         truth_out["truth"] = truth
 
     async def main() -> FlightResult:
         flight = Flight(m, out_dir=tmp_path)
+        if plug:
+            plug_interfaces(flight, m, None)
         freeze_gc_at_control(flight.port)  # as swarmctl fly does
         truth["flight"] = flight
         task = asyncio.create_task(flight.run())

@@ -297,3 +297,16 @@ def test_a_real_flight_under_schema2_and_the_monitor_reading_it(tmp_path):
             theirs.armed,
             theirs.autopilot,
         )
+
+
+def test_what_interfaces_report_is_published_in_both_schemas_and_shown_by_the_view() -> None:
+    from swarmctl.view import interface_lines
+
+    st = FlightStatus("m", "trajectory", 1.0)
+    assert "interfaces" not in json.loads(payloads.swarm_payload(st, []))
+    st.interfaces["rtk"] = {"age": 0.25, "rate": float("nan"), "connected": True}
+    for body in (payloads.swarm_payload(st, []), payloads.swarm_payload_v2(st, [])):
+        assert json.loads(body)["interfaces"] == {
+            "rtk": {"age": 0.25, "rate": None, "connected": True}
+        }
+    assert interface_lines(st.interfaces) == ["rtk: age 0.25 · connected"]

@@ -81,6 +81,9 @@ class FlightStatus:
     leader: tuple[float, float] | None = None
     vehicles: list[VehicleStatus] = field(default_factory=list)
     ticks: int = 0
+    #: What plugged interfaces report of themselves, by name (``"rtk"``: the corrections'
+    #: age and rate; ``"gcs"``: the forwarding counters), shown by every view.
+    interfaces: dict[str, dict[str, Any]] = field(default_factory=dict)
 
 
 Listener = Callable[[Event], None]

@@ -18,9 +18,10 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import dataclasses
+import functools
 import time
 import traceback
-from collections.abc import Awaitable
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -170,6 +171,10 @@ class Flight:
         self.network_connections: list[list[Connection]] = []
         self.vehicles: list[Vehicle] = []
         self.interfaces: list[Interface] = []
+        #: ``tap(network, frame)`` on every connection (:meth:`FlightPort.tap`).
+        self.frame_taps: list[Callable[[str, bytes], None]] = []
+        #: Each network's signing key (None: unsigned), once the links are open.
+        self.signing_keys: list[bytes | None] = []
         #: The bundled stand-in: one ``Sitl`` per network, in this process.
         self.sitls: list[Any] = []
         self.plan: FlightPlan | None = None
@@ -361,7 +366,7 @@ class Flight:
         return total
 
     async def _open(self) -> None:
-        keys = signing_keys(self.mission, self.mission_path)
+        keys = self.signing_keys = signing_keys(self.mission, self.mission_path)
         for interface in self.interfaces:
             interface.start()
         first = 0
@@ -369,7 +374,7 @@ class Flight:
             tlog = self._tlog(net.name)
             conns: list[Connection] = []
             if self.use_sitl:
-                conn = self._connection(Endpoint("udpin", "127.0.0.1", 0), key, tlog)
+                conn = self._connection(Endpoint("udpin", "127.0.0.1", 0), key, tlog, net.name)
                 await conn.open()
                 conns.append(conn)
                 size = net.size if self.multi_network else self.n
@@ -380,7 +385,7 @@ class Flight:
                 first += size
             else:
                 for url in net.links:
-                    conn = self._connection(Endpoint.parse(url), key, tlog)
+                    conn = self._connection(Endpoint.parse(url), key, tlog, net.name)
                     await conn.open(must_connect=True)
                     conns.append(conn)
                     where = f"listening on {url}" if url.startswith("udpin") else url
@@ -388,13 +393,17 @@ class Flight:
             self.connections += conns
             self.network_connections.append(conns)
 
-    @staticmethod
-    def _connection(endpoint: Endpoint, key: bytes | None, tlog: Any) -> Connection:
+    def _connection(
+        self, endpoint: Endpoint, key: bytes | None, tlog: Any, network: str
+    ) -> Connection:
         """A connection on the bridge's hot path: frames of ids the bridge does not read
-        are dropped by their header, positions skip pymavlink (docs/link.md)."""
-        return Connection(
+        are dropped by their header, positions skip pymavlink (docs/link.md); the
+        interfaces' frame taps are on it."""
+        conn = Connection(
             endpoint, signing_key=key, tlog=tlog, accept=USED_MESSAGES, fast_positions=True
         )
+        conn.taps = [functools.partial(tap, network) for tap in self.frame_taps]
+        return conn
 
     def _tlog(self, network: str) -> Any:
         """The tlog of one network (``flight.tlog``; ``flight-<net>.tlog`` with several)."""

@@ -8,12 +8,19 @@ mean the same whichever interface sends them.
 Each verb answers a :class:`Reply` ``(accepted, reason)`` and changes nothing when it is
 refused. Verbs only set what the control loop reads on its next tick (or the operator
 abort), so they are safe to call from any task on the flight's event loop.
+
+Interfaces that live on the MAVLink side (ground-station forwarding, RTK corrections)
+get the links through the same port: every checked frame the vehicles send
+(:meth:`FlightPort.tap`), a frame or a message to send to them
+(:meth:`FlightPort.send_frame`, :meth:`FlightPort.broadcast`), each network's signing
+key, and a place to report their own figures (:meth:`FlightPort.report`).
 """
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
-from typing import TYPE_CHECKING, NamedTuple, Protocol
+from typing import TYPE_CHECKING, Any, NamedTuple, Protocol
 
 import numpy as np
 
@@ -72,6 +79,62 @@ class FlightPort:
     def note(self, kind: str, message: str, level: Level = "info", **data) -> None:
         """An interface's own event (e.g. its connection), logged with the flight's."""
         self._flight.emit(kind, message, level=level, **data)
+
+    def report(self, name: str, figures: dict[str, Any]) -> None:
+        """An interface's own figures (``status.interfaces[name]``), shown by every view
+        and published over MQTT; replaced by the next report."""
+        self._flight.status.interfaces[name] = figures
+
+    # --- the links: for forwarding and corrections -------------------------------------
+    @property
+    def networks(self) -> list[str]:
+        """The MAVLink networks' names, in mission order (one network: ``["1"]``)."""
+        return [net.name for net in self._flight.networks]
+
+    def signing_key(self, network: str) -> bytes | None:
+        """The network's MAVLink 2 signing key (None: unsigned, or the links not open yet)."""
+        f = self._flight
+        names = self.networks
+        if network not in names or not f.signing_keys:
+            return None
+        return f.signing_keys[names.index(network)]
+
+    def sysids(self, network: str) -> list[int]:
+        """The system ids of the vehicles heard so far on ``network``."""
+        return sorted({s for conn in self._connections(network) for s in conn.channels})
+
+    def tap(self, listener: Callable[[str, bytes], None]) -> None:
+        """``listener(network, frame)`` for every frame any vehicle sends: whole, CRC- and
+        signature-checked, of every message id (those the bridge itself never reads
+        too), our own echo excepted. It runs in the receive path: it must not block."""
+        f = self._flight
+        f.frame_taps.append(listener)
+        for net, conns in zip(f.networks, f.network_connections, strict=False):
+            for conn in conns:
+                conn.taps.append(functools.partial(listener, net.name))
+
+    def send_frame(self, network: str, frame: bytes, target: int | None = None) -> int:
+        """Send a whole frame as it is to vehicle ``target`` of ``network`` (None: all of
+        them); the number of destinations (0: not heard yet). The caller signs it for
+        the network (:meth:`signing_key`)."""
+        return sum(conn.send_raw(frame, target) for conn in self._connections(network))
+
+    def broadcast(self, msg) -> int:
+        """Send one message to every vehicle of every network, packed and signed per
+        network by the bridge's own links; the number of links it went out on."""
+        sent = 0
+        for conn in self._flight.connections:
+            if conn.transport is not None or conn.stream is not None:
+                conn.send(msg)
+                sent += 1
+        return sent
+
+    def _connections(self, network: str) -> list:
+        f = self._flight
+        for net, conns in zip(f.networks, f.network_connections, strict=False):
+            if net.name == network:
+                return conns
+        return []
 
     # --- the operator's verbs -----------------------------------------------------------
     def _not_controlling(self) -> str | None:

@@ -21,6 +21,8 @@ from swarmctl.fly.tracking_figures import TRACKED_PHASES, TrackingFigures
 from swarmctl.link.vehicle import Vehicle
 from swarmctl.mission.schema import Mission
 
+#: Wall seconds between two ``interfaces`` records of the log (what interfaces report).
+INTERFACES_PERIOD = 1.0
 #: Wall seconds over which the link quality (share of expected positions) is counted.
 QUALITY_WINDOW = 1.0
 
@@ -40,6 +42,7 @@ class FlightRecorder:
         mqtt_rate = mission.mqtt.telemetry_rate if mission.mqtt is not None else 0.0
         self.status_period = 1.0 / max(4.0, mqtt_rate)
         self._status_at = 0.0
+        self._interfaces_at = 0.0
         self._pending: list[Event] = []
         #: (wall time, position messages received per vehicle) at the last count.
         self._counts_at: tuple[float, list[int]] | None = None
@@ -142,6 +145,9 @@ class FlightRecorder:
                 latency_ms=latency,
                 modes=[veh.mode for veh in vehicles],
             )
+            if st.interfaces and wall - self._interfaces_at >= INTERFACES_PERIOD:
+                self._interfaces_at = wall
+                self.log.interfaces(t, st.interfaces)
         for tlog in self.tlogs:
             tlog.flush()
 

@@ -357,7 +357,60 @@ def pack(msg: mavlink.MAVLink_message, mav: mavlink.MAVLink) -> bytes:
     frame = body + crc.to_bytes(2, "little")
     if key is None:
         return frame
+    return _sign(frame, sig)
+
+
+def _sign(frame: bytes, sig) -> bytes:
+    """``frame`` (flagged signed, no signature yet) with its signature: ``sig``'s link id
+    and a timestamp from its clock (``sig.timestamp``, moved on), HMAC with its key.
+    ``sig`` is a pymavlink ``MAVLinkSigning`` or a :class:`Signer`."""
     stamp = max(sig.timestamp, signing_timestamp())
     sig.timestamp = stamp + 1
     frame += _SIGN_PREFIX.pack(sig.link_id, stamp)[:7]
-    return frame + hashlib.sha256(key + frame).digest()[:6]
+    return frame + hashlib.sha256(sig.secret_key + frame).digest()[:6]
+
+
+# --- re-signing frames of others (forwarding) ----------------------------------------------
+@dataclass
+class Signer:
+    """A signing identity for frames packed by someone else (a ground station's, forwarded
+    to a signed network): the key, our link id, and a clock that only goes forward."""
+
+    secret_key: bytes
+    link_id: int
+    timestamp: int = 0
+
+
+def _reflagged(frame: bytes, signed: bool) -> bytes | None:
+    """A MAVLink 2 frame's header and payload with the signed flag set or cleared and the
+    CRC (which covers the flags) recomputed; None for an id this dialect does not know."""
+    cls = mavlink.mavlink_map.get(message_id(frame, 0))
+    if cls is None or frame[0] != STX_V2:
+        return None
+    end = 10 + frame[1]
+    flags = (frame[2] | SIGNED) if signed else (frame[2] & ~SIGNED)
+    body = frame[:2] + bytes([flags]) + frame[3:end]
+    if _crc16 is not None:
+        crc = _crc16(body[1:] + bytes([cls.crc_extra]))
+    else:  # pragma: no cover
+        from pymavlink.generator.mavcrc import x25crc
+
+        crc = x25crc(body[1:] + bytes([cls.crc_extra])).crc
+    return body + crc.to_bytes(2, "little")
+
+
+def unsigned(frame: bytes) -> bytes | None:
+    """The frame without its signature (as is when it has none); None if it cannot be
+    rewritten (MAVLink 1 is passed as it is: it has no signature)."""
+    if frame[0] == STX_V1 or not frame[2] & SIGNED:
+        return frame
+    return _reflagged(frame, False)
+
+
+def resigned(frame: bytes, signer: Signer) -> bytes | None:
+    """The frame signed by ``signer`` (its own signature, if any, replaced); None for
+    MAVLink 1 (which cannot be signed) or an unknown id (whose CRC cannot be redone)."""
+    if frame[0] != STX_V2:
+        return None
+    body = _reflagged(frame, True)
+    return None if body is None else _sign(body, signer)

@@ -19,6 +19,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
@@ -85,6 +86,8 @@ class Counters:
     reconnects: int = 0
     #: TCP/serial: frames not sent because the stream was down or its backlog full.
     unsent: int = 0
+    #: Frames sent as they came (:meth:`Connection.send_raw`: a ground station's, forwarded).
+    relayed: int = 0
 
 
 class Connection(asyncio.DatagramProtocol):
@@ -101,6 +104,11 @@ class Connection(asyncio.DatagramProtocol):
     frame received must be signed with it and newer than its stream's last one; the
     refused are counted (``unsigned``, ``bad_signature``, ``replayed``, and their sum
     ``rejected_signature``) and dropped.
+
+    Every listener in :attr:`taps` gets every frame a vehicle sends, whole, CRC- and
+    signature-checked, our own echo excepted, including the frames of ids the hot path
+    does not read (ground-station forwarding, ``docs/operators.md``); with no tap that
+    costs nothing.
 
     With a ``tlog``, every well-formed frame received (signing accepted, our own echo
     excepted) and every frame sent is logged; the caller flushes the log.
@@ -129,6 +137,8 @@ class Connection(asyncio.DatagramProtocol):
         self.signing_key = signing_key
         self.heartbeat_period = heartbeat_period
         self.tlog = tlog
+        #: ``tap(frame)`` for every checked frame received (see the class docstring).
+        self.taps: list[Callable[[bytes], None]] = []
         self.stream: StreamTransport | None = None
         self._splitter = FrameSplitter(self._decode)
         self._ever_up = False
@@ -257,6 +267,7 @@ class Connection(asyncio.DatagramProtocol):
             return
         tlog = self.tlog
         when = time.time() if tlog is not None else 0.0
+        taps = self.taps
         for frame, m in frames:
             if self.signing_key is not None and not self._accept(frame, m):
                 continue
@@ -264,10 +275,16 @@ class Connection(asyncio.DatagramProtocol):
             if m is POSITION:
                 if tlog is not None:
                     tlog.write(frame, when)
+                if taps and not _is_own_frame(frame):
+                    self._tap(frame)
                 self._route_position(frame, addr)
                 continue
-            if tlog is not None and not _is_own(m):
+            if _is_own(m):
+                continue
+            if tlog is not None:
                 tlog.write(frame, when)
+            if taps:
+                self._tap(frame)
             self._route(m, addr)
 
     def _drop_unused(self, data: bytes) -> bytes:
@@ -288,6 +305,8 @@ class Connection(asyncio.DatagramProtocol):
                 break
             if codec.message_id(data, i) not in accept:
                 self.counters.unused += 1
+                if self.taps:
+                    self._tap_unused(data[i:end])
                 if keep is None:
                     keep = []
                 keep.append(data[start:i])
@@ -297,6 +316,29 @@ class Connection(asyncio.DatagramProtocol):
             return data
         keep.append(data[start:])
         return b"".join(keep)
+
+    def _tap(self, frame: bytes) -> None:
+        for tap in self.taps:
+            with contextlib.suppress(Exception):  # a broken listener must never stop the link
+                tap(frame)
+
+    def _tap_unused(self, frame: bytes) -> None:
+        """A frame the hot path drops unread, checked as any other before it is tapped:
+        its CRC (MAVLink 2, a known id), its signature with a key; never our own echo."""
+        if frame[0] != codec.STX_V2 or _is_own_frame(frame):
+            return
+        cls = mavlink.mavlink_map.get(codec.message_id(frame, 0))
+        if cls is None or not fastpath.crc_ok(frame, cls.crc_extra):
+            self.counters.garbage += 1
+            return
+        if self.signing_key is not None:
+            why = codec.verify(frame, self.signing_key, self.signing_state)
+            if why is not None:
+                c = self.counters
+                c.rejected_signature += 1
+                setattr(c, why.value, getattr(c, why.value) + 1)
+                return
+        self._tap(frame)
 
     def _decode(self, frame: bytes) -> mavlink.MAVLink_message | object | None:
         """The message of one frame (CRC, payload; no signing); raises if it is none.
@@ -318,6 +360,8 @@ class Connection(asyncio.DatagramProtocol):
         c.received += 1
         if self.tlog is not None:
             self.tlog.write(frame, time.time())
+        if self.taps:
+            self._tap(frame)
         self._route_position(frame, addr)
 
     def _route_position(self, frame: bytes, addr: Address) -> None:
@@ -352,18 +396,23 @@ class Connection(asyncio.DatagramProtocol):
         addr = self.stream.address
         tlog = self.tlog
         when = time.time()
+        taps = self.taps
         for frame, m in frames:
             if self.accept is not None and codec.message_id(frame, 0) not in self.accept:
                 c.unused += 1
+                if taps:
+                    self._tap_unused(frame)
                 continue
             if self.signing_key is not None and not self._accept(frame, m):
                 continue
             c.received += 1
             if m is POSITION:
-                if frame[5] == GCS_SYSID and frame[6] == GCS_COMPID:
+                if _is_own_frame(frame):
                     continue
                 if tlog is not None:
                     tlog.write(frame, when)
+                if taps:
+                    self._tap(frame)
                 self._check_sequence(frame, when)
                 self._route_position(frame, addr)
                 continue
@@ -371,6 +420,8 @@ class Connection(asyncio.DatagramProtocol):
                 continue
             if tlog is not None:
                 tlog.write(frame, when)
+            if taps:
+                self._tap(frame)
             self._check_sequence(frame, when)
             self._route(m, addr)
 
@@ -516,6 +567,39 @@ class Connection(asyncio.DatagramProtocol):
                     self._sendto(datagram, addr)
         self.counters.sent += len(frames)
 
+    def send_raw(self, frame: bytes, sysid: int | None = None) -> int:
+        """Send one frame as it is (packed and signed by someone else: a ground station's
+        frame, forwarded) to vehicle ``sysid``, or to every vehicle (None); the number
+        of destinations it went to (0: no such vehicle seen yet, or the stream is down).
+
+        Over UDP each address gets it once (vehicles behind one port share it); a
+        ``udpout`` link and a stream have one peer.
+        """
+        if self.stream is not None:
+            if not (self.stream.connected and self.stream.write(frame)):
+                self.counters.unsent += 1
+                return 0
+            sent = 1
+        elif self.transport is None:
+            return 0
+        elif self.endpoint.kind == "udpout":
+            self.transport.sendto(frame)
+            sent = 1
+        else:
+            if sysid is None:
+                addresses = list(dict.fromkeys(ch.address for ch in self.channels.values()))
+            else:
+                ch = self.channels.get(sysid)
+                addresses = [] if ch is None else [ch.address]
+            for addr in addresses:
+                self.transport.sendto(frame, addr)
+            sent = len(addresses)
+        if sent:
+            self.counters.relayed += 1
+            if self.tlog is not None:
+                self.tlog.write(frame)
+        return sent
+
     def _sendto(self, datagram: bytes, addr: Address | None) -> None:
         if addr is None:
             self.transport.sendto(datagram)
@@ -559,6 +643,11 @@ def _grow_buffers(sock) -> None:
     for opt in (socket.SO_RCVBUF, socket.SO_SNDBUF):
         with contextlib.suppress(OSError):
             sock.setsockopt(socket.SOL_SOCKET, opt, SOCKET_BUFFER)
+
+
+def _is_own_frame(frame: bytes) -> bool:
+    """:func:`_is_own` of a MAVLink 2 frame, from its header."""
+    return frame[5] == GCS_SYSID and frame[6] == GCS_COMPID
 
 
 def _is_own(m: mavlink.MAVLink_message) -> bool:

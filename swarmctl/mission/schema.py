@@ -25,6 +25,7 @@ from swarmctl.mission.flight import (
     SitlSpec,
     VehiclesSpec,
 )
+from swarmctl.mission.gcs import GcsSpec
 from swarmctl.mission.mqtt import MqttSpec
 from swarmctl.mission.schema_base import NonNegFloat, Section, Vec
 
@@ -334,6 +335,8 @@ class Mission(Section):
     log: LogSpec = LogSpec()
     sitl: SitlSpec | None = None
     mqtt: MqttSpec | None = None
+    #: Ground stations that see the swarm through the bridge (``docs/operators.md``).
+    gcs: GcsSpec | None = None
     tracking: TrackingSpec = TrackingSpec()
 
 

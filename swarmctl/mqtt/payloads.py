@@ -44,7 +44,7 @@ def status_payload(state: str, mission: str, schema: int = SCHEMA, **extra: Any)
 
 
 def _swarm_fields(status: FlightStatus, commanded: list[VehicleId], schema: int) -> dict[str, Any]:
-    return {
+    body = {
         "schema": schema,
         "mission": status.mission,
         "phase": status.phase,
@@ -57,6 +57,12 @@ def _swarm_fields(status: FlightStatus, commanded: list[VehicleId], schema: int)
         "ticks": status.ticks,
         "wall": time.time(),
     }
+    if status.interfaces:
+        # What the plugged interfaces report ("rtk": the corrections' age and rate,
+        # "gcs": forwarding's counters); absent when none reports, so a flight without
+        # them publishes what it always did.
+        body["interfaces"] = _clean(status.interfaces)
+    return body
 
 
 def swarm_payload(status: FlightStatus, commanded: list[VehicleId]) -> bytes:

@@ -171,6 +171,11 @@ class FlightLog:
         record.update(extra)
         self._write(record)
 
+    def interfaces(self, t: float | None, figures: dict[str, dict[str, Any]]) -> None:
+        """What the plugged interfaces report (``status.interfaces``), about once a second:
+        the RTK corrections' age and rate, the ground-station forwarding counters."""
+        self._write({"type": "interfaces", "t": _finite_or_none(t), "wall": time.time(), **figures})
+
     def close(self, summary: dict[str, Any] | None = None) -> None:
         """End the log; ``summary`` (a clean end only) becomes its last line. Idempotent."""
         if self.closed:
