@@ -147,6 +147,9 @@ def test_ground_stations_see_every_vehicle_and_route_by_target(tmp_path, monkeyp
     # Vehicle 2 answered, and only vehicle 2: the signed SITL took the re-signed request.
     assert answers and {a.get_srcSystem() for a in answers} == {2}, answers
     assert answers[0].param_id == "MAV_SYS_ID" and answers[0].param_value != 0
+    # What a ground station shows besides what the bridge reads was asked for and came.
+    for kind in ("ATTITUDE", "GPS_RAW_INT", "VFR_HUD", "SYS_STATUS"):
+        assert gcs.seen.get(kind, set()) >= {1, 2, 3, 4}, (kind, gcs.seen)
     # The mode change from the ground station is a takeover of vehicle 3.
     (ev,) = events(result, "takeover")
     assert ev.sysid == 3, ev

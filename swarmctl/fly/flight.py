@@ -173,6 +173,8 @@ class Flight:
         self.interfaces: list[Interface] = []
         #: ``tap(network, frame)`` on every connection (:meth:`FlightPort.tap`).
         self.frame_taps: list[Callable[[str, bytes], None]] = []
+        #: Telemetry streams the interfaces want besides the bridge's (id → Hz).
+        self.extra_streams: dict[int, float] = {}
         #: Each network's signing key (None: unsigned), once the links are open.
         self.signing_keys: list[bytes | None] = []
         #: The bundled stand-in: one ``Sitl`` per network, in this process.
@@ -589,7 +591,10 @@ class Flight:
         """
         self._phase(Phase.PREFLIGHT)
         rate = self.mission.flight.telemetry_rate or self.mission.flight.rate
-        await asyncio.gather(*(v.request_streams(position_rate=rate) for v in self.vehicles))
+        extra = self.extra_streams
+        await asyncio.gather(
+            *(v.request_streams(position_rate=rate, extra=extra) for v in self.vehicles)
+        )
         loop = asyncio.get_running_loop()
         self._ready_by = deadline = loop.time() + self.mission.vehicles.ready_timeout
         mode_tried: dict[int, float] = {}

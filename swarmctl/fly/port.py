@@ -103,6 +103,14 @@ class FlightPort:
         """The system ids of the vehicles heard so far on ``network``."""
         return sorted({s for conn in self._connections(network) for s in conn.channels})
 
+    def request_streams(self, streams: dict[int, float]) -> None:
+        """Telemetry an interface needs from every vehicle besides what the bridge asks
+        for (message id → Hz; the higher rate wins). Asked at pre-flight: call it from
+        ``start()``. The bridge's hot path drops these unread; :meth:`tap` sees them."""
+        ours = self._flight.extra_streams
+        for msg_id, rate in streams.items():
+            ours[msg_id] = max(rate, ours.get(msg_id, 0.0))
+
     def tap(self, listener: Callable[[str, bytes], None]) -> None:
         """``listener(network, frame)`` for every frame any vehicle sends: whole, CRC- and
         signature-checked, of every message id (those the bridge itself never reads

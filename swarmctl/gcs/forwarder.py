@@ -30,6 +30,18 @@ from swarmctl.mission.gcs import GcsSpec, parse_gcs_endpoint
 
 #: Wall seconds between two reports of the counters (``status.interfaces["gcs"]``).
 REPORT_PERIOD = 1.0
+#: What a ground station shows besides what the bridge reads (which turns off every
+#: stream it does not use): the attitude and heading on its map and HUD, the GPS fix
+#: (RTK included) and satellites, speeds and altitude, the battery. Hz, per vehicle:
+#: QGroundControl's own defaults for ArduPilot are of this order.
+GCS_STREAMS = {
+    M.MAVLINK_MSG_ID_ATTITUDE: 4.0,
+    M.MAVLINK_MSG_ID_GPS_RAW_INT: 1.0,
+    M.MAVLINK_MSG_ID_VFR_HUD: 2.0,
+    M.MAVLINK_MSG_ID_SYS_STATUS: 1.0,
+    M.MAVLINK_MSG_ID_BATTERY_STATUS: 0.5,
+    M.MAVLINK_MSG_ID_HOME_POSITION: 0.5,
+}
 
 
 class GcsForwarder:
@@ -55,6 +67,7 @@ class GcsForwarder:
 
     # --- the interface ------------------------------------------------------------------
     def start(self) -> None:
+        self.port.request_streams(GCS_STREAMS)
         self.port.tap(self._from_vehicle)
         self._tasks.append(asyncio.create_task(self._open(), name="gcs open"))
         self._tasks.append(asyncio.create_task(self._report(), name="gcs report"))
