@@ -35,6 +35,11 @@ After the table comes one JSON line per client: ``{"client", "vehicles", "networ
 "rate_hz", "cpu_percent", "rss_mb", "p50_ms", "p99_ms", "max_setpoint_gap_s",
 "failsafes", ...}``.
 
+With ``--gcs`` the bridge is run a second time forwarding to a ground station
+(``bridge-gcs``: ``--gcs udpout:127.0.0.1:PORT``, a socket in this script that counts
+the frames and bytes it receives, as a QGroundControl would get them), so the cost of
+forwarding is read side by side with the plain bridge, in the same run.
+
 Then the client gets SIGINT (the bridge holds, then lands) and everything is stopped.
 Also shown, to check that both flew the same flight: the mean distance of a vehicle to
 its slot, the failsafes before the window's end (bridge: its failsafe events; MAVSDK:
@@ -323,6 +328,9 @@ class Run:
 
     networks: int = 1
     rate: float = 20.0
+    #: bridge-gcs: what the ground-station socket received in the window, per second.
+    gcs_frames: float = math.nan
+    gcs_kbytes: float = math.nan
 
     def meets(self) -> dict[str, bool]:
         t = targets_for(self.n)
@@ -352,6 +360,8 @@ class Run:
                 "tick_hz": round(self.tick_hz, 3),
                 "sitl_cpu_percent": round(self.sitl_cpu, 1),
                 "sitl_sim_real": _num(self.sim_real),
+                "gcs_frames_per_s": _num(self.gcs_frames, 1),
+                "gcs_kbytes_per_s": _num(self.gcs_kbytes, 1),
                 "error": self.error,
             }
         )
@@ -413,14 +423,16 @@ def measure(a: argparse.Namespace, client: str, n: int, tmp: Path) -> Run:
     r = Run(client, n, a.layout if a.networks == 1 else "shared per network")
     r.networks, r.rate = a.networks, a.rate
     proc: Proc | None = None
+    gcs: GcsSink | None = None
     m0 = m1 = 0.0
     try:
         out = run_dir / "out"
         mission = run_dir / "mission.yaml"
-        links = bridge_links if client == "bridge" else ["udpin:127.0.0.1:14550"]
-        nets = [[x] for x in bridge_links] if a.networks > 1 and client == "bridge" else None
+        bridge = client.startswith("bridge")
+        links = bridge_links if bridge else ["udpin:127.0.0.1:14550"]
+        nets = [[x] for x in bridge_links] if a.networks > 1 and bridge else None
         mission.write_text(yaml.safe_dump(mission_dict(n, a.rate, links, a.min_separation, nets)))
-        if client == "bridge":
+        if bridge:
             argv = [sys.executable]
             if a.profile:  # this script runs the bridge, profiling only the window
                 argv += [__file__, CHILD, a.profile, str(run_dir / "profile.out"), "--"]
@@ -428,6 +440,9 @@ def measure(a: argparse.Namespace, client: str, n: int, tmp: Path) -> Run:
                 argv += ["-m", "swarmctl"]
             argv += ["fly", "--mission", str(mission), "--no-sitl", "--json"]
             argv += ["--no-plots", "--out", str(out)]
+            if client == "bridge-gcs":
+                gcs = GcsSink()
+                argv += ["--gcs", f"udpout:127.0.0.1:{gcs.port}"]
         else:
             api = "direct" if client == "mavsdk-direct" else "asyncio"
             argv = [sys.executable, str(PEER), "--mission", str(mission), "--urls", *mavsdk_links]
@@ -439,9 +454,7 @@ def measure(a: argparse.Namespace, client: str, n: int, tmp: Path) -> Run:
                 "--out",
                 str(run_dir / "ticks.json"),
             ]
-        shown = (
-            argv if client == "bridge" or a.layout == "shared" else argv[:5] + ["..."] + argv[-7:]
-        )
+        shown = argv if bridge or a.layout == "shared" else argv[:5] + ["..."] + argv[-7:]
         r.command = shlex.join(
             os.path.relpath(x, ROOT) if x.startswith(str(ROOT)) else x for x in shown
         )
@@ -457,9 +470,14 @@ def measure(a: argparse.Namespace, client: str, n: int, tmp: Path) -> Run:
         load0 = os.getloadavg()[0]
         w0, c0, s0 = time.time(), cpu_seconds(proc.pid), cpu_seconds(sitl.pid)
         m0 = time.monotonic()
+        g0 = gcs.counts() if gcs is not None else (0, 0)
         time.sleep(a.seconds)
         c1, s1 = cpu_seconds(proc.pid), cpu_seconds(sitl.pid)
         m1, w1 = time.monotonic(), time.time()
+        if gcs is not None:
+            g1 = gcs.counts()
+            r.gcs_frames = (g1[0] - g0[0]) / (m1 - m0)
+            r.gcs_kbytes = (g1[1] - g0[1]) / (m1 - m0) / 1000.0
         st = status(proc.pid)
         if a.profile and client == "bridge":
             os.kill(proc.pid, signal.SIGUSR2)
@@ -480,14 +498,14 @@ def measure(a: argparse.Namespace, client: str, n: int, tmp: Path) -> Run:
             for e in proc.events_so_far()
             if e.get("kind") in ("geofence", "separation", "stale", "takeover", "vehicle-lost")
         ]
-        if client == "bridge":
+        if bridge:
             r.failsafes = len(failsafes)
         else:  # what the vehicles said (MAVSDK logs every STATUSTEXT on stderr)
             proc.stderr.flush()
             text = Path(proc.stderr.name).read_text(errors="replace")
             r.failsafes = text.count("offboard signal lost")
         code = proc.stop(signal.SIGINT, a.stop_timeout)
-        if client == "bridge":
+        if bridge:
             ticks = []
             with open(out / "flight.jsonl") as f:
                 for line in f:
@@ -511,22 +529,24 @@ def measure(a: argparse.Namespace, client: str, n: int, tmp: Path) -> Run:
         bad = [p for p in r.phases if p not in CONTROL_PHASES]
         if failsafes or bad:
             r.error = f"not in formation control: phases {r.phases}, events {failsafes[:3]}"
-        if r.failsafes and client != "bridge":
+        if r.failsafes and not bridge:
             print(
                 f"  WARNING: {r.failsafes} vehicles reported 'Failsafe: offboard signal lost' "
                 "(no setpoint for COM_OF_LOSS_T = 1 s) before the end of the window",
                 flush=True,
             )
-        if code not in (0, None) and client == "bridge":
+        if code not in (0, None) and bridge:
             # The bridge's exit code after an operator abort is informational only.
             pass
-        if a.profile and client == "bridge":
+        if a.profile and bridge:
             print_profile(run_dir / "profile.out", a.profile, a.top, r.cpu)
     except Exception as exc:
         r.error = str(exc)
     finally:
         if proc is not None:
             proc.stop(signal.SIGINT, a.stop_timeout)
+        if gcs is not None:
+            gcs.close()
         sitl.stop(signal.SIGINT, 10)
         probe = run_dir / "sitl-probe.json"
         if a.probe and r.window and probe.exists():
@@ -534,6 +554,49 @@ def measure(a: argparse.Namespace, client: str, n: int, tmp: Path) -> Run:
         if a.keep:
             print(f"  (files of this run: {run_dir})")
     return r
+
+
+class GcsSink:
+    """A ground station's UDP socket (on 127.0.0.1) that counts the frames and bytes the
+    bridge forwards to it, in a thread (it never answers: a watching QGroundControl)."""
+
+    def __init__(self) -> None:
+        import socket
+
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.settimeout(0.2)
+        self.port = self.sock.getsockname()[1]
+        self.frames = self.bytes = 0
+        self._lock = threading.Lock()
+        self._stop = False
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop:
+            try:
+                data = self.sock.recv(65536)
+            except OSError:
+                continue
+            # Frames by their start bytes and lengths (MAVLink 2: 12 + payload + 13 if signed).
+            i, n, frames = 0, len(data), 0
+            while i + 10 <= n and data[i] == 0xFD:
+                i += 12 + data[i + 1] + (13 if data[i + 2] & 1 else 0)
+                frames += 1
+            with self._lock:
+                self.frames += frames
+                self.bytes += n
+
+    def counts(self) -> tuple[int, int]:
+        with self._lock:
+            return self.frames, self.bytes
+
+    def close(self) -> None:
+        self._stop = True
+        self._thread.join(1.0)
+        self.sock.close()
 
 
 def setpoint_stats(r: Run, probe: dict, m0: float, m1: float) -> None:
@@ -795,6 +858,8 @@ def table(runs: list[Run]) -> str:
         ("SITL CPU %", lambda r: fmt(r.sitl_cpu)),
         ("SITL sim/real", lambda r: fmt(r.sim_real, 3)),
         ("SITL worst loop lag ms", lambda r: fmt(r.sitl_lag, 0)),
+        ("frames/s to the ground station", lambda r: fmt(r.gcs_frames, 0)),
+        ("kB/s to the ground station", lambda r: fmt(r.gcs_kbytes, 1)),
     ]
     names = [f"{r.client} (N={r.n})" for r in runs]
     base = next((r for r in runs if r.client == "bridge" and r.error is None), None)
@@ -807,12 +872,12 @@ def table(runs: list[Run]) -> str:
     rows = [head, ["---"] * len(head)]
     keys = ["cpu", "rss_mb", "hwm_mb", "p50", "p99", "pmax", "tick_hz", "formation_error"]
     keys += ["failsafes", "setpoint_rate", "setpoint_gap", "threads", "sitl_cpu", "sim_real"]
-    keys += ["sitl_lag"]
+    keys += ["sitl_lag", "gcs_frames", "gcs_kbytes"]
     for (label, f), key in zip(cols, keys, strict=True):
         row = [label, *[f(r) if r.error is None else "failed" for r in runs]]
         for _, r in ratio_cols:
             b, x = getattr(base, key), getattr(r, key)
-            row.append(f"{x / b:.2f}×" if b else "—")
+            row.append(f"{x / b:.2f}×" if b and math.isfinite(b) else "—")
         rows.append(row)
     return "\n".join("| " + " | ".join(map(str, row)) + " |" for row in rows)
 
@@ -915,6 +980,11 @@ def main() -> None:
         action="store_false",
         help="plain python -m swarmctl_sitl (default: also record when setpoints reach the SITL)",
     )
+    p.add_argument(
+        "--gcs",
+        action="store_true",
+        help="also run the bridge forwarding to a ground station (bridge-gcs), side by side",
+    )
     p.add_argument("--keep", action="store_true", help="keep (and name) each run's files")
     p.add_argument("--json", metavar="FILE", help="also write the results as JSON")
     a = p.parse_args()
@@ -949,6 +1019,8 @@ def main() -> None:
     clients = []
     if a.only in ("bridge", "both"):
         clients.append(("bridge", a.vehicles))
+        if a.gcs:
+            clients.append(("bridge-gcs", a.vehicles))
     if a.only in ("mavsdk", "both"):
         nm = a.mavsdk_vehicles or a.vehicles
         if a.mavsdk_api in ("asyncio", "both"):

@@ -1,7 +1,10 @@
 """Ground-station forwarding in a real flight: a pymavlink ground station and MAVProxy
-(headless) see the four vehicles of a signed bundled-SITL flight through the bridge,
-a parameter read reaches only the vehicle it addresses, and a mode change from the
-ground station is a takeover."""
+(headless, the independent outside client) see the four vehicles of a signed
+bundled-SITL flight through the bridge, a parameter read reaches only the vehicle it
+addresses, and a mode change from the ground station is a takeover.
+
+(MAVProxy used to meet the stand-in directly in a test of its own; it now meets it
+through the bridge here, which covers that and more in one flight.)"""
 
 from __future__ import annotations
 
@@ -162,3 +165,13 @@ def test_ground_stations_see_every_vehicle_and_route_by_target(tmp_path, monkeyp
     if mavproxy is not None:
         for sysid in (1, 2, 3, 4):
             assert f"Detected vehicle {sysid}:1" in out, out
+        # It logged what it got to a .tlog that pymavlink reads back: every vehicle.
+        from pymavlink import mavutil
+
+        tlogs = list(tmp_path.rglob("mav.tlog"))
+        assert tlogs, out
+        log = mavutil.mavlink_connection(str(tlogs[0]))
+        heard = set()
+        while (x := log.recv_match(type="HEARTBEAT")) is not None:
+            heard.add(x.get_srcSystem())
+        assert {1, 2, 3, 4} <= heard
