@@ -63,9 +63,12 @@ class Collector:
             await client.subscribe(f"{PREFIX}/#", qos=1)
             self.ready.set()
             async for m in client.messages:
-                self.messages.append(
-                    (str(m.topic), json.loads(bytes(m.payload)), m.retain, time.monotonic())
-                )
+                raw = bytes(m.payload)
+                try:
+                    payload = json.loads(raw)
+                except ValueError:  # not the bridge's (a test's own garbage on cmd)
+                    payload = {"_raw": raw}
+                self.messages.append((str(m.topic), payload, m.retain, time.monotonic()))
 
     def on(self, topic: str) -> list[dict]:
         return [p for t, p, _, _ in self.messages if t == f"{PREFIX}/{topic}"]
@@ -123,14 +126,69 @@ async def wait_phase(flight: Flight, *phases: str, timeout: float = 30.0) -> Non
         await asyncio.sleep(0.01)
 
 
-def test_a_flight_publishes_the_documented_topics_at_the_configured_rate(broker, tmp_path):
+def test_a_flight_publishes_the_documented_topics_and_refuses_bad_and_retained_commands(
+    broker, tmp_path
+):
+    """One flight (they are the suite's time): the documented topics at the configured
+    rate; malformed and unknown commands rejected, changing nothing; a retained command
+    left from before never replayed."""
+
+    async def leave_retained() -> None:
+        async with aiomqtt.Client("127.0.0.1", broker.port) as client:
+            body = json.dumps({"id": "old", "command": "land"})
+            await client.publish(f"{PREFIX}/cmd", body, qos=1, retain=True)
+
+    asyncio.run(leave_retained())
     rate = 8.0
     m = mission(mqtt=mqtt_section(broker, telemetry_rate=rate))
     c = Collector(broker.port)
-    result, flight = fly_with(m, tmp_path, c)
-    assert result.outcome == DONE
+    answers: list[dict] = []
+
+    async def operate(flight: Flight) -> None:
+        # Before formation control: a valid command is refused with the phase.
+        await wait_phase(flight, "takeoff", "preflight")
+        answers.append(await c.command({"id": "early", "command": "pause"}))
+        await wait_phase(flight, "trajectory")
+        bad = [
+            {"id": "b1", "command": "fly-to-the-moon"},
+            {"id": "b2", "command": "move_leader"},
+            {"id": "b3", "command": "move_leader", "velocity": [1, 2, 3]},
+            {"id": "b4", "command": "pause", "speed": 3},
+            {"id": "b5", "command": "set_formation", "formation": {"shape": "ring"}},
+            {
+                "id": "b6",
+                "command": "set_formation",
+                "formation": {"shape": "line", "count": 3, "spacing": 4},
+            },
+            {"id": "b7", "command": "move_leader", "velocity": [50, 0]},
+            {"command": "pause"},
+        ]
+        for body in bad:
+            answers.append(await c.command(body))
+        await c.client.publish(f"{PREFIX}/cmd", b"\xff not json", qos=1)
+        answers.append(await c.ack(None))
+
+    result, flight = fly_with(m, tmp_path, c, operate)
+    # --- the retained command: ignored, never acknowledged, the flight not landed early
+    assert result.outcome == DONE and result.landed  # nothing changed the flight
+    assert flight.interfaces[0].counters["ignored_retained"] == 1
+    assert "old" not in [a["id"] for a in c.on("ack")]
+    # --- the bad commands: each refused with its reason
+    assert not [a for a in answers if a["accepted"]]
+    reasons = {a["id"]: a["reason"] for a in answers}
+    assert "not in formation control" in reasons["early"]
+    assert "command: Input should be" in reasons["b1"]
+    assert "either 'waypoints' or 'velocity'" in reasons["b2"]
+    assert "velocity" in reasons["b3"]
+    assert "takes no waypoints, velocity or speed" in reasons["b4"]
+    assert "needs count, radius" in reasons["b5"]
+    assert "3 slots; this flight has 4" in reasons["b6"]
+    assert "above the leader's cap" in reasons["b7"]
+    assert "not JSON" in reasons[None] or "id: required" in reasons[None]
+    assert "paused" not in [e["kind"] for e in c.on("events")]
+    # --- the documented topics at the configured rate
     states = [p["state"] for p in c.on("status")]
-    assert states[0] == "online" and states[-1] == "offline"
+    assert states[0] == "online" and states[-1] == "offline", c.on("status")
     assert c.on("status")[-1]["reason"] == "ended"
     swarm = c.on("swarm")
     assert {"schema", "phase", "t", "formation_error", "leader", "vehicles", "commanded"} <= set(
@@ -230,66 +288,6 @@ def test_rtl_and_abort_commands(broker, tmp_path, verb, outcome):
     assert result.outcome == outcome and result.landed
     phases = [e.get("phase") for e in c.events("phase")]
     assert ("rtl" if verb == "rtl" else "abort-hold") in phases
-
-
-def test_malformed_and_unknown_commands_are_rejected_and_change_nothing(broker, tmp_path):
-    m = mission(mqtt=mqtt_section(broker))
-    c = Collector(broker.port)
-    answers: list[dict] = []
-
-    async def operate(flight: Flight) -> None:
-        # Before formation control: a valid command is refused with the phase.
-        await wait_phase(flight, "takeoff", "preflight")
-        answers.append(await c.command({"id": "early", "command": "pause"}))
-        await wait_phase(flight, "trajectory")
-        bad = [
-            {"id": "b1", "command": "fly-to-the-moon"},
-            {"id": "b2", "command": "move_leader"},
-            {"id": "b3", "command": "move_leader", "velocity": [1, 2, 3]},
-            {"id": "b4", "command": "pause", "speed": 3},
-            {"id": "b5", "command": "set_formation", "formation": {"shape": "ring"}},
-            {
-                "id": "b6",
-                "command": "set_formation",
-                "formation": {"shape": "line", "count": 3, "spacing": 4},
-            },
-            {"id": "b7", "command": "move_leader", "velocity": [50, 0]},
-            {"command": "pause"},
-        ]
-        for body in bad:
-            answers.append(await c.command(body))
-        await c.client.publish(f"{PREFIX}/cmd", b"\xff not json", qos=1)
-        answers.append(await c.ack(None))
-
-    result, _flight = fly_with(m, tmp_path, c, operate)
-    assert result.outcome == DONE and result.landed  # nothing changed the flight
-    assert not [a for a in answers if a["accepted"]]
-    reasons = {a["id"]: a["reason"] for a in answers}
-    assert "not in formation control" in reasons["early"]
-    assert "command: Input should be" in reasons["b1"]
-    assert "either 'waypoints' or 'velocity'" in reasons["b2"]
-    assert "velocity" in reasons["b3"]
-    assert "takes no waypoints, velocity or speed" in reasons["b4"]
-    assert "needs count, radius" in reasons["b5"]
-    assert "3 slots; this flight has 4" in reasons["b6"]
-    assert "above the leader's cap" in reasons["b7"]
-    assert "not JSON" in reasons[None] or "id: required" in reasons[None]
-    assert "paused" not in [e["kind"] for e in c.on("events")]
-
-
-def test_a_retained_command_from_before_is_never_replayed(broker, tmp_path):
-    async def leave_retained() -> None:
-        async with aiomqtt.Client("127.0.0.1", broker.port) as client:
-            body = json.dumps({"id": "old", "command": "land"})
-            await client.publish(f"{PREFIX}/cmd", body, qos=1, retain=True)
-
-    asyncio.run(leave_retained())
-    m = mission(mqtt=mqtt_section(broker))
-    c = Collector(broker.port)
-    result, flight = fly_with(m, tmp_path, c)
-    assert result.outcome == DONE
-    assert flight.interfaces[0].counters["ignored_retained"] == 1
-    assert not c.on("ack")
 
 
 def test_acl_refuses_a_client_without_command_rights(tmp_path):

@@ -145,8 +145,9 @@ def test_leader_passes_an_obstacle_beside_its_path(method: str) -> None:
         )[0].max()
         <= 0.059 + 0.01
     )
-    # Without the obstacle term the same flight goes through the obstacle.
-    blind = run(_obstacle_scenario(k_c=1e-9), start, method)
+    # Without the obstacle term the same flight goes through the obstacle (by t = 400:
+    # the leader passes it at ~300; the rest of the route would only cost time).
+    blind = run(dataclasses.replace(_obstacle_scenario(k_c=1e-9), horizon=400.0), start, method)
     assert blind.obstacle_entry[0]
 
 
@@ -175,5 +176,6 @@ def test_formation_avoids_a_moving_obstacle(method: str) -> None:
     assert out.success[0], out.failure[0]
     assert not out.obstacle_entry[0]
     assert out.history.arrays()["leader"][:, 0].max() > 1.0
-    blind = run(scenario(1e-9), start, method)
+    # The leader reaches the ball (at north 20) at ~400: a blind flight is in it by 500.
+    blind = run(dataclasses.replace(scenario(1e-9), horizon=500.0), start, method)
     assert blind.obstacle_entry[0]
