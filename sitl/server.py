@@ -21,6 +21,7 @@ import numpy as np
 import pymap3d
 from pymavlink.dialects.v20 import common as mavlink
 
+from swarmctl_sitl import rtk as rtk_rx
 from swarmctl_sitl import telemetry as tm
 from swarmctl_sitl.autopilots import ACCEPTED, AUTOPILOTS, DENIED, UNSUPPORTED, ArduCopter
 from swarmctl_sitl.boot import make_boot
@@ -82,6 +83,8 @@ class Sitl:
             for i in range(config.count)
         ]
         self.by_sysid = {v.sysid: v for v in self.vehicles}
+        #: Each vehicle's RTK receiver (``GPS_RTCM_DATA`` in; fix type 6 while fresh).
+        self.rtk = [rtk_rx.RtcmReceiver() for _ in self.vehicles]
         if len(self.by_sysid) != config.count:
             raise ValueError("system ids must be unique")
         if not all(1 <= s <= 255 for s in self.by_sysid):
@@ -381,6 +384,10 @@ class Sitl:
         sig = np.array([v.faults.gps_noise for v in self.vehicles])
         if not sig.any():
             return np.zeros((self.fleet.n, 3))
+        t = self.sim_time
+        rtk = [r.fresh(t) for r in self.rtk]
+        if any(rtk):  # an RTK fix: centimetre noise (never more than the plain noise)
+            sig = np.where(rtk, np.minimum(sig, rtk_rx.RTK_NOISE), sig)
         return np.random.default_rng(self.steps).normal(size=(self.fleet.n, 3)) * sig[:, None]
 
     def _build(
@@ -410,7 +417,7 @@ class Sitl:
         if msg_id == M.MAVLINK_MSG_ID_SYS_STATUS:
             return tm.sys_status(fix, v.ready(t), float(f.battery[i]))
         if msg_id == M.MAVLINK_MSG_ID_GPS_RAW_INT:
-            return tm.gps_raw(lla, i, f, int(t * 1e6), fix)
+            return tm.gps_raw(lla, i, f, int(t * 1e6), fix, self.rtk[i].fresh(t))
         if msg_id == M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
             return tm.extended_sys_state(v.landed_state())
         if msg_id == M.MAVLINK_MSG_ID_HOME_POSITION:
@@ -562,6 +569,8 @@ class Sitl:
                     m.get_srcSystem(), m.get_srcComponent(), 0, getattr(m, "mission_type", 0)
                 ),
             )
+        elif kind == "GPS_RTCM_DATA":
+            self.rtk[v.index].on_message(m.flags, bytes(m.data[: m.len]), t)
         elif kind == "TIMESYNC":
             if m.tc1 == 0:
                 self.send(v, M.MAVLink_timesync_message(max(1, int(t * 1e9)), m.ts1))

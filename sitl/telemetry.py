@@ -11,6 +11,7 @@ from pymavlink.dialects.v20 import ardupilotmega as apm
 from pymavlink.dialects.v20 import common as mavlink
 
 from swarmctl_sitl.fleet import Fleet
+from swarmctl_sitl.rtk import RTK_EPH, RTK_EPV, RTK_H_ACC, RTK_V_ACC
 
 M = mavlink
 
@@ -192,13 +193,32 @@ def sys_status(healthy_gps: bool, ready: bool, battery: float) -> M.MAVLink_mess
     )
 
 
-def gps_raw(lla: np.ndarray, i: int, fleet: Fleet, usec: int, fix: bool) -> M.MAVLink_message:
+def gps_raw(
+    lla: np.ndarray, i: int, fleet: Fleet, usec: int, fix: bool, rtk: bool = False
+) -> M.MAVLink_message:
+    """GPS_RAW_INT: no fix, a 3D fix, or with fresh RTK corrections an RTK fixed one
+    (fix type 6, smaller DOP, centimetre accuracies; ``swarmctl_sitl.rtk``)."""
     if not fix:
         return M.MAVLink_gps_raw_int_message(
             usec, M.GPS_FIX_TYPE_NO_FIX, 0, 0, 0, 65535, 65535, 65535, 65535, 0
         )
     lat, lon, alt = lla[i]
     speed = int(np.hypot(*fleet.vel[i, :2]) * 100)
+    if rtk:
+        return M.MAVLink_gps_raw_int_message(
+            usec,
+            M.GPS_FIX_TYPE_RTK_FIXED,
+            int(round(lat * 1e7)),
+            int(round(lon * 1e7)),
+            int(round(alt * 1000)),
+            RTK_EPH,
+            RTK_EPV,
+            speed,
+            65535,
+            12,
+            h_acc=RTK_H_ACC,
+            v_acc=RTK_V_ACC,
+        )
     return M.MAVLink_gps_raw_int_message(
         usec,
         M.GPS_FIX_TYPE_3D_FIX,

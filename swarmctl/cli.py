@@ -193,6 +193,13 @@ def plug_interfaces(flight, mission: Mission, mission_path: Path | None) -> list
         from swarmctl.gcs.forwarder import GcsForwarder
 
         plugged.append(GcsForwarder(flight.port, mission.gcs, base))
+    if mission.rtk is not None:
+        try:
+            from swarmctl.rtk.interface import RtkInterface
+        except ImportError as exc:  # pyrtcm / pygnssutils: the rtk extra
+            why = f"needs {exc.name}: pip install 'swarmctl[rtk]'"
+            raise MissionError(mission_path or "mission", [("rtk", why)]) from None
+        plugged.append(RtkInterface(flight.port, mission.rtk, base))
     for interface in plugged:
         flight.plug(interface)
     return plugged
@@ -212,8 +219,8 @@ def freeze_gc_at_control(port) -> None:
 
 
 def with_command_line(mission: Mission, args: argparse.Namespace) -> Mission:
-    """The mission with ``--gcs`` (added to ``gcs.endpoints``); a bad value is a
-    :class:`MissionError` naming the option."""
+    """The mission with ``--gcs`` (added to ``gcs.endpoints``) and ``--rtk`` (replaces
+    ``rtk.source``); a bad value is a :class:`MissionError` naming the option."""
     from pydantic import ValidationError
 
     from swarmctl.mission.gcs import GcsSpec
@@ -233,6 +240,20 @@ def with_command_line(mission: Mission, args: argparse.Namespace) -> Mission:
         urls = list(dict.fromkeys([*(gcs.endpoints if gcs is not None else []), *args.gcs]))
         fields = gcs.model_dump(exclude={"endpoints"}) if gcs is not None else {}
         update["gcs"] = build("--gcs", lambda: GcsSpec(endpoints=urls, **fields))
+    if getattr(args, "rtk", None):
+        from swarmctl.mission.rtk import RtkSpec, rtk_from_cli
+
+        def rtk() -> RtkSpec:
+            spec = rtk_from_cli(args.rtk)
+            if mission.rtk is None:
+                return spec
+            # The section's other settings (rate limit, credentials, GGA) stay.
+            keep = mission.rtk.model_dump(exclude={"source"}, exclude_unset=True)
+            if spec.password_env is not None:
+                keep.update(password_env=spec.password_env, password_file=None)
+            return RtkSpec.model_validate({**keep, "source": args.rtk})
+
+        update["rtk"] = build("--rtk", rtk)
     return mission.model_copy(update=update) if update else mission
 
 
@@ -454,6 +475,11 @@ def build_parser() -> argparse.ArgumentParser:
         action="append",
         metavar="URL",
         help="forward to a ground station: udpout:|udpin:|tcp:|tcpin:HOST:PORT (repeatable)",
+    )
+    f.add_argument(
+        "--rtk",
+        metavar="SOURCE",
+        help="RTCM 3 corrections to every vehicle: tcp:HOST:PORT, serial:DEV[:BAUD], ntrip://HOST[:PORT]/MOUNT",
     )
     f.set_defaults(func=cmd_fly)
 

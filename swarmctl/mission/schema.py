@@ -27,6 +27,7 @@ from swarmctl.mission.flight import (
 )
 from swarmctl.mission.gcs import GcsSpec
 from swarmctl.mission.mqtt import MqttSpec
+from swarmctl.mission.rtk import RtkSpec
 from swarmctl.mission.schema_base import NonNegFloat, Section, Vec
 
 
@@ -337,6 +338,8 @@ class Mission(Section):
     mqtt: MqttSpec | None = None
     #: Ground stations that see the swarm through the bridge (``docs/operators.md``).
     gcs: GcsSpec | None = None
+    #: RTCM 3 corrections sent to every vehicle (``docs/operators.md``).
+    rtk: RtkSpec | None = None
     tracking: TrackingSpec = TrackingSpec()
 
 
