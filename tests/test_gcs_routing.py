@@ -175,3 +175,23 @@ def test_tcpin_and_udpin_peers_send_to_every_client_and_hand_over_what_they_send
         await listen.close()
 
     asyncio.run(main())
+
+
+def test_a_missing_gcs_key_or_ntrip_password_is_named_before_anything_opens(tmp_path) -> None:
+    from swarmctl.fly.plan import prepare_flight
+    from swarmctl.mission.load import parse_mission
+
+    m = parse_mission(
+        {
+            "formation": {"shape": "rectangle", "rows": 2, "cols": 2, "spacing": 8.0},
+            "gcs": {"endpoints": ["udpout:127.0.0.1:14550"], "signing": {"key_file": "g.key"}},
+            "rtk": {
+                "source": "ntrip://caster.example/MOUNT",
+                "username": "me",
+                "password_env": "SWARMCTL_TEST_UNSET_PASSWORD",
+            },
+        }
+    )
+    problems = dict(prepare_flight(m, tmp_path / "mission.yaml"))
+    assert "cannot read" in problems["gcs.signing"] and "g.key" in problems["gcs.signing"]
+    assert "SWARMCTL_TEST_UNSET_PASSWORD is not set" in problems["rtk.password_env"]

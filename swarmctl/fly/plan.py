@@ -171,8 +171,8 @@ def altitude_problems(mission: Mission, formation: Formation) -> list[tuple[str,
 
 def prepare_flight(mission: Mission, mission_path: str | Path) -> list[tuple[str, str]]:
     """Every ``(field, problem)`` that stops the mission at ``mission_path`` from flying,
-    beyond the schema: :func:`flight_problems`, the signing key and the MQTT password
-    (files relative to the mission's folder, environment variables). All are collected;
+    beyond the schema: :func:`flight_problems`, the signing keys and the MQTT and NTRIP
+    passwords (files relative to the mission's folder, environment variables). All are collected;
     none is raised. An empty list: the flight can start."""
     problems = flight_problems(mission)
     base = Path(mission_path).parent
@@ -180,13 +180,23 @@ def prepare_flight(mission: Mission, mission_path: str | Path) -> list[tuple[str
         signing_keys(mission, Path(mission_path))
     except PlanError as exc:
         problems.append((exc.field, exc.message))
-    m = mission.mqtt
-    if m is not None:
+    # The passwords the interfaces will need (MQTT broker, NTRIP caster) and the ground
+    # stations' signing key: a missing one is named before anything is opened.
+    for name in ("mqtt", "rtk"):
+        section = getattr(mission, name)
+        if section is None:
+            continue
         try:
-            m.password(base)
+            section.password(base)
         except ValueError as exc:
-            where = "mqtt.password_env" if m.password_env is not None else "mqtt.password_file"
-            problems.append((where, str(exc)))
+            field = "password_env" if section.password_env is not None else "password_file"
+            problems.append((f"{name}.{field}", str(exc)))
+    g = mission.gcs
+    if g is not None and g.signing is not None:
+        try:
+            g.signing.load_key(base)
+        except ValueError as exc:
+            problems.append(("gcs.signing", str(exc)))
     return problems
 
 
