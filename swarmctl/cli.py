@@ -504,6 +504,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     mo.set_defaults(func=cmd_monitor)
 
+    from swarmctl.dashboard.cli import add_parser as add_dashboard_parser
+
+    add_dashboard_parser(sub)  # swarmctl dashboard: the swarm in a browser, over MQTT
+
     # Listed here; its arguments are the stand-in's own (main() hands them over), so the
     # SITL is imported only when this command runs.
     sub.add_parser("sitl", help="run the bundled SITL stand-in (simulated PX4/ArduPilot swarm)")

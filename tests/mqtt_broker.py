@@ -1,7 +1,13 @@
 """A real mosquitto broker for the tests, on 127.0.0.1 and a free port.
 
 Started from Debian's ``mosquitto`` package (``.ci/run`` installs it) with its own
-configuration: anonymous, or with a password file and an ACL.
+configuration: anonymous, or with a password file and an ACL; optionally with a second,
+MQTT-over-WebSockets listener (``websockets=True``) for the browser dashboard.
+
+mosquitto 2.0.11 facts this relies on: a configuration whose only listener is
+``protocol websockets`` does not start ("Unable to start any listening sockets"), so the
+normal listener always stays; and a websockets listener binds every interface unless it
+is ``listener PORT 127.0.0.1`` with ``socket_domain ipv4`` under it (loopback only here).
 """
 
 from __future__ import annotations
@@ -39,11 +45,18 @@ def mosquitto_available() -> bool:
 
 class Broker:
     def __init__(
-        self, folder: Path, auth: bool = False, port: int | None = None, tls: bool = False
+        self,
+        folder: Path,
+        auth: bool = False,
+        port: int | None = None,
+        tls: bool = False,
+        websockets: bool = False,
     ) -> None:
         self.folder = folder
         self.auth = auth
         self.port = port or free_tcp_port()
+        #: The MQTT-over-WebSockets listener's port (None: no such listener).
+        self.ws_port: int | None = free_tcp_port() if websockets else None
         self.proc: subprocess.Popen | None = None
         folder.mkdir(parents=True, exist_ok=True)
         lines = [f"listener {self.port} 127.0.0.1", "persistence false", "user root"]
@@ -65,6 +78,14 @@ class Broker:
             lines += ["allow_anonymous false", f"password_file {pw}", f"acl_file {folder / 'acl'}"]
         else:
             lines += ["allow_anonymous true"]
+        if self.ws_port is not None:
+            # After the global options: they apply to every listener (per_listener_settings
+            # is false), so the password file and the ACL cover the browser too.
+            lines += [
+                f"listener {self.ws_port} 127.0.0.1",
+                "protocol websockets",
+                "socket_domain ipv4",
+            ]
         self.config = folder / "mosquitto.conf"
         self.config.write_text("\n".join(lines) + "\n")
 
@@ -75,10 +96,10 @@ class Broker:
             stderr=open(self.folder / "mosquitto.log", "ab"),  # noqa: SIM115
         )
         deadline = time.monotonic() + 10
+        ports = [p for p in (self.port, self.ws_port) if p is not None]
         while time.monotonic() < deadline:
-            with socket.socket() as s:
-                if s.connect_ex(("127.0.0.1", self.port)) == 0:
-                    return self
+            if all(_listening(p) for p in ports):
+                return self
             time.sleep(0.02)
         raise RuntimeError(
             f"mosquitto did not start: {(self.folder / 'mosquitto.log').read_text()}"
@@ -95,6 +116,11 @@ class Broker:
 
     def __exit__(self, *exc: object) -> None:
         self.stop()
+
+
+def _listening(port: int) -> bool:
+    with socket.socket() as s:
+        return s.connect_ex(("127.0.0.1", port)) == 0
 
 
 def make_certificates(folder: Path) -> Path:

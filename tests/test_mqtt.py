@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import math
 import signal
 import subprocess
 import sys
@@ -196,12 +197,22 @@ def test_a_flight_publishes_the_documented_topics_and_refuses_bad_and_retained_c
     )
     assert swarm[-1]["vehicles"] == [1, 2, 3, 4]
     assert {"gather", "form", "trajectory", "hold"} & {s["phase"] for s in swarm}
+    # The plan view's map, from the bridge itself: the route (flown: nothing ahead at the
+    # end, the waypoint ahead at the start), the obstacle, no fence.
+    routes = [s["route"] for s in swarm if "route" in s]
+    assert routes[0] == [[24.0, 0.0]] and routes[-1] == []
+    assert swarm[-1]["obstacles"] == [{"type": "circle", "radius": 2.5, "center": [8.0, 9.0]}]
+    assert "geofence" not in swarm[-1]
     for sysid in (1, 2, 3, 4):
         rows = c.on(f"vehicles/{sysid}")
         assert rows and set(VEHICLE_FIELDS) <= set(rows[-1]) and rows[-1]["schema"] == 1
         flying = [r for r in rows if r["state"] == "controlled"]
         assert flying and flying[-1]["mode"] == "OFFBOARD" and flying[-1]["armed"]
         assert len(flying[-1]["geodetic"]) == 3 and len(flying[-1]["position"]) == 3
+        # Its heading, and its slot (north, east; a planar formation: no up) near it.
+        assert 0.0 <= flying[-1]["heading"] < 360.0
+        target, where = flying[-1]["target"], flying[-1]["position"]
+        assert target[2] is None and math.dist(target[:2], where[:2]) < 3.0, (target, where)
     # Rate: the median gap between one vehicle's messages (wall time, as published).
     walls = np.array([r["wall"] for r in c.on("vehicles/1")])
     gap = float(np.median(np.diff(walls)))

@@ -110,7 +110,7 @@ def test_schema2_swarm_payload_holds_every_vehicle_as_arrays_in_slot_order():
     assert json.loads(payloads.swarm_payload_v2(st, []))["setpoints"][1] == [0.5, 0.25]
 
 
-def test_schema1_payloads_are_unchanged_and_carry_the_vehicle_id():
+def test_schema1_payloads_keep_their_fields_and_carry_the_vehicle_id():
     v = VehicleStatus(3, 2, "px4", "controlled", "OFFBOARD", True, 1.0, 99.0)
     v.position, v.velocity, v.setpoint = (1.0, 2.0, 3.0), (0.5, 0.0, math.nan), (0.5, 0.0, 0.0)
     v.geodetic, v.error = (47.1, 8.5, 500.25), 0.07
@@ -132,6 +132,9 @@ def test_schema1_payloads_are_unchanged_and_carry_the_vehicle_id():
         "setpoint": [0.5, 0.0, 0.0],
         "error": 0.07,
         "waiting": None,
+        # Issue 13 added these two after the others (the dashboard's heading and slot).
+        "heading": None,
+        "target": None,
         "t": 21.4,
     }
     assert list(d) == ["schema", *payloads.VEHICLE_FIELDS, "t"]  # the same order as before
@@ -310,3 +313,24 @@ def test_what_interfaces_report_is_published_in_both_schemas_and_shown_by_the_vi
             "rtk": {"age": 0.25, "rate": None, "connected": True}
         }
     assert interface_lines(st.interfaces) == ["rtk: age 0.25 · connected"]
+
+
+def test_the_plan_views_map_heading_and_slots_are_published_once_control_has_started() -> None:
+    v = VehicleStatus(1, 0, "px4", "controlled", "OFFBOARD", True, 1.0, 99.0)
+    st = FlightStatus("m", "trajectory", 1.0, vehicles=[v])
+    for body in (payloads.swarm_payload(st, [1]), payloads.swarm_payload_v2(st, [1])):
+        assert not {"route", "obstacles", "geofence"} & set(json.loads(body))
+    v.heading, v.target = 91.25, (4.0, -3.0, None)
+    st.route = [[0.0, 0.0], [24.0, 0.0]]
+    st.obstacles = [{"type": "circle", "center": [8.0, 9.0], "radius": 2.5}]
+    st.geofence = {"polygon": None, "radius": 50.0, "min_altitude": None, "max_altitude": None}
+    d1 = json.loads(payloads.vehicle_payload(v, 1.0))
+    assert d1["heading"] == 91.25 and d1["target"] == [4.0, -3.0, None]
+    d2 = json.loads(payloads.swarm_payload_v2(st, [1]))
+    assert d2["headings"] == [91.2] and d2["targets"] == [[4.0, -3.0, None]]
+    for d in (json.loads(payloads.swarm_payload(st, [1])), d2):
+        assert d["route"] == st.route and d["obstacles"] == st.obstacles
+        assert d["geofence"]["radius"] == 50.0
+    # The monitor reads both back.
+    (back,) = payloads.vehicles_from_v2(d2)
+    assert back.heading == 91.2 and back.target == (4.0, -3.0, None)

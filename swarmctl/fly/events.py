@@ -64,6 +64,11 @@ class VehicleStatus:
     waiting: str | None = None
     #: Its MAVLink network's name when the flight has several (None: one network).
     network: str | None = None
+    #: Degrees clockwise from north, as the vehicle reports it (None: unknown).
+    heading: float | None = None
+    #: Where its slot is now (north, east, up; up None for a planar formation flown in
+    #: altitude layers), while the controller flies it; None otherwise.
+    target: tuple[float, float, float | None] | None = None
 
     @property
     def id(self) -> VehicleId:
@@ -81,6 +86,12 @@ class FlightStatus:
     leader: tuple[float, float] | None = None
     vehicles: list[VehicleStatus] = field(default_factory=list)
     ticks: int = 0
+    #: The map of the flight for a plan view, in the shared frame (north, east[, up]):
+    #: the leader's route as last set (its start, then its waypoints; None for a
+    #: velocity), the obstacles where they are now, the geofence. Set once control starts.
+    route: list[list[float]] | None = None
+    obstacles: list[dict[str, Any]] = field(default_factory=list)
+    geofence: dict[str, Any] | None = None
     #: What plugged interfaces report of themselves, by name (``"rtk"``: the corrections'
     #: age and rate; ``"gcs"``: the forwarding counters), shown by every view.
     interfaces: dict[str, dict[str, Any]] = field(default_factory=dict)

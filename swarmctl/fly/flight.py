@@ -48,6 +48,7 @@ from swarmctl.fly.events import (
 )
 from swarmctl.fly.formation_control import FormationControl
 from swarmctl.fly.plan import FlightPlan, build_plan, signing_keys
+from swarmctl.fly.plan_view import geofence_of, obstacles_of, route_of
 from swarmctl.fly.port import FlightPort, Interface
 from swarmctl.fly.preflight import preflight_problems
 from swarmctl.fly.recording import FlightRecorder
@@ -781,8 +782,22 @@ class Flight:
             self.plan.setup, self.mission.flight.hold_at_end, max(fs.min_separation, 1.0)
         )
         self.supervisor.start_control(self.control)
+        self._map_status(0.0)
+        self.recorder.on_rebuild = self._map_status
         self.t0 = self.clock.now()
         self.emit("control", f"{self.vehicles[0].dialect.velocity_mode}: formation control starts")
+
+    def _map_status(self, t: float) -> None:
+        """The plan view's map in the status at mission time ``t`` (with every rebuild of
+        the status): the waypoints still ahead, the obstacles where they are (rebuilt
+        only if one moves), the fence."""
+        st, c = self.status, self.control
+        tau = 0.0 if c.released_at is None else max(t - c.released_at, 0.0)
+        st.route = route_of(c.leader.trajectory, tau)
+        if t == 0.0:
+            st.geofence = geofence_of(self.plan.geofence)
+        if t == 0.0 or any(o.velocity is not None for o in c.sc.obstacles):
+            st.obstacles = obstacles_of(list(c.sc.obstacles), t, self.plan.dim)
 
     # --- the control loop ---------------------------------------------------------------
     async def _control_loop(self) -> Outcome:

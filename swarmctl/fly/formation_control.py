@@ -35,6 +35,8 @@ class Step:
     leader: Array
     nominal: Array
     done: bool
+    #: (m, d) where each commanded vehicle's slot is (at this tick's leader position).
+    slots: Array | None = None
 
 
 class FormationControl:
@@ -141,7 +143,8 @@ class FormationControl:
         # the position carried forward by the leader's motion over its age (and compared
         # with the slots of this tick's leader, not of the one just stepped ahead).
         x_now = x if age is None else x + np.asarray(age, float)[:, None] * vr
-        errors, reached = formation_status(x_now, self.formation.slots(xr), self.sc.tolerance)
+        slots = self.formation.slots(xr)
+        errors, reached = formation_status(x_now, slots, self.sc.tolerance)
         reached = bool(reached) and int(self.ctrl.phase) == 2
         if reached and self.formed_at is None:
             self.formed_at = t
@@ -176,4 +179,5 @@ class FormationControl:
             leader=self.leader.position.copy(),
             nominal=np.asarray(nominal),
             done=done,
+            slots=slots,
         )

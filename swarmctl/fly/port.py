@@ -26,6 +26,7 @@ import numpy as np
 
 from swarmctl.control.formations import Formation
 from swarmctl.fly.events import Event, FlightStatus, Level
+from swarmctl.fly.plan_view import route_of
 from swarmctl.fly.states import CONTROL_PHASES, Outcome
 
 if TYPE_CHECKING:
@@ -231,6 +232,7 @@ class FlightPort:
             if velocity is not None:
                 velocity = list(velocity[:3]) + [0.0] * (3 - len(velocity))
         f.control.set_route(f.mission_time(), waypoints, velocity, speed or 0.0)
+        f.status.route = route_of(f.control.leader.trajectory)  # all of it still ahead
         what = (
             f"{len(waypoints)} waypoint(s) at {speed:g} m/s"
             if waypoints is not None

@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from swarmctl.control.metrics import min_separation
+from swarmctl.control.metrics import min_separation, nearest_slot_distance
 from swarmctl.fly.events import Event, FlightStatus
 from swarmctl.fly.states import Phase, VehicleState
 from swarmctl.fly.tracking_figures import TRACKED_PHASES, TrackingFigures
@@ -43,6 +43,9 @@ class FlightRecorder:
         self.status_period = 1.0 / max(4.0, mqtt_rate)
         self._status_at = 0.0
         self._interfaces_at = 0.0
+        #: ``on_rebuild(t)`` after each rebuild of the status in the control loop (the
+        #: flight refreshes the map's moving obstacles there).
+        self.on_rebuild: Any = None
         self._pending: list[Event] = []
         #: (wall time, position messages received per vehicle) at the last count.
         self._counts_at: tuple[float, list[int]] | None = None
@@ -128,6 +131,9 @@ class FlightRecorder:
         if wall - self._status_at >= self.status_period:
             self._status_at = wall
             self.vehicle_rows(vehicles, states, ned, v, errors, rate)
+            self._targets(step, commanded, ned)
+            if self.on_rebuild is not None:
+                self.on_rebuild(t)
         if self.log is not None:
             self.log.tick(
                 t=t,
@@ -188,7 +194,28 @@ class FlightRecorder:
             if tel.geodetic is not None:
                 r.geodetic = tel.geodetic
                 r.velocity = tel.velocity
+                r.heading = tel.heading
             r.battery = tel.battery
+
+    def _targets(self, step: Any, commanded: list[int], ned: np.ndarray) -> None:
+        """Each commanded vehicle's slot in its status row: the slot its error is measured
+        to (the nearest one, :func:`formation_status`); None for the others."""
+        rows = self.status.vehicles
+        for r in rows:
+            r.target = None
+        slots = None if step is None else step.slots
+        if slots is None or not commanded:
+            return
+        slots = np.asarray(slots, dtype=float)
+        x = np.asarray(ned, dtype=float)[commanded] * [1.0, 1.0, -1.0]
+        x = x[:, : slots.shape[1]]
+        known = ~np.isnan(x).any(axis=1)
+        if not known.any():
+            return
+        _, nearest = nearest_slot_distance(x[known], slots)
+        for k, j in zip(np.asarray(commanded)[known].tolist(), nearest.tolist(), strict=True):
+            p = slots[j].tolist()
+            rows[k].target = (p[0], p[1], p[2] if len(p) > 2 else None)
 
     def _link_quality(self, vehicles: Sequence[Vehicle], rate: float) -> None:
         wall = time.monotonic()

@@ -51,6 +51,8 @@ class Telemetry:
     geodetic: Geodetic | None = None
     relative_altitude: float | None = None  # m above home
     velocity: tuple[float, float, float] | None = None  # NED m/s
+    #: Degrees clockwise from north (GLOBAL_POSITION_INT.hdg); None when not known.
+    heading: float | None = None
     boot_time: float | None = None  # s, the vehicle's clock
 
     # SYS_STATUS
@@ -86,7 +88,7 @@ class Telemetry:
     def position_fields(self, fields: tuple, wall: float) -> None:
         """A GLOBAL_POSITION_INT as raw fields (time_boot_ms, lat, lon, alt, relative_alt,
         vx, vy, vz, hdg: ``fastpath.unpack_position``), folded in as :meth:`update` would."""
-        ms, lat, lon, alt, rel, vx, vy, vz, _hdg = fields
+        ms, lat, lon, alt, rel, vx, vy, vz, hdg = fields
         self.position_at = wall
         self.positions += 1
         self.boot_time = ms / 1000.0
@@ -98,6 +100,7 @@ class Telemetry:
         self.geodetic = (lat / 1e7, lon / 1e7, alt / 1000.0)
         self.relative_altitude = rel / 1000.0
         self.velocity = (vx / 100.0, vy / 100.0, vz / 100.0)
+        self.heading = None if hdg == 65535 else hdg / 100.0  # UINT16_MAX: unknown
 
     def set_mode_names(self, mode_names: Callable[[int], str]) -> None:
         self.mode_names = mode_names

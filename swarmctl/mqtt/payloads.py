@@ -57,6 +57,14 @@ def _swarm_fields(status: FlightStatus, commanded: list[VehicleId], schema: int)
         "ticks": status.ticks,
         "wall": time.time(),
     }
+    # The plan view's map, once formation control has started (absent before, so a
+    # flight's swarm message reads as it always did until then).
+    if status.route is not None:
+        body["route"] = status.route
+    if status.obstacles:
+        body["obstacles"] = status.obstacles
+    if status.geofence is not None:
+        body["geofence"] = _clean(status.geofence)
     if status.interfaces:
         # What the plugged interfaces report ("rtk": the corrections' age and rate,
         # "gcs": forwarding's counters); absent when none reports, so a flight without
@@ -85,6 +93,7 @@ V2_NUMBERS = {
     "link_quality": ("link_quality", 3),
     "battery": ("battery", 1),
     "errors": ("error", 3),
+    "headings": ("heading", 1),  # degrees clockwise from north
 }
 #: Triples (n × 3), rounded per component; a missing triple is null.
 V2_VECTORS = {
@@ -92,6 +101,7 @@ V2_VECTORS = {
     "velocities": ("velocity", (3, 3, 3)),  # NED m/s: mm/s
     "setpoints": ("setpoint", (3, 3, 3)),
     "geodetic": ("geodetic", (7, 7, 3)),  # lat, lon: 1e-7 deg (~1 cm); alt: mm
+    "targets": ("target", (3, 3, 3)),  # each vehicle's slot: north, east, up (null: layers)
 }
 _NAN3 = (math.nan, math.nan, math.nan)
 
@@ -174,6 +184,9 @@ VEHICLE_FIELDS = (
     "setpoint",
     "error",
     "waiting",
+    # Since issue 13 (added at the end: a reader of the fields above is unaffected).
+    "heading",
+    "target",
 )
 
 
