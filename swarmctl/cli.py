@@ -505,7 +505,9 @@ def build_parser() -> argparse.ArgumentParser:
     mo.set_defaults(func=cmd_monitor)
 
     from swarmctl.dashboard.cli import add_parser as add_dashboard_parser
+    from swarmctl.sweep.cli import add_parser as add_sweep_parser
 
+    add_sweep_parser(sub)  # swarmctl sweep: a grid of Monte Carlo cells on Ray
     add_dashboard_parser(sub)  # swarmctl dashboard: the swarm in a browser, over MQTT
 
     # Listed here; its arguments are the stand-in's own (main() hands them over), so the

@@ -15,7 +15,7 @@ import numpy as np
 
 from swarmctl.control.command import lti_control
 from swarmctl.control.leader import ModifiedLeader
-from swarmctl.control.methods import make_controller
+from swarmctl.control.methods import DENSE_MAX, FormationController, make_controller
 from swarmctl.control.metrics import (
     formation_reached,
     formation_status,
@@ -33,6 +33,38 @@ COMPACT_EVERY = 50
 STALL_GAIN = 0.01
 
 FAILURE_MODES = ("obstacle entry", "leader deadlock", "never switched", "shared slot", "stalled")
+
+
+def _unbatched(n: int, batch: int) -> bool:
+    """Whether a run steps its controller and metrics on one ``(n, d)`` swarm.
+
+    The neighbour-list and k-d tree paths (``DENSE_MAX``, ``TREE_MIN``) serve unbatched
+    calls only; a batch of one large swarm passed as ``(1, n, d)`` would take the
+    all-pairs path, O(n²) a tick (~40 ms at n = 1000). Above ``DENSE_MAX`` agents the
+    one swarm is therefore passed unbatched. For ``mapf-assigned`` the result is the
+    all-pairs one to rounding (its repulsion is truncated inside the cut-off); for
+    ``mapf``/``fpf`` it differs by the cut-off error of their untruncated repulsion
+    (docs/performance.md, "Cut-off error"), which ``neighbour_radius`` controls.
+    """
+    return batch == 1 and n > DENSE_MAX
+
+
+def _velocity(ctrl: FormationController, single: bool, x: Array, xr: Array, vr: Array, t, acc):
+    """The controller's command for the batch (``single``: the one swarm unbatched)."""
+    if not single:
+        return ctrl.velocity(x, xr, vr, t, acc)
+    return ctrl.velocity(x[0], xr[0], vr[0], t, None if acc is None else acc[0])[None]
+
+
+def _status(single: bool, x: Array, slots: Array, eps: float) -> tuple[Array, np.ndarray]:
+    if not single:
+        return formation_status(x, slots, eps)
+    errors, reached = formation_status(x[0], slots[0], eps)
+    return errors[None], np.atleast_1d(reached)
+
+
+def _min_separation(single: bool, x: Array) -> Array:
+    return np.atleast_1d(min_separation(x[0])) if single else min_separation(x)
 
 
 @dataclass
@@ -96,7 +128,8 @@ def run(
     B, n, d = starts.shape
     formation = sc.formation
     ctrl = make_controller(method, formation, sc.control)
-    ctrl.reset((B,))
+    single = _unbatched(n, B)
+    ctrl.reset(() if single else (B,))
     trajectory = smooth(sc.trajectory, sc.setup.reference)
     leader = ModifiedLeader(trajectory, sc.obstacles, sc.leader, ctrl.lam, (B,))
     F, G, F_hat, G_pinv = sc.plant.F, sc.plant.G, sc.plant.F_hat, sc.plant.G_pinv
@@ -112,7 +145,7 @@ def run(
     final_errors = np.full((B, n), np.nan)
     final_positions = np.full((B, n, d), np.nan)
     final_leader = np.full((B, d), np.nan)
-    min_sep = min_separation(x) if n > 1 else np.full(B, np.inf)
+    min_sep = _min_separation(single, x) if n > 1 else np.full(B, np.inf)
     entered = inside_any(x, sc.obstacles, 0.0).any(axis=-1)
     deadlocked = np.zeros(B, dtype=bool)
     final_phase = np.ones(B, dtype=np.int8)
@@ -133,20 +166,21 @@ def run(
         tau = t - release[idx]
         xr = leader.position.copy()
         vr = leader.step(tau, t, sc.dt, released)
-        v = ctrl.velocity(x, xr, vr, t, leader.acceleration)
+        v = _velocity(ctrl, single, x, xr, vr, t, leader.acceleration)
+        phase = np.atleast_1d(ctrl.phase)  # (batch,) also for a single swarm
         u = lti_control(v, F_hat, G_pinv)
         x = x + (F + u @ G.T) * sc.dt
         t1 = t + sc.dt
 
         slots = formation.slots(leader.position)
-        errors, reached = formation_status(x, slots, eps)
+        errors, reached = _status(single, x, slots, eps)
         newly = reached & np.isnan(converge_time[idx])
         converge_time[idx[newly]] = t1
         release[idx[newly & (release[idx] == np.inf)]] = t1
-        switched = (ctrl.phase == 2) & np.isnan(switch_time[idx])
+        switched = (phase == 2) & np.isnan(switch_time[idx])
         switch_time[idx[switched]] = t
         if n > 1:
-            min_sep[idx] = np.minimum(min_sep[idx], min_separation(x))
+            min_sep[idx] = np.minimum(min_sep[idx], _min_separation(single, x))
         if sc.obstacles:
             entered[idx] |= inside_any(x, sc.obstacles, t1).any(axis=-1)
         if history is not None:
@@ -155,7 +189,7 @@ def run(
             history.v.append(v[0].copy())
             history.leader.append(leader.position[0].copy())
             history.nominal.append(leader.nominal(np.maximum(t1 - release[0], 0.0)))
-            history.phase.append(int(ctrl.phase[0]))
+            history.phase.append(int(phase[0]))
             history.errors.append(errors[0].copy())
 
         trajectory_over = (t1 - release[idx] >= finish) & (
@@ -167,7 +201,7 @@ def run(
         # its way to the equilibrium after the first arrival.
         done = reached & (t1 >= finished_at[idx] + settle)
         if stop_stalled and k % stall_window == stall_window - 1:
-            err = np.where(ctrl.phase == 2, errors.sum(axis=-1), np.inf)
+            err = np.where(phase == 2, errors.sum(axis=-1), np.inf)
             stalled[idx] = ~reached & (err > (1 - STALL_GAIN) * checkpoint_error[idx])
             checkpoint_error[idx] = err
         done |= stalled[idx] | leader.deadlocked
@@ -180,10 +214,11 @@ def run(
             final_positions[ids] = x[out]
             final_leader[ids] = leader.position[out]
             deadlocked[ids] = leader.deadlocked[out]
-            final_phase[ids] = ctrl.phase[out]
+            final_phase[ids] = phase[out]
             keep = ~out
             idx, x = idx[keep], x[keep]
-            ctrl.keep(keep)
+            if not single:  # a single swarm is kept whole or the run ends here
+                ctrl.keep(keep)
             leader.keep(keep)
             done_count += int(out.sum())
             if on_step is not None:
