@@ -287,6 +287,31 @@ def test_pause_holds_position_and_altitude_and_the_controller_skips_it():
     assert s.resume() == 1.0 and s.paused_at is None
 
 
+def test_a_pause_holds_each_vehicle_at_a_point_not_with_a_zero_velocity_alone():
+    """PX4's velocity integrator would carry a vehicle on for metres on a zero setpoint:
+    the pause fixes a point (half a second of its velocity ahead) and pulls it there."""
+    from swarmctl.fly.supervisor import PAUSE_GAIN, PAUSE_LEAD, PAUSE_SPEED
+
+    s = controlling()
+    s.pause(1.0)
+    moving = np.tile([2.0, 0.0, 0.0], (N, 1))  # 2 m/s north (NED) when paused
+    d1 = s.decide(snap(t=1.1, velocity=moving))
+    # The point is ahead: the first command still goes north, slower (a brake).
+    expect = min(PAUSE_GAIN * 2.0 * PAUSE_LEAD, PAUSE_SPEED)
+    np.testing.assert_allclose(d1.velocity[:, 0], expect)
+    # Carried 1.5 m on: pulled back (south), capped; the point does not move with it.
+    d2 = s.decide(snap(t=2.0, ned=SQUARE + [1.5, 0, 0], velocity=moving * 0.2))
+    np.testing.assert_allclose(d2.velocity[:, 0], -PAUSE_GAIN * 0.5)
+    np.testing.assert_allclose(d2.velocity[:, 1], 0.0)
+    far = s.decide(snap(t=3.0, ned=SQUARE + [6.0, 0, 0]))
+    np.testing.assert_allclose(np.linalg.norm(far.velocity[:, :2], axis=1), PAUSE_SPEED)
+    # A new pause fixes new points.
+    s.resume()
+    s.pause(4.0)
+    d3 = s.decide(snap(t=4.1, ned=SQUARE + [6.0, 0, 0]))
+    np.testing.assert_allclose(d3.velocity[:, :2], 0.0)
+
+
 def test_a_predicted_geofence_breach_holds_before_sending():
     p = replace(policy(), geofence=Geofence(radius=9.0, lookahead=2.0))
     s = controlling(p)

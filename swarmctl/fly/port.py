@@ -155,7 +155,8 @@ class FlightPort:
         return None
 
     def pause(self) -> Reply:
-        """Hold every vehicle where it is (zero velocity, still in OFFBOARD/GUIDED)."""
+        """Hold every vehicle where it is (still in OFFBOARD/GUIDED): pulled to a point it
+        passes as it brakes (``supervisor.hold_at``), not left on a zero velocity."""
         if (why := self._not_controlling()) is not None:
             return Reply(False, why)
         f = self._flight

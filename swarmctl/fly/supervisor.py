@@ -199,6 +199,8 @@ class Supervisor:
         self.control: Controller | None = None
         self.late_ticks = 0
         self.paused_at: float | None = None
+        #: (n, d) where each vehicle holds while paused (NaN: not fixed yet).
+        self._held: np.ndarray | None = None
         self.requested: Outcome | None = None
         #: An operator's land of a 3D formation, to fly via the landing layout.
         self.land_requested = False
@@ -225,11 +227,25 @@ class Supervisor:
     # --- operator verbs (read on the next tick) -----------------------------------------
     def pause(self, t: float) -> None:
         self.paused_at = t
+        self._held = None
 
     def resume(self) -> float:
         """Unpause; returns when the pause began."""
         began, self.paused_at = self.paused_at, None
+        self._held = None
         return began
+
+    def _pause_points(self, idx: np.ndarray, x: np.ndarray, vel: np.ndarray) -> np.ndarray:
+        """Where each commanded vehicle holds during the pause, fixed on the first paused
+        tick it is seen in (:data:`PAUSE_LEAD`: where it would stop)."""
+        if self._held is None:
+            self._held = np.full((self.n, x.shape[1]), np.nan)
+        points = self._held[idx]
+        new = np.isnan(points).any(axis=1)
+        if new.any():
+            lead = np.nan_to_num(np.asarray(vel, float)[new]) * PAUSE_LEAD
+            self._held[idx[new]] = x[new] + lead
+        return self._held[idx]
 
     def request(self, outcome: Outcome) -> None:
         """An operator's end. A 3D formation asked to land first flies its landing layout
@@ -296,8 +312,13 @@ class Supervisor:
             else:
                 v_up = altitude_hold(p.altitudes[idx], up[idx], p.altitude_gain, p.max_climb)
             if self.paused_at is not None:
+                held = self._pause_points(idx, x[idx], vel[idx])
+                pull = hold_at(held, x[idx], PAUSE_GAIN, PAUSE_SPEED)
+                if p.dim == 3:
+                    pull[:, 2] = np.clip(pull[:, 2], -p.max_climb, p.max_climb)
+                    v_up = pull[:, 2]
                 d.targets = idx
-                d.velocity = np.column_stack([np.zeros((len(idx), 2)), -v_up])
+                d.velocity = np.column_stack([pull[:, :2], -v_up])
                 self.control.t_prev = s.t  # the controller does not integrate the pause
                 d.phase = d.log_phase = Phase.PAUSED
                 return
@@ -584,6 +605,27 @@ def closest_pair(pts: np.ndarray) -> tuple[float, int, int]:
     tied = np.flatnonzero(dist == best)
     k = tied[np.lexsort((j[tied], i[tied]))[0]]
     return float(best), int(i[k]), int(j[k])
+
+
+#: The operator's pause holds each vehicle at a point, not with a zero velocity alone: a
+#: zero setpoint leaves PX4's velocity integrator to unwind over ~7 s (its PI loop against
+#: drag, docs/sitl.md "Velocity response"), and the calibrated stand-in, at 2.5 m/s when
+#: paused, still crept at 0.2 m/s 5 s later, 3.5 m on, and 0.1 m/s after 10 s. The point
+#: is PAUSE_LEAD seconds of its velocity ahead (a point it passes as it brakes, so the
+#: pull starts as a brake, not as a push); the pull PAUSE_GAIN (1/s; damping ~0.7 against
+#: a 0.6 s velocity loop) capped at PAUSE_SPEED (m/s). Measured (the same pause, rect4 at
+#: 2.5 m/s): PX4 stops 1.9 m on within 2 s and settles 0.6 m back; ArduCopter likewise.
+PAUSE_LEAD = 0.5
+PAUSE_GAIN = 0.8
+PAUSE_SPEED = 1.0
+
+
+def hold_at(point: np.ndarray, x: np.ndarray, gain: float, cap: float) -> np.ndarray:
+    """Velocities ``(m, d)`` that bring each vehicle to its ``point`` (P, each capped at
+    ``cap`` m/s in norm)."""
+    v = gain * (np.asarray(point, float) - np.asarray(x, float))
+    speed = np.linalg.norm(v, axis=1, keepdims=True)
+    return np.where(speed > cap, v * (cap / np.maximum(speed, 1e-12)), v)
 
 
 def altitude_hold(target: np.ndarray, up: np.ndarray, gain: float, max_climb: float) -> np.ndarray:
