@@ -61,6 +61,7 @@ class FakeTelemetry:
         self.geodetic: tuple[float, float, float] | None = None
         self.velocity: tuple[float, float, float] | None = None
         self.battery: float | None = 90.0
+        self.heading: float | None = None
         self.positions = 0
 
 

@@ -147,7 +147,13 @@ class Vehicle:
     def __init__(self, k: int) -> None:
         self.velocity = (0.1 * k, -0.2 * k, 0.0)
         self.telemetry = SimpleNamespace(
-            mode="OFFBOARD", armed=True, geodetic=None, velocity=None, battery=80.0, positions=k
+            mode="OFFBOARD",
+            armed=True,
+            geodetic=None,
+            velocity=None,
+            heading=None,
+            battery=80.0,
+            positions=k,
         )
 
     @property
@@ -193,6 +199,7 @@ def test_the_log_line_lists_are_as_before(tmp_path: Path, commanded, with_step) 
             leader=np.array([1.0, 2.0]),
             nominal=np.array([1.0, 2.5]),
             ctrl_phase=2,
+            slots=None,
         )
     status = FlightStatus("t", vehicles=[VehicleStatus(k + 1, k) for k in range(n)])
     mission = SimpleNamespace(mqtt=None, flight=SimpleNamespace(telemetry_rate=10.0, rate=10.0))
