@@ -203,7 +203,12 @@ def test_missing_vehicle_sends_no_command(tmp_path) -> None:
 
 
 def test_link_loss_continue_flies_on_with_three_and_does_not_reuse_the_vehicle(tmp_path) -> None:
-    m = mission(failsafe={"link_timeout": 2.0, "on_link_loss": "continue"}, sitl={"speedup": 4.0})
+    # No obstacle: it slows the leader and has nothing to do with a lost link (time).
+    m = mission(
+        failsafe={"link_timeout": 2.0, "on_link_loss": "continue"},
+        sitl={"speedup": 4.0},
+        obstacles=[],
+    )
 
     async def cut(flight: Flight) -> None:
         await wait_phase(flight, "trajectory", "hold")
@@ -242,7 +247,11 @@ def test_link_loss_land_policy_lands_everyone(tmp_path) -> None:
 
 def test_a_vehicle_lost_then_heard_again_during_the_end_is_landed_too(tmp_path) -> None:
     """Lost in a short radio gap, back while the others land: ours to bring down."""
-    m = mission(failsafe={"link_timeout": 2.0, "on_link_loss": "land"}, sitl={"speedup": 4.0})
+    m = mission(
+        failsafe={"link_timeout": 2.0, "on_link_loss": "land"},
+        sitl={"speedup": 4.0},
+        obstacles=[],  # (it only slows the leader)
+    )
 
     async def cut(flight: Flight) -> None:
         await wait_phase(flight, "trajectory", "hold")

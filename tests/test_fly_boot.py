@@ -9,7 +9,7 @@ about 4 s of wall time. The flight is started together with the stand-in.
 from __future__ import annotations
 
 import pytest
-from test_fly import events, fly, kinds, mission
+from test_fly import BASE, events, fly, kinds, mission
 
 from swarmctl.fly.errors import PreflightFailed
 from swarmctl.fly.flight import Flight, Outcome
@@ -27,6 +27,10 @@ def test_a_cold_start_waits_for_every_vehicle_then_flies_and_lands(autopilot, sp
     m = mission(
         sitl={"autopilot": autopilot, "boot": "realistic", "speedup": speedup},
         vehicles={"ready_timeout": 30.0},
+        # No obstacle and a 10 m leg: what is asserted is the wait before them (the
+        # obstacle slows the leader to a quarter of its speed: 40 s of the 68 at px4).
+        leader={**BASE["leader"], "waypoints": [[10, 0]]},
+        obstacles=[],
     )
     result, flight, truth = fly(m, tmp_path)
     assert result.outcome == Outcome.DONE and result.formed and result.landed, kinds(result)
