@@ -116,23 +116,15 @@ def _plots(out, sc, outdir: Path, gif: bool) -> list[Path]:
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
     from swarmctl.sim.scenario import scenario_from_mission
     from swarmctl.sim.study import compare
+    from swarmctl.view import progress_bar
 
     mission = _load(args.mission, simulate=True)
     sc = scenario_from_mission(mission)
     seed = mission.sim.seed if args.seed is None else args.seed
     methods = args.methods or list(METHODS)
-    with Progress(
-        TextColumn("{task.description:>14}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeElapsedColumn(),
-        transient=False,
-        disable=args.quiet,
-    ) as bar:
+    with progress_bar(14, args.quiet) as bar:
         tasks = {m: bar.add_task(m, total=args.trials) for m in methods}
         report = compare(
             sc,

@@ -156,3 +156,18 @@ def _plain(obj):
         return obj.tolist()
     except AttributeError:
         return str(obj)
+
+
+def progress_bar(label_width: int, quiet: bool = False):
+    """The bar of a long command (``compare``'s methods, ``sweep``'s cells): a label,
+    the bar, done of total, elapsed; kept on screen at the end; nothing when ``quiet``."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    return Progress(
+        TextColumn(f"{{task.description:>{label_width}}}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        transient=False,
+        disable=quiet,
+    )

@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
-import copy
 import json
 import os
 import shutil
@@ -33,7 +32,7 @@ from typing import Any
 import pytest
 import yaml
 from mqtt_broker import USERS, Broker, mosquitto_available
-from test_fly import BASE, mission
+from test_fly import BASE, mission, mission_data
 
 from swarmctl.dashboard.cli import add_parser, cmd_dashboard, ws_url
 from swarmctl.dashboard.server import STATIC, DashboardConfig, DashboardServer, plan_from_mission
@@ -329,17 +328,6 @@ class FlightProcess:
             self.proc.wait(5)
         self.reader.join(5)
         return self.proc.returncode
-
-
-def mission_data(**changes: Any) -> dict[str, Any]:
-    """test_fly's BASE with sections updated, as a mission file's content."""
-    data = copy.deepcopy(BASE)
-    for key, value in changes.items():
-        if isinstance(value, dict) and isinstance(data.get(key), dict):
-            data[key].update(value)
-        else:
-            data[key] = value
-    return data
 
 
 @pytest.mark.integration

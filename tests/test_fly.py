@@ -75,15 +75,21 @@ BASE: dict[str, Any] = {
 }
 
 
-def mission(**changes: Any):
-    """BASE with sections updated (a nested dict merges into its section)."""
+def mission_data(**changes: Any) -> dict[str, Any]:
+    """BASE with sections updated (a nested dict merges into its section), as a mission
+    file's content."""
     data = copy.deepcopy(BASE)
     for key, value in changes.items():
         if isinstance(value, dict) and isinstance(data.get(key), dict):
             data[key].update(value)
         else:
             data[key] = value
-    return parse_mission(data)
+    return data
+
+
+def mission(**changes: Any):
+    """:func:`mission_data`, parsed."""
+    return parse_mission(mission_data(**changes))
 
 
 def fly(m, tmp_path: Path, during=None, truth_out: dict | None = None, plug: bool = False):

@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Annotated, Literal
 
 from pydantic import Field, PositiveFloat, model_validator
 
-from swarmctl.mission.schema_base import Section
+from swarmctl.mission.schema_base import Section, read_secret
 
 
 class TlsSpec(Section):
@@ -59,20 +58,7 @@ class MqttSpec(Section):
 
     def password(self, base: Path | None = None) -> str | None:
         """The password; ValueError names where it should have come from."""
-        if self.password_env is not None:
-            value = os.environ.get(self.password_env)
-            if value is None:
-                raise ValueError(f"environment variable {self.password_env} is not set")
-            return value
-        if self.password_file is not None:
-            path = Path(self.password_file)
-            if base is not None and not path.is_absolute():
-                path = base / path
-            try:
-                return path.read_text().strip()
-            except OSError as exc:
-                raise ValueError(f"cannot read {path}: {exc.strerror}") from None
-        return None
+        return read_secret(self.password_file, self.password_env, base)
 
     def topic_prefix(self, mission_name: str) -> str:
         return self.prefix or f"swarmctl/{mission_name}"

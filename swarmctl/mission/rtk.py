@@ -15,7 +15,6 @@
 
 from __future__ import annotations
 
-import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,7 +22,7 @@ from typing import Annotated, Literal
 
 from pydantic import ConfigDict, Field, field_validator, model_validator
 
-from swarmctl.mission.schema_base import Section
+from swarmctl.mission.schema_base import Section, read_secret
 
 #: The forms ``rtk.source`` takes (the error message lists them).
 SOURCE_FORMS = "tcp:HOST:PORT, serial:DEVICE[:BAUD] or ntrip://[USER@]HOST[:PORT]/MOUNTPOINT"
@@ -182,20 +181,7 @@ class RtkSpec(Section):
 
     def password(self, base: Path | None = None) -> str | None:
         """The caster password; ValueError names where it should have come from."""
-        if self.password_env is not None:
-            value = os.environ.get(self.password_env)
-            if value is None:
-                raise ValueError(f"environment variable {self.password_env} is not set")
-            return value
-        if self.password_file is not None:
-            path = Path(self.password_file)
-            if base is not None and not path.is_absolute():
-                path = base / path
-            try:
-                return path.read_text().strip()
-            except OSError as exc:
-                raise ValueError(f"cannot read {path}: {exc.strerror}") from None
-        return None
+        return read_secret(self.password_file, self.password_env, base)
 
 
 def rtk_from_cli(text: str) -> RtkSpec:

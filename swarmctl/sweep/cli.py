@@ -94,10 +94,9 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def _sweep(args: argparse.Namespace) -> int:
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
     from swarmctl.sweep import run
     from swarmctl.sweep.results import rows, write_tables
+    from swarmctl.view import progress_bar
 
     mission = load_mission(args.mission)
     params = merge_params(args.param)
@@ -120,14 +119,7 @@ def _sweep(args: argparse.Namespace) -> int:
         except run.RayMissing as exc:
             print(f"swarmctl sweep: {exc}", file=sys.stderr)
             return EXIT_BAD_INPUT
-    with Progress(
-        TextColumn("{task.description:>8}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeElapsedColumn(),
-        transient=False,
-        disable=args.quiet,
-    ) as bar:
+    with progress_bar(8, args.quiet) as bar:
         task = bar.add_task("cells", total=len(cells), completed=len(cells) - len(work.tasks))
         outcome = run.execute(
             work, out, args.address, args.cpus, on_done=lambda cell, data: bar.advance(task)
