@@ -19,13 +19,26 @@ pytestmark = pytest.mark.integration
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def _heartbeats(sock: socket.socket, seconds: float) -> dict[int, mavlink.MAVLink_message]:
+#: After the expected vehicles are heard, how long (wall s) to go on listening for any
+#: other: at speedup 4 that is 6 s of vehicle time, six heartbeats of a vehicle that
+#: should not be there.
+GRACE = 1.5
+
+
+def _heartbeats(
+    sock: socket.socket, expect: set[int], timeout: float = 8.0
+) -> dict[int, mavlink.MAVLink_message]:
+    """The HEARTBEATs heard until every ``expect``ed vehicle was, and :data:`GRACE` more
+    (or ``timeout``): latest per system id."""
     parser = mavlink.MAVLink(None)
     parser.robust_parsing = True
     seen: dict[int, mavlink.MAVLink_message] = {}
-    end = time.monotonic() + seconds
+    end = time.monotonic() + timeout
     sock.settimeout(0.2)
     while time.monotonic() < end:
+        if expect <= set(seen):
+            end = min(end, time.monotonic() + GRACE)
+            expect = set()  # (the grace starts once)
         try:
             data, _ = sock.recvfrom(4096)
         except TimeoutError:
@@ -36,7 +49,7 @@ def _heartbeats(sock: socket.socket, seconds: float) -> dict[int, mavlink.MAVLin
     return seen
 
 
-def _run(args: list[str], shared_port: int) -> tuple[dict, str, int]:
+def _run(args: list[str], shared_port: int, expect: set[int]) -> tuple[dict, str, int]:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
         sock.bind(("127.0.0.1", shared_port))
         env = dict(os.environ, PYTHONUNBUFFERED="1")
@@ -49,7 +62,7 @@ def _run(args: list[str], shared_port: int) -> tuple[dict, str, int]:
             text=True,
         )
         try:
-            seen = _heartbeats(sock, 8.0)
+            seen = _heartbeats(sock, expect)
         finally:
             proc.send_signal(signal.SIGTERM)
             out, err = proc.communicate(timeout=20)
@@ -73,6 +86,7 @@ def test_swarmctl_sitl_shared_link_px4() -> None:
             "4",
         ],
         port,
+        {1, 2, 3},
     )
     assert rc == 0, out
     assert sorted(seen) == [1, 2, 3], out
@@ -99,6 +113,7 @@ def test_python_m_sitl_ardupilot_ports() -> None:
             "4",
         ],
         port,
+        {7},
     )
     assert rc == 0, out
     assert list(seen) == [7], out
@@ -129,6 +144,7 @@ def test_fault_schedule_file_silences_a_vehicle(tmp_path: Path) -> None:
             "--coalesce",
         ],
         port,
+        {2},
     )
     assert rc == 0, out
     assert list(seen) == [2], out  # vehicle 1 (index 0) is silent from the start
