@@ -68,6 +68,10 @@ class SitlConfig:
     #: firmware of ``autopilot`` (docs/sitl.md, "Velocity response"); "plant": the paper's
     #: LTI plant with an ideal inner loop (``dynamics`` F, G, F̂, ``multicopter``).
     dynamics_model: str = "calibrated"
+    #: Faults applied when the stand-in is built: events as
+    #: :func:`swarmctl_sitl.faults.apply_schedule` takes them (``{"t": 0, "vehicle":
+    #: "all", "loss": 0.1}``); those due at t = 0 are in force from the first message.
+    faults: list[dict] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         # The fleet's velocity response follows dynamics_model and the flavour.

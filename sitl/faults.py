@@ -49,6 +49,10 @@ class Faults:
     reorder_delay: float = 0.0
     #: Windows ``(start, end)`` of simulated time during which the link is cut.
     cuts: list[tuple[float, float]] = field(default_factory=list)
+    #: Cut windows ``(start, end)`` in seconds after the first position/velocity target
+    #: (SET_POSITION_TARGET_*) the vehicle receives, i.e. after its offboard control
+    #: starts, which no fixed time can say: they join ``cuts`` then (:meth:`on_target`).
+    cuts_after_target: list[tuple[float, float]] = field(default_factory=list)
     #: Standard deviation (m) of white noise on each GPS axis (north, east, down).
     gps_noise: float = 0.0
     #: No fix: GLOBAL_POSITION_INT all zeros, GPS health bit clear, arming refused.
@@ -81,6 +85,13 @@ class Faults:
         if self.failure == "silent":
             return True
         return bool(self.cuts) and any(a <= t < b for a, b in self.cuts)
+
+    def on_target(self, t: float) -> None:
+        """A position/velocity target arrived at simulated time ``t``: the first one
+        starts the ``cuts_after_target`` clock."""
+        if self.cuts_after_target:
+            pending, self.cuts_after_target = self.cuts_after_target, []
+            self.cuts = [*self.cuts, *((t + a, t + b) for a, b in pending)]
 
     def drops(self, rng: random.Random) -> bool:
         return self.loss > 0 and rng.random() < self.loss
@@ -123,8 +134,8 @@ class Faults:
             setattr(probe, k, v)
         entry = dict(_HEALTHY) if reset else {}
         entry.update(changes)
-        if "cuts" in entry:
-            entry["cuts"] = [tuple(c) for c in entry["cuts"]]
+        for name in _WINDOWS & set(entry):
+            entry[name] = [tuple(c) for c in entry[name]]
         times = [s[0] for s in self.schedule]
         self.schedule.insert(bisect.bisect_right(times, t), (float(t), entry))
         return self
@@ -142,22 +153,23 @@ class Faults:
         while self.schedule and self.schedule[0][0] <= t:
             _, changes = self.schedule.pop(0)
             for k, v in changes.items():
-                setattr(self, k, list(v) if k == "cuts" else v)
+                setattr(self, k, list(v) if k in _WINDOWS else v)
             n += 1
         return n
 
     def clear(self) -> None:
         """Healthy again now, and nothing scheduled."""
         for k, v in _HEALTHY.items():
-            setattr(self, k, list(v) if k == "cuts" else v)
+            setattr(self, k, list(v) if k in _WINDOWS else v)
         self.schedule.clear()
 
 
 _RATES = {"loss", "duplicate", "reorder"}
 _NON_NEGATIVE = {"latency", "jitter", "reorder_delay", "gps_noise"}
+_WINDOWS = {"cuts", "cuts_after_target"}
 _SETTABLE = {f.name for f in fields(Faults)} - {"schedule"}
 _HEALTHY: dict[str, Any] = {
-    f.name: ([] if f.name == "cuts" else f.default) for f in fields(Faults) if f.name in _SETTABLE
+    f.name: ([] if f.name in _WINDOWS else f.default) for f in fields(Faults) if f.name in _SETTABLE
 }
 
 

@@ -26,6 +26,7 @@ from swarmctl_sitl import telemetry as tm
 from swarmctl_sitl.autopilots import ACCEPTED, AUTOPILOTS, DENIED, UNSUPPORTED, ArduCopter
 from swarmctl_sitl.boot import make_boot
 from swarmctl_sitl.config import SitlConfig
+from swarmctl_sitl.faults import apply_schedule
 from swarmctl_sitl.fleet import Fleet
 from swarmctl_sitl.link import Address, Link, TcpLink
 from swarmctl_sitl.vehicle import Vehicle
@@ -83,6 +84,10 @@ class Sitl:
             for i in range(config.count)
         ]
         self.by_sysid = {v.sysid: v for v in self.vehicles}
+        if config.faults:
+            apply_schedule(self.vehicles, config.faults)
+            for v in self.vehicles:
+                v.faults.advance(0.0)  # what is due at the start is in force from it
         #: Each vehicle's RTK receiver (``GPS_RTCM_DATA`` in; fix type 6 while fresh).
         self.rtk = [rtk_rx.RtcmReceiver() for _ in self.vehicles]
         if len(self.by_sysid) != config.count:
@@ -541,8 +546,12 @@ class Sitl:
                 v.last_gcs_heartbeat = t
                 v.gcs_failsafe_fired = False
         elif kind == "SET_POSITION_TARGET_LOCAL_NED":
+            if v.faults.cuts_after_target:  # a cut timed from offboard control's start
+                v.faults.on_target(t)
             v.on_local_target(m, t)
         elif kind == "SET_POSITION_TARGET_GLOBAL_INT":
+            if v.faults.cuts_after_target:
+                v.faults.on_target(t)
             v.on_global_target(m, t)
         elif kind in ("COMMAND_LONG", "COMMAND_INT"):
             self._command(v, m, t)

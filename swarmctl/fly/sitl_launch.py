@@ -3,6 +3,11 @@
 Its vehicles stand where the mission's ``start`` puts them (explicit positions, or
 random in the box with the mission's seed) about ``sitl.home``, which is then the
 shared frame's origin, so the mission's coordinates are the SITL's.
+
+``sitl.faults`` (:mod:`swarmctl.mission.faults`) become the stand-in's fault schedule
+(:func:`fault_schedule`): loss, latency, jitter and GPS noise on every vehicle from its
+start, the cut on its one vehicle ``at`` seconds after formation control starts; the wind goes into the stand-in's
+dynamics. The stand-in itself knows nothing of missions.
 """
 
 from __future__ import annotations
@@ -11,6 +16,7 @@ import math
 
 import numpy as np
 
+from swarmctl.mission.faults import SitlFaultsSpec
 from swarmctl.mission.schema import Mission
 from swarmctl.sim.scenario import StartBox
 from swarmctl.sim.starts import random_starts
@@ -58,6 +64,7 @@ def sitl_config(
         G=np.array(pl.G, dtype=float)[:2, :2],
         F_estimate=None if pl.F_estimate is None else np.array(pl.F_estimate, dtype=float)[:2],
         multicopter=s.multicopter,
+        wind=np.array(s.faults.wind, dtype=float),
     )
     return SitlConfig(
         count=n,
@@ -74,4 +81,29 @@ def sitl_config(
         seed=s.seed,
         dynamics=dynamics,
         dynamics_model=s.dynamics,
+        faults=fault_schedule(s.faults, first, n),
     )
+
+
+def fault_schedule(faults: SitlFaultsSpec, first: int = 0, count: int = 1) -> list[dict]:
+    """``sitl.faults`` as the stand-in's schedule events for the SITL of vehicles
+    ``first`` .. ``first + count - 1`` (0-based, mission order): its indices are local.
+
+    Empty for a healthy stand-in, so it takes its fast path (no per-message draws)."""
+    events: list[dict] = []
+    link = {
+        "loss": faults.loss,
+        "latency": faults.latency,
+        "jitter": faults.jitter,
+        "gps_noise": faults.gps_noise,
+    }
+    link = {k: v for k, v in link.items() if v}
+    if link:
+        events.append({"t": 0.0, "vehicle": "all", **link})
+    cut = faults.cut
+    if cut is not None and first <= cut.vehicle - 1 < first + count:
+        # On the vehicle's own clock from its first setpoint: formation control's start.
+        window = [cut.at, cut.at + cut.duration]
+        k = cut.vehicle - 1 - first
+        events.append({"t": 0.0, "vehicle": k, "cuts_after_target": [window]})
+    return events

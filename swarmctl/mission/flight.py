@@ -14,6 +14,7 @@ from typing import Annotated, Literal
 
 from pydantic import Field, PositiveFloat, field_validator, model_validator
 
+from swarmctl.mission.faults import SitlFaultsSpec
 from swarmctl.mission.schema_base import NonNegFloat, Section
 
 LatLon = Annotated[list[float], Field(min_length=2, max_length=2)]
@@ -270,3 +271,6 @@ class SitlSpec(Section):
     #: Plant dynamics only: a first-order multicopter velocity response.
     multicopter: bool = False
     seed: int = 0
+    #: Link and sensor faults of the stand-in for the whole flight
+    #: (:mod:`swarmctl.mission.faults`): what ``swarmctl sweep --flight`` sweeps.
+    faults: SitlFaultsSpec = SitlFaultsSpec()

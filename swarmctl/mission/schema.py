@@ -17,6 +17,7 @@ from pydantic import Field, PositiveFloat, PositiveInt, model_validator
 from swarmctl.control import formations as shapes
 from swarmctl.control.formations import Formation
 from swarmctl.control.methods import METHODS
+from swarmctl.mission.faults import cut_errors
 from swarmctl.mission.flight import (
     FailsafeSpec,
     FlightSpec,
@@ -379,6 +380,8 @@ def consistency_errors(mission: Mission) -> list[tuple[str, str]]:
             ("start.positions", f"{len(start.positions)} positions for {formation.n} slots")
         )
     errors += flight_errors(mission, formation)
+    if mission.sitl is not None:
+        errors += cut_errors(mission.sitl.faults, formation.n)
     return errors
 
 

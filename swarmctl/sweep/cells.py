@@ -3,10 +3,11 @@ serial benchmark calls directly).
 
 A task is a :class:`CellTask`: plain data (the cell's mission as a mapping, the seed,
 the trials, the methods), so it pickles small and means the same on any node. Its
-``kind`` picks the computation from :data:`KINDS`; today there is ``"compare"``, the
-Monte Carlo of ``swarmctl compare`` (:func:`swarmctl.sim.study.compare`, reused, not
-copied). Another kind (a SITL flight per cell, say) is a new entry there with its own
-result figures; the orchestration and the result files do not change.
+``kind`` picks the computation from :data:`KINDS`: ``"compare"``, the Monte Carlo of
+``swarmctl compare`` (:func:`swarmctl.sim.study.compare`, reused, not copied), and
+``"flight"``, ``trials`` flights of the cell's mission on the in-process SITL
+(:mod:`swarmctl.sweep.flights`), stored as the one pseudo-method ``"flight"``; the
+orchestration and the result files are the same for both.
 """
 
 from __future__ import annotations
@@ -46,8 +47,23 @@ def compare_cell(task: CellTask) -> dict:
     return report["methods"]
 
 
+def flight_cell(task: CellTask) -> dict:
+    """``task.trials`` flights of the cell's mission (its speedup, its faults), each with
+    a seed from the cell's; their logs under ``task.options["out"]`` (the driver's
+    ``DIR/cells/<id>``, absolute, so a worker's working folder does not matter)."""
+    from pathlib import Path
+
+    from swarmctl.sweep.flights import fly_cell
+
+    out = Path(task.options["out"])
+    return {FLIGHT: fly_cell(task.mission, task.seed, task.trials, None, out, task.source)}
+
+
+#: The pseudo-method under which a flight cell's figures are stored.
+FLIGHT = "flight"
+
 #: Cell kinds: name → function of a task returning ``{method: summary}``.
-KINDS: dict[str, Callable[[CellTask], dict]] = {"compare": compare_cell}
+KINDS: dict[str, Callable[[CellTask], dict]] = {"compare": compare_cell, "flight": flight_cell}
 
 
 def run_cell(task: CellTask) -> dict:

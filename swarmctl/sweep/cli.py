@@ -1,5 +1,6 @@
 """``swarmctl sweep``: the Monte Carlo of ``swarmctl compare`` over a grid of mission
-fields, each cell a Ray task (docs/sweep.md).
+fields, each cell a Ray task (docs/sweep.md); with ``--flight``, K flights of the
+mission on the in-process SITL per cell instead (a fault study, "Fault studies").
 
 ``add_parser(sub)`` registers the command on the ``swarmctl`` sub-parsers;
 ``cmd_sweep(args)`` runs it and returns the exit status.
@@ -13,10 +14,12 @@ from pathlib import Path
 
 from swarmctl.control.methods import METHODS
 from swarmctl.mission import MissionError, load_mission
+from swarmctl.sweep.flights import DEFAULT_FLIGHTS, DEFAULT_SPEEDUP
 from swarmctl.sweep.grid import build_grid, merge_params, parse_param
 
 EXIT_FAILED = 1
 EXIT_BAD_INPUT = 2
+DEFAULT_TRIALS = 1000
 
 
 def _param(text: str):
@@ -30,6 +33,13 @@ def _non_negative(text: str) -> int:
     value = int(text)
     if value < 0:
         raise argparse.ArgumentTypeError(f"must be 0 or more (got {value})")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    value = float(text)
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be above 0 (got {value})")
     return value
 
 
@@ -60,7 +70,29 @@ def add_parser(sub) -> argparse.ArgumentParser:
         "obstacles[0].radius) and its values (YAML scalars); repeat for more dimensions",
     )
     s.add_argument("--methods", nargs="+", choices=list(METHODS))
-    s.add_argument("--trials", type=_positive, default=1000, help="trials per cell (default 1000)")
+    s.add_argument("--trials", type=_positive, help=f"trials per cell (default {DEFAULT_TRIALS})")
+    s.add_argument(
+        "--flight",
+        action="store_true",
+        help="each cell is --flights flights of the mission on the in-process SITL (its "
+        "sitl.faults.* fields sweepable), not the Monte Carlo of the methods",
+    )
+    s.add_argument(
+        "--flights",
+        type=_positive,
+        help=f"--flight: flights per cell (default {DEFAULT_FLIGHTS})",
+    )
+    s.add_argument(
+        "--speedup",
+        type=_positive_float,
+        help=f"--flight: the SITL's speedup, replacing sitl.speedup (default {DEFAULT_SPEEDUP:g})",
+    )
+    s.add_argument(
+        "--task-cpus",
+        type=_positive_float,
+        help="CPUs Ray reserves per cell (default 1; a flight cell's flights are timed "
+        "on the wall: more keeps fewer at once on a node)",
+    )
     s.add_argument(
         "--seed",
         type=_non_negative,
@@ -83,8 +115,12 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     """Run the sweep ``args`` describes; 0 when every cell is in, 1 if some failed."""
     from swarmctl.sweep.results import StaleCell
 
+    problem = _misused(args)
+    if problem:
+        print(f"swarmctl sweep: {problem}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     try:
-        return _sweep(args)
+        return _sweep_flights(args) if args.flight else _sweep(args)
     except MissionError as exc:
         print(exc, file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -93,11 +129,28 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         return EXIT_BAD_INPUT
 
 
+def _misused(args: argparse.Namespace) -> str | None:
+    """Options of the other kind of sweep: refused, not silently ignored."""
+    if args.flight:
+        given = [o for o, v in (("--methods", args.methods), ("--trials", args.trials)) if v]
+        if given:
+            return (
+                f"{' and '.join(given)} do not apply to --flight (a flight cell flies the "
+                "mission's method --flights times)"
+            )
+        return None
+    given = [o for o, v in (("--flights", args.flights), ("--speedup", args.speedup)) if v]
+    if given:
+        return f"{' and '.join(given)} apply to --flight only"
+    return None
+
+
 def _sweep(args: argparse.Namespace) -> int:
     from swarmctl.sweep import run
     from swarmctl.sweep.results import rows, write_tables
     from swarmctl.view import progress_bar
 
+    args.trials = args.trials or DEFAULT_TRIALS
     mission = load_mission(args.mission)
     params = merge_params(args.param)
     seed = mission.sim.seed if args.seed is None else args.seed
@@ -122,7 +175,12 @@ def _sweep(args: argparse.Namespace) -> int:
     with progress_bar(8, args.quiet) as bar:
         task = bar.add_task("cells", total=len(cells), completed=len(cells) - len(work.tasks))
         outcome = run.execute(
-            work, out, args.address, args.cpus, on_done=lambda cell, data: bar.advance(task)
+            work,
+            out,
+            args.address,
+            args.cpus,
+            on_done=lambda cell, data: bar.advance(task),
+            num_cpus=args.task_cpus or 1,
         )
     table = rows(cells, outcome.stored, methods)
     header = {
@@ -166,4 +224,110 @@ def _print_table(table: list[dict], params) -> None:
             f"{cells}  {r['method']:<14}{100 * r['success_rate']:>8.1f}%"
             f"{_fmt(r['converge_time_p50'], 1):>8}{_fmt(r['converge_time_p95'], 1):>8}"
             f"{_fmt(r['min_separation_min'], 3):>9}  {modes}"
+        )
+
+
+def _flight_base(args: argparse.Namespace):
+    """The mission with the sweep's speedup in its ``sitl`` section (so the cells' files
+    and digests carry it), and the speedup."""
+    from swarmctl.mission.load import parse_mission
+    from swarmctl.sweep.grid import mission_data
+
+    mission = load_mission(args.mission)
+    if mission.sitl is None:
+        raise MissionError(
+            args.mission, [("sitl", "--flight flies the in-process SITL: give a 'sitl' section")]
+        )
+    speedup = args.speedup or DEFAULT_SPEEDUP
+    data = mission_data(mission)
+    data["sitl"]["speedup"] = speedup
+    return parse_mission(data, args.mission), speedup
+
+
+def _sweep_flights(args: argparse.Namespace) -> int:
+    """``--flight``: K flights per cell; one row per cell, one per flight in flights.csv."""
+    from swarmctl.fly.plan import prepare_flight
+    from swarmctl.sweep import run
+    from swarmctl.sweep.cells import FLIGHT
+    from swarmctl.sweep.results import cells_dir, each_flight, flight_rows, write_csv, write_tables
+    from swarmctl.view import progress_bar
+
+    mission, speedup = _flight_base(args)
+    params = merge_params(args.param)
+    seed = mission.sim.seed if args.seed is None else args.seed
+    if seed < 0:
+        raise MissionError(args.mission, [("sim.seed", f"a sweep needs a seed ≥ 0 (got {seed})")])
+    cells = build_grid(
+        mission, params, seed, args.mission, lambda m: prepare_flight(m, Path(args.mission))
+    )
+    flights = args.flights or DEFAULT_FLIGHTS
+    out = Path(args.out) if args.out else Path("runs") / mission.name / "sweep-flight"
+    logs = cells_dir(out).resolve()
+    work = run.plan(
+        out,
+        cells,
+        flights,
+        [FLIGHT],
+        str(args.mission),
+        kind="flight",
+        options=lambda cell: {"out": str(logs / cell.id)},
+    )
+    shape = " × ".join(str(len(p.values)) for p in params)
+    print(
+        f"{len(cells)} cells ({shape}: {', '.join(p.path for p in params)}), "
+        f"{flights} flights each at speedup {speedup:g}, seed {seed}; "
+        f"{len(work.tasks)} to run, {work.skipped} already in {out}"
+    )
+    if work.tasks:
+        try:
+            run.import_ray()
+        except run.RayMissing as exc:
+            print(f"swarmctl sweep: {exc}", file=sys.stderr)
+            return EXIT_BAD_INPUT
+    with progress_bar(8, args.quiet) as bar:
+        task = bar.add_task("cells", total=len(cells), completed=len(cells) - len(work.tasks))
+        outcome = run.execute(
+            work,
+            out,
+            args.address,
+            args.cpus,
+            on_done=lambda cell, data: bar.advance(task),
+            num_cpus=args.task_cpus or 1,
+        )
+    table = flight_rows(cells, outcome.stored)
+    header = {
+        "mission": str(args.mission),
+        "command": " ".join(["swarmctl", *sys.argv[1:]]) if sys.argv else "",
+        "kind": "flight",
+        "seed": seed,
+        "flights": flights,
+        "speedup": speedup,
+        "params": {p.path: list(p.values) for p in params},
+        "cells": len(cells),
+        "submitted": outcome.submitted,
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    written = write_tables(out, table, header)
+    written.append(write_csv(out / "flights.csv", each_flight(cells, outcome.stored)))
+    _print_flight_table(table, params)
+    print("wrote " + ", ".join(str(p) for p in written))
+    for message in outcome.failed.values():
+        print(f"swarmctl sweep: cell failed: {message}", file=sys.stderr)
+    return EXIT_FAILED if outcome.failed else 0
+
+
+def _print_flight_table(table: list[dict], params) -> None:
+    paths = [p.path for p in params]
+    head = "".join(f"{p:>20}" for p in paths)
+    print(
+        f"{head}{'flights':>8}{'success':>9}{'unsafe':>7}{'min sep':>9}"
+        f"{'detect p50':>11}{'max':>7}  failure reasons"
+    )
+    for r in table:
+        cells = "".join(f"{r[p]!s:>20}" for p in paths)
+        why = ", ".join(f"{k} {v}" for k, v in (r["failure_reasons"] or {}).items()) or "—"
+        print(
+            f"{cells}{r['flights']:>8}{100 * r['success_rate']:>8.1f}%{r['failed_unsafe']:>7}"
+            f"{_fmt(r['min_separation_min'], 2):>9}{_fmt(r['detection_p50'], 2):>11}"
+            f"{_fmt(r['detection_max'], 2):>7}  {why}"
         )

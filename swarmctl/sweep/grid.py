@@ -26,7 +26,7 @@ import itertools
 import json
 import types
 import typing
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -285,8 +285,15 @@ def cell_seed(seed: int, values: Sequence[tuple[str, Any]]) -> int:
     return int(np.random.SeedSequence([seed, *words]).generate_state(1, np.uint32)[0])
 
 
+#: What a cell's mission must satisfy beyond the schema: ``(field, problem)`` pairs.
+Check = Callable[[Mission], list[tuple[str, str]]]
+
+
 def cell_mission(
-    base: dict, values: Sequence[tuple[str, Any]], path: str | Path
+    base: dict,
+    values: Sequence[tuple[str, Any]],
+    path: str | Path,
+    check: Check = simulation_errors,
 ) -> tuple[Mission, dict]:
     """The validated mission of a cell, and its mapping with the values as validated.
 
@@ -298,7 +305,7 @@ def cell_mission(
     label = ", ".join(f"{p}={_text(v)}" for p, v in values)
     try:
         mission = parse_mission(data, path)
-        problems = simulation_errors(mission)
+        problems = check(mission)
     except MissionError as exc:
         problems = exc.problems
     if problems:
@@ -307,9 +314,15 @@ def cell_mission(
 
 
 def build_grid(
-    mission: Mission, params: Sequence[Param], seed: int, path: str | Path
+    mission: Mission,
+    params: Sequence[Param],
+    seed: int,
+    path: str | Path,
+    check: Check = simulation_errors,
 ) -> list[Cell]:
-    """Every cell of the Cartesian grid of ``params`` over ``mission``, validated.
+    """Every cell of the Cartesian grid of ``params`` over ``mission``, validated (the
+    schema, then ``check``: the simulator's needs by default; a flight sweep's are the
+    flight's, ``prepare_flight``).
 
     Cells come in the order of the grid (the last path varying fastest); problems of
     every cell are reported together, before anything runs."""
@@ -320,7 +333,7 @@ def build_grid(
     for combo in itertools.product(*(p.values for p in params)):
         raw = list(zip((p.path for p in params), combo, strict=True))
         try:
-            _, data = cell_mission(base, raw, path)
+            _, data = cell_mission(base, raw, path, check)
         except MissionError as exc:
             problems += exc.problems
             continue

@@ -6,7 +6,9 @@ its mission and the summary of each method (:func:`swarmctl.sim.study.summarise`
 reproduces. Files are written whole under a temporary name and renamed (atomic on
 POSIX), so a killed sweep leaves only complete cells behind.
 
-``DIR/sweep.csv`` and ``DIR/sweep.json`` hold one row per (cell, method).
+``DIR/sweep.csv`` and ``DIR/sweep.json`` hold one row per (cell, method); a flight
+sweep (``--flight``) has one row per cell (:data:`FLIGHT_FIELDS`) and also
+``DIR/flights.csv``, one row per flight (:func:`swarmctl.sweep.flights.flight_row`).
 """
 
 from __future__ import annotations
@@ -38,6 +40,24 @@ SUMMARY_FIELDS = (
     ("min_separation_p50", "min_separation_median"),
     ("failure_modes", "failure_modes"),
     ("wall_time_s", "wall_time_s"),
+)
+
+
+#: A flight cell's row fields after the cell's values (:func:`swarmctl.sweep.flights.aggregate`).
+FLIGHT_FIELDS = (
+    "flights",
+    "successes",
+    "success_rate",
+    "failed_safe",
+    "failed_unsafe",
+    "separation_breaches",
+    "min_separation_min",
+    "detection_p50",
+    "detection_max",
+    "detected",
+    "failure_reasons",
+    "late_ticks",
+    "wall_time_s",
 )
 
 
@@ -153,6 +173,42 @@ def rows(cells: Sequence[Cell], stored: dict[str, dict], methods: Sequence[str])
             row.update({name: summary.get(key) for name, key in SUMMARY_FIELDS})
             out.append(row)
     return out
+
+
+def flight_rows(cells: Sequence[Cell], stored: dict[str, dict]) -> list[dict]:
+    """One row per flight cell, in grid order: its values and its flights' figures."""
+    out = []
+    for cell in cells:
+        data = stored.get(cell.id)
+        figures = None if data is None else data["methods"].get("flight")
+        if figures is None:
+            continue
+        row: dict[str, Any] = {"cell_id": cell.id, **dict(cell.values), "seed": data["seed"]}
+        row.update({name: figures.get(name) for name in FLIGHT_FIELDS})
+        out.append(row)
+    return out
+
+
+def each_flight(cells: Sequence[Cell], stored: dict[str, dict]) -> list[dict]:
+    """One row per flight of every flight cell (the cell's id and values first)."""
+    out = []
+    for cell in cells:
+        data = stored.get(cell.id)
+        figures = None if data is None else data["methods"].get("flight")
+        for r in (figures or {}).get("rows", []):
+            out.append({"cell_id": cell.id, **dict(cell.values), **r})
+    return out
+
+
+def write_csv(path: Path, table: list[dict]) -> Path:
+    """``table`` as CSV (lists as JSON, mappings as ``k: v; ...``); its keys, in order."""
+    fields = list(dict.fromkeys(k for row in table for k in row)) or ["cell_id"]
+    with open(path, "w", newline="", encoding="utf-8") as f:
+        w = csv.DictWriter(f, fieldnames=fields)
+        w.writeheader()
+        for row in table:
+            w.writerow({k: _csv_value(v) for k, v in row.items()})
+    return path
 
 
 def _csv_value(value: Any) -> Any:

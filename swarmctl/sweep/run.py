@@ -66,8 +66,10 @@ def plan(
     methods: Sequence[str],
     source: str,
     kind: str = "compare",
+    options: Callable[[Cell], dict] | None = None,
 ) -> Plan:
-    """The tasks for the cells (or methods of cells) that ``out`` lacks."""
+    """The tasks for the cells (or methods of cells) that ``out`` lacks; ``options(cell)``
+    gives each task its ``options`` (a flight cell: where its flights' logs go)."""
     stored, stamps, tasks = {}, {}, []
     for cell in cells:
         stamp = stamps[cell.id] = stamp_of(cell, trials, kind)
@@ -76,7 +78,8 @@ def plan(
             stored[cell.id] = data
         missing = tuple(m for m in methods if data is None or m not in data["methods"])
         if missing:
-            task = CellTask(cell.id, cell.mission, cell.seed, trials, missing, kind, source)
+            extra = options(cell) if options is not None else {}
+            task = CellTask(cell.id, cell.mission, cell.seed, trials, missing, kind, source, extra)
             tasks.append((cell, task))
     return Plan(tasks, stored, stamps)
 
@@ -147,17 +150,19 @@ def execute(
     address: str | None = None,
     cpus: int | None = None,
     on_done: Callable[[Cell, dict | None], None] | None = None,
+    num_cpus: float = 1,
 ) -> Outcome:
     """Run ``work``'s tasks on Ray, storing each result as it arrives.
 
-    ``on_done(cell, data)`` is called per finished task (``data`` None for a failure)."""
+    ``on_done(cell, data)`` is called per finished task (``data`` None for a failure);
+    ``num_cpus`` is what Ray reserves for each task (how many run at once per node)."""
     stored = dict(work.stored)
     if not work.tasks:  # nothing to do: Ray is not even started
         return Outcome(stored, 0, work.skipped)
     ray, started = connect(address, cpus)
     failed: dict[str, str] = {}
     try:
-        remote = ray.remote(num_cpus=1, max_retries=1)(run_cell)
+        remote = ray.remote(num_cpus=num_cpus, max_retries=1)(run_cell)
         pending = {remote.remote(task): cell for cell, task in work.tasks}
         while pending:
             ready, _ = ray.wait(list(pending), num_returns=1)
