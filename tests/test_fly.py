@@ -235,7 +235,11 @@ def test_link_loss_continue_flies_on_with_three_and_does_not_reuse_the_vehicle(t
 
 
 def test_link_loss_land_policy_lands_everyone(tmp_path) -> None:
-    m = mission(failsafe={"link_timeout": 2.0, "on_link_loss": "land"}, sitl={"speedup": 4.0})
+    m = mission(
+        failsafe={"link_timeout": 2.0, "on_link_loss": "land"},
+        sitl={"speedup": 4.0},
+        obstacles=[],  # (it only slows the leader)
+    )
 
     async def cut(flight: Flight) -> None:
         await wait_phase(flight, "trajectory", "hold")
@@ -328,7 +332,7 @@ def test_min_separation_breach_holds_then_lands(tmp_path) -> None:
 
 
 def test_stale_telemetry_holds_until_fresh_then_goes_on(tmp_path) -> None:
-    m = mission(failsafe={"stale_after": 0.3, "link_timeout": 5.0})
+    m = mission(failsafe={"stale_after": 0.3, "link_timeout": 5.0}, obstacles=[])  # (time)
 
     async def lose_gps(flight: Flight) -> None:
         await wait_phase(flight, "trajectory")
@@ -401,7 +405,10 @@ def test_bad_mission_file_commands_nothing(tmp_path) -> None:
 def test_a_signed_flight_flies_with_the_key_from_the_environment(tmp_path, monkeypatch) -> None:
     key = bytes(range(32))
     monkeypatch.setenv("SWARMCTL_TEST_KEY", key.hex())
-    m = mission(vehicles={**BASE["vehicles"], "signing": {"key_env": "SWARMCTL_TEST_KEY"}})
+    # No obstacle: it only slows the leader (the suite's time).
+    m = mission(
+        vehicles={**BASE["vehicles"], "signing": {"key_env": "SWARMCTL_TEST_KEY"}}, obstacles=[]
+    )
     result, flight, _truth = fly(m, tmp_path)
     assert result.outcome == DONE and result.landed
     assert flight.sitl.cfg.signing_key == key
@@ -432,7 +439,10 @@ def test_a_signed_flight_flies_through_forged_far_future_frames(tmp_path, monkey
     """Issue 9, bug 2: one forged frame a second at the bridge's port locked it out."""
     key = bytes(range(32))
     monkeypatch.setenv("SWARMCTL_TEST_KEY", key.hex())
-    m = mission(vehicles={**BASE["vehicles"], "signing": {"key_env": "SWARMCTL_TEST_KEY"}})
+    # No obstacle: it only slows the leader (the suite's time).
+    m = mission(
+        vehicles={**BASE["vehicles"], "signing": {"key_env": "SWARMCTL_TEST_KEY"}}, obstacles=[]
+    )
     sent = {"n": 0}
 
     async def forge(flight: Flight) -> None:

@@ -428,7 +428,7 @@ def start_monitor(port: int) -> subprocess.Popen:
 
 
 def test_monitor_rebuilds_the_flight_view_from_mqtt_alone(broker, tmp_path):
-    m = mission(mqtt=mqtt_section(broker))
+    m = mission(mqtt=mqtt_section(broker), obstacles=[])  # (it only slows the leader)
     c = Collector(broker.port)
     proc = start_monitor(broker.port)
     result, flight = fly_with(m, tmp_path, c)
@@ -450,7 +450,9 @@ def test_tls_broker_carries_the_telemetry(tmp_path):
     import ssl
 
     with Broker(tmp_path / "broker", tls=True) as broker:
-        m = mission(mqtt=mqtt_section(broker, tls={"ca_file": str(broker.ca_file)}))
+        m = mission(  # no obstacle: it only slows the leader
+            mqtt=mqtt_section(broker, tls={"ca_file": str(broker.ca_file)}), obstacles=[]
+        )
 
         async def plain_is_refused() -> None:
             with pytest.raises(aiomqtt.MqttError):

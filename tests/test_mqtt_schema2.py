@@ -264,7 +264,8 @@ def test_schema1_is_the_default_with_a_topic_per_vehicle_named_by_its_id(tmp_pat
 @pytest.mark.integration
 def test_a_real_flight_under_schema2_and_the_monitor_reading_it(tmp_path):
     with Broker(tmp_path / "broker") as broker:
-        m = mission(mqtt=mqtt_section(broker, schema=2, telemetry_rate=8.0))
+        # No obstacle: it only slows the leader (the suite's time).
+        m = mission(mqtt=mqtt_section(broker, schema=2, telemetry_rate=8.0), obstacles=[])
         c = Collector(broker.port)
         proc = start_monitor(broker.port)
         result, flight = fly_with(m, tmp_path, c)
