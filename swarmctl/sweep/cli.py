@@ -145,36 +145,30 @@ def _misused(args: argparse.Namespace) -> str | None:
     return None
 
 
-def _sweep(args: argparse.Namespace) -> int:
-    from swarmctl.sweep import run
-    from swarmctl.sweep.results import rows, write_tables
-    from swarmctl.view import progress_bar
-
-    args.trials = args.trials or DEFAULT_TRIALS
-    mission = load_mission(args.mission)
-    params = merge_params(args.param)
+def _seed(args: argparse.Namespace, mission) -> int:
+    """The sweep's seed (``--seed``, else the mission's); a negative one is refused."""
     seed = mission.sim.seed if args.seed is None else args.seed
     if seed < 0:
         raise MissionError(args.mission, [("sim.seed", f"a sweep needs a seed ≥ 0 (got {seed})")])
-    cells = build_grid(mission, params, seed, args.mission)
-    methods = list(args.methods or METHODS)
-    out = Path(args.out) if args.out else Path("runs") / mission.name / "sweep"
-    work = run.plan(out, cells, args.trials, methods, str(args.mission))
-    shape = " × ".join(str(len(p.values)) for p in params)
-    print(
-        f"{len(cells)} cells ({shape}: {', '.join(p.path for p in params)}), "
-        f"{len(methods)} methods, {args.trials} trials each, seed {seed}; "
-        f"{len(work.tasks)} to run, {work.skipped} already in {out}"
-    )
+    return seed
+
+
+def _run_cells(args: argparse.Namespace, work, cells: list, out: Path, summary: str):
+    """Print what is to run, then run it on Ray with a progress bar over the cells; the
+    outcome, or None when Ray is missing and there is something to run (said why)."""
+    from swarmctl.sweep import run
+    from swarmctl.view import progress_bar
+
+    print(f"{summary}; {len(work.tasks)} to run, {work.skipped} already in {out}")
     if work.tasks:
         try:
             run.import_ray()
         except run.RayMissing as exc:
             print(f"swarmctl sweep: {exc}", file=sys.stderr)
-            return EXIT_BAD_INPUT
+            return None
     with progress_bar(8, args.quiet) as bar:
         task = bar.add_task("cells", total=len(cells), completed=len(cells) - len(work.tasks))
-        outcome = run.execute(
+        return run.execute(
             work,
             out,
             args.address,
@@ -182,17 +176,50 @@ def _sweep(args: argparse.Namespace) -> int:
             on_done=lambda cell, data: bar.advance(task),
             num_cpus=args.task_cpus or 1,
         )
-    table = rows(cells, outcome.stored, methods)
-    header = {
+
+
+def _header(args: argparse.Namespace, params, cells: list, outcome, **fields) -> dict:
+    """The results' header: what was run, by which command, and how much was submitted."""
+    return {
         "mission": str(args.mission),
         "command": " ".join(["swarmctl", *sys.argv[1:]]) if sys.argv else "",
-        "seed": seed,
-        "trials": args.trials,
-        "methods": methods,
+        **fields,
         "params": {p.path: list(p.values) for p in params},
         "cells": len(cells),
         "submitted": outcome.submitted,
     }
+
+
+def _grid_text(cells: list, params) -> str:
+    shape = " × ".join(str(len(p.values)) for p in params)
+    return f"{len(cells)} cells ({shape}: {', '.join(p.path for p in params)})"
+
+
+def _finish(outcome, written: list) -> int:
+    print("wrote " + ", ".join(str(p) for p in written))
+    for message in outcome.failed.values():
+        print(f"swarmctl sweep: cell failed: {message}", file=sys.stderr)
+    return EXIT_FAILED if outcome.failed else 0
+
+
+def _sweep(args: argparse.Namespace) -> int:
+    from swarmctl.sweep import run
+    from swarmctl.sweep.results import rows, write_tables
+
+    args.trials = args.trials or DEFAULT_TRIALS
+    mission = load_mission(args.mission)
+    params = merge_params(args.param)
+    seed = _seed(args, mission)
+    cells = build_grid(mission, params, seed, args.mission)
+    methods = list(args.methods or METHODS)
+    out = Path(args.out) if args.out else Path("runs") / mission.name / "sweep"
+    work = run.plan(out, cells, args.trials, methods, str(args.mission))
+    summary = f"{_grid_text(cells, params)}, {len(methods)} methods, {args.trials} trials each, seed {seed}"
+    outcome = _run_cells(args, work, cells, out, summary)
+    if outcome is None:
+        return EXIT_BAD_INPUT
+    table = rows(cells, outcome.stored, methods)
+    header = _header(args, params, cells, outcome, seed=seed, trials=args.trials, methods=methods)
     out.mkdir(parents=True, exist_ok=True)
     written = write_tables(out, table, header)
     _print_table(table, params)
@@ -203,10 +230,7 @@ def _sweep(args: argparse.Namespace) -> int:
             written += plot_sweep(table, params, methods, out, mission.name)
         except ImportError as exc:  # matplotlib is an optional extra
             print(f"plots skipped: {exc} (pip install 'swarmctl[plots]')", file=sys.stderr)
-    print("wrote " + ", ".join(str(p) for p in written))
-    for message in outcome.failed.values():
-        print(f"swarmctl sweep: cell failed: {message}", file=sys.stderr)
-    return EXIT_FAILED if outcome.failed else 0
+    return _finish(outcome, written)
 
 
 def _fmt(value: float | None, digits: int) -> str:
@@ -250,13 +274,10 @@ def _sweep_flights(args: argparse.Namespace) -> int:
     from swarmctl.sweep import run
     from swarmctl.sweep.cells import FLIGHT
     from swarmctl.sweep.results import cells_dir, each_flight, flight_rows, write_csv, write_tables
-    from swarmctl.view import progress_bar
 
     mission, speedup = _flight_base(args)
     params = merge_params(args.param)
-    seed = mission.sim.seed if args.seed is None else args.seed
-    if seed < 0:
-        raise MissionError(args.mission, [("sim.seed", f"a sweep needs a seed ≥ 0 (got {seed})")])
+    seed = _seed(args, mission)
     cells = build_grid(
         mission, params, seed, args.mission, lambda m: prepare_flight(m, Path(args.mission))
     )
@@ -272,48 +293,21 @@ def _sweep_flights(args: argparse.Namespace) -> int:
         kind="flight",
         options=lambda cell: {"out": str(logs / cell.id)},
     )
-    shape = " × ".join(str(len(p.values)) for p in params)
-    print(
-        f"{len(cells)} cells ({shape}: {', '.join(p.path for p in params)}), "
-        f"{flights} flights each at speedup {speedup:g}, seed {seed}; "
-        f"{len(work.tasks)} to run, {work.skipped} already in {out}"
+    summary = (
+        f"{_grid_text(cells, params)}, {flights} flights each at speedup {speedup:g}, seed {seed}"
     )
-    if work.tasks:
-        try:
-            run.import_ray()
-        except run.RayMissing as exc:
-            print(f"swarmctl sweep: {exc}", file=sys.stderr)
-            return EXIT_BAD_INPUT
-    with progress_bar(8, args.quiet) as bar:
-        task = bar.add_task("cells", total=len(cells), completed=len(cells) - len(work.tasks))
-        outcome = run.execute(
-            work,
-            out,
-            args.address,
-            args.cpus,
-            on_done=lambda cell, data: bar.advance(task),
-            num_cpus=args.task_cpus or 1,
-        )
+    outcome = _run_cells(args, work, cells, out, summary)
+    if outcome is None:
+        return EXIT_BAD_INPUT
     table = flight_rows(cells, outcome.stored)
-    header = {
-        "mission": str(args.mission),
-        "command": " ".join(["swarmctl", *sys.argv[1:]]) if sys.argv else "",
-        "kind": "flight",
-        "seed": seed,
-        "flights": flights,
-        "speedup": speedup,
-        "params": {p.path: list(p.values) for p in params},
-        "cells": len(cells),
-        "submitted": outcome.submitted,
-    }
+    header = _header(
+        args, params, cells, outcome, kind="flight", seed=seed, flights=flights, speedup=speedup
+    )
     out.mkdir(parents=True, exist_ok=True)
     written = write_tables(out, table, header)
     written.append(write_csv(out / "flights.csv", each_flight(cells, outcome.stored)))
     _print_flight_table(table, params)
-    print("wrote " + ", ".join(str(p) for p in written))
-    for message in outcome.failed.values():
-        print(f"swarmctl sweep: cell failed: {message}", file=sys.stderr)
-    return EXIT_FAILED if outcome.failed else 0
+    return _finish(outcome, written)
 
 
 def _print_flight_table(table: list[dict], params) -> None:
