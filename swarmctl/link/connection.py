@@ -331,13 +331,8 @@ class Connection(asyncio.DatagramProtocol):
         if cls is None or not fastpath.crc_ok(frame, cls.crc_extra):
             self.counters.garbage += 1
             return
-        if self.signing_key is not None:
-            why = codec.verify(frame, self.signing_key, self.signing_state)
-            if why is not None:
-                c = self.counters
-                c.rejected_signature += 1
-                setattr(c, why.value, getattr(c, why.value) + 1)
-                return
+        if self.signing_key is not None and not self._signature_ok(frame):
+            return
         self._tap(frame)
 
     def _decode(self, frame: bytes) -> mavlink.MAVLink_message | object | None:
@@ -374,11 +369,18 @@ class Connection(asyncio.DatagramProtocol):
             ch.deliver_position(fastpath.unpack_position(frame), frame)
 
     def _accept(self, frame: bytes, m: mavlink.MAVLink_message) -> bool:
-        """Whether a frame's signature and timestamp are good; counts the refused."""
+        """Whether a frame's signature and timestamp are good (the message then marked
+        signed, as pymavlink does); counts the refused."""
+        if not self._signature_ok(frame):
+            return False
+        if m is not POSITION:
+            codec.mark_signed(m, frame)
+        return True
+
+    def _signature_ok(self, frame: bytes) -> bool:
+        """:func:`codec.verify` with this link's key and replay state; a refusal counted."""
         why = codec.verify(frame, self.signing_key, self.signing_state)
         if why is None:
-            if m is not POSITION:
-                codec.mark_signed(m, frame)
             return True
         c = self.counters
         c.rejected_signature += 1
@@ -469,8 +471,8 @@ class Connection(asyncio.DatagramProtocol):
             )
 
     def _route(self, m: mavlink.MAVLink_message, addr: Address) -> None:
-        if _is_own(m):
-            return  # our own echo
+        """A checked message (never our own echo: both receive paths drop it first) to its
+        vehicle's channel; a first autopilot HEARTBEAT makes the channel."""
         sysid = m.get_srcSystem()
         ch = self.channels.get(sysid)
         if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == M.MAV_COMP_ID_AUTOPILOT1:
