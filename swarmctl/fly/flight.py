@@ -782,21 +782,22 @@ class Flight:
             self.plan.setup, self.mission.flight.hold_at_end, max(fs.min_separation, 1.0)
         )
         self.supervisor.start_control(self.control)
+        st, c = self.status, self.control
+        st.geofence = geofence_of(self.plan.geofence)
+        st.obstacles = obstacles_of(list(c.sc.obstacles), 0.0, self.plan.dim)
         self._map_status(0.0)
         self.recorder.on_rebuild = self._map_status
         self.t0 = self.clock.now()
         self.emit("control", f"{self.vehicles[0].dialect.velocity_mode}: formation control starts")
 
     def _map_status(self, t: float) -> None:
-        """The plan view's map in the status at mission time ``t`` (with every rebuild of
-        the status): the waypoints still ahead, the obstacles where they are (rebuilt
-        only if one moves), the fence."""
+        """The changing part of the plan view's map at mission time ``t``, with every
+        rebuild of the status: the waypoints still ahead, and moving obstacles where they
+        are (the fence and fixed obstacles are set once, as control starts)."""
         st, c = self.status, self.control
         tau = 0.0 if c.released_at is None else max(t - c.released_at, 0.0)
         st.route = route_of(c.leader.trajectory, tau)
-        if t == 0.0:
-            st.geofence = geofence_of(self.plan.geofence)
-        if t == 0.0 or any(o.velocity is not None for o in c.sc.obstacles):
+        if any(o.velocity is not None for o in c.sc.obstacles):
             st.obstacles = obstacles_of(list(c.sc.obstacles), t, self.plan.dim)
 
     # --- the control loop ---------------------------------------------------------------

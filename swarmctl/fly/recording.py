@@ -8,7 +8,7 @@ log is flushed with it, so a crash loses at most the last tick.
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -45,7 +45,7 @@ class FlightRecorder:
         self._interfaces_at = 0.0
         #: ``on_rebuild(t)`` after each rebuild of the status in the control loop (the
         #: flight refreshes the map's moving obstacles there).
-        self.on_rebuild: Any = None
+        self.on_rebuild: Callable[[float], None] | None = None
         self._pending: list[Event] = []
         #: (wall time, position messages received per vehicle) at the last count.
         self._counts_at: tuple[float, list[int]] | None = None
