@@ -121,6 +121,7 @@ async def _fly_step(flavour: str) -> tuple[cal.Recording, Dynamics]:
         try:
             await h.sleep(1.0)
             if flavour == "px4":
+                h.send(velocity_ned(*current)())  # fresh, as test_sitl_px4.start_offboard
                 ack = await h.set_mode(6)
                 assert ack.result == M.MAV_RESULT_ACCEPTED
             await h.sleep(4.0)

@@ -56,9 +56,18 @@ async def takeoff(h: Harness, alt: float = 3.0) -> None:
 
 
 async def start_offboard(h: Harness, make) -> asyncio.Task:
-    """Stream setpoints at 10 Hz (simulated), then switch to OFFBOARD."""
+    """Stream setpoints at 10 Hz (simulated), then switch to OFFBOARD.
+
+    One more setpoint goes just before the mode command, as MAVSDK's ``offboard.start()``
+    sends one: the two datagrams are read in one turn. The stream alone is paced in
+    simulated time by a task that shares the loop with the stand-in; after a stall of
+    the process the stand-in catches up in one burst of steps (up to 20 ms of wall
+    clock, seconds of simulated time at speedup 10), and the newest streamed setpoint
+    can then be older than the 0.5 s PX4's OFFBOARD check asks for.
+    """
     task = h.stream(make, 10.0)
     await h.sleep(1.0)
+    h.send(make())
     ack = await h.set_mode(6)
     assert ack.result == ACCEPTED
     return task
@@ -255,6 +264,7 @@ def test_offboard_refused_without_fresh_setpoints_accepted_with_a_stream() -> No
             assert hb.custom_mode == LOITER
             task = h.stream(velocity_ned(0, 0, 0), 10.0)
             await h.sleep(1.0)
+            h.send(velocity_ned(0, 0, 0)())  # as in start_offboard
             assert (await h.set_mode(6)).result == ACCEPTED
             await h.heartbeat(lambda m: m.custom_mode == OFFBOARD)
             task.cancel()
