@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import os
+import time
 
 import numpy as np
 import pytest
@@ -159,8 +160,15 @@ def test_commands_time_out_clearly_when_the_vehicle_stops_answering() -> None:
         ):
             (ch,) = await link.vehicles(1)
             sitl.vehicles[0].faults.failure = "silent"
-            with pytest.raises(CommandTimeout, match="no COMMAND_ACK from vehicle 1 after 4 tries"):
-                await Vehicle(ch).arm()
+            v = Vehicle(ch)
+            v.streamer.rate = SPEEDUP  # vehicle seconds per wall second, as a flight sets it
+            start = time.monotonic()
+            with pytest.raises(
+                CommandTimeout, match="no COMMAND_ACK from vehicle 1 after 12 tries"
+            ):
+                await v.arm()
+            # 12 tries of 0.5 s of vehicle time each: 6 s of the vehicle's clock, not the wall's.
+            assert time.monotonic() - start < 12 * max(0.5 / SPEEDUP, 0.05) + 1.0
 
     asyncio.run(main())
 

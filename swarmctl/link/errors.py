@@ -36,6 +36,10 @@ class ModeTimeout(LinkError):
     """A mode change was accepted but the HEARTBEAT never showed the mode."""
 
 
+class TakeoffFailed(LinkError, TimeoutError):
+    """A take-off that did not reach its altitude (a TimeoutError, as it always was)."""
+
+
 class UnknownAutopilot(LinkError):
     """The HEARTBEAT names an autopilot we have no dialect for."""
 

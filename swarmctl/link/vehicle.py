@@ -1,14 +1,16 @@
 """One vehicle as the bridge commands it: async verbs that wait until they took effect.
 
-Every command waits for its COMMAND_ACK (retried, as MAVSDK does: 4 tries, 0.5 s apart)
-and every mode change for the HEARTBEAT to show the mode, so a verb that returns has
-happened on the vehicle.
+Every command waits for its COMMAND_ACK (re-sent after 0.5 s of vehicle time, as
+MAVSDK does, but up to COMMAND_TRIES times: a lossy radio is the normal case) and every
+mode change for the HEARTBEAT to show the mode, so a verb that returns has happened on
+the vehicle.
 """
 
 from __future__ import annotations
 
 import asyncio
 import math
+import statistics
 import time
 from collections import deque
 
@@ -16,7 +18,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from swarmctl.link.channel import Channel
 from swarmctl.link.dialects import Dialect, dialect_for
-from swarmctl.link.errors import CommandRejected, CommandTimeout, ModeTimeout
+from swarmctl.link.errors import CommandRejected, CommandTimeout, ModeTimeout, TakeoffFailed
 from swarmctl.link.streamer import SetpointStreamer
 from swarmctl.link.telemetry import Telemetry
 
@@ -27,6 +29,29 @@ FORCE = 21196
 #: Gaps between two setpoints longer than this (wall s), and than three stream periods,
 #: are remembered (see stream_gap).
 GAP_NOTED = 0.05
+#: Vehicle seconds a command waits for its ACK before it is sent again (MAVSDK's 0.5 s).
+#: In vehicle time: under a SITL speedup the vehicle's own timers run as fast as its
+#: clock (PX4 disarms 10 s after an arm that no take-off followed), and the retries
+#: must keep pace with them, as they would on a real vehicle.
+COMMAND_TIMEOUT = 0.5
+#: ... but never shorter on the wall than this (the event loop's own jitter).
+MIN_COMMAND_WAIT = 0.05
+#: Tries before CommandTimeout. A link that loses 20 % of the frames each way loses a
+#: try (command or ACK) with p = 1 - 0.8² = 0.36: MAVSDK's 4 tries then fail with
+#: p = 1.7 %, which is one flight in three of four vehicles (~20 commands that must
+#: pass); 12 fail with p = 5e-6. A vehicle that answers nothing is known from the
+#: first command in 6 s of vehicle time.
+COMMAND_TRIES = 12
+#: A try waits at least this many times the median of the recent ACK round trips, so a
+#: slow link (300 ms each way) is not sent every command twice.
+RTT_FACTOR = 1.5
+#: Take-offs tried when the autopilot disarms on the ground before it climbs: PX4
+#: (COM_DISARM_PRFLT, 10 s) and ArduCopter (DISARM_DELAY) disarm an arm that no take-off
+#: followed soon enough, as when a lossy link ate the take-off command a few times.
+TAKEOFF_TRIES = 3
+#: Tries of the velocity mode (PX4 OFFBOARD) while the autopilot answers "not yet",
+#: COMMAND_TIMEOUT vehicle seconds apart.
+VELOCITY_MODE_TRIES = 5
 
 
 class Vehicle:
@@ -63,6 +88,8 @@ class Vehicle:
         self.setpoint_sent_at = 0.0
         #: (wall time a gap ended, its length in wall s) for recent long gaps.
         self._gaps: deque[tuple[float, float]] = deque(maxlen=32)
+        #: Wall seconds from a command's first try to its ACK, for the recent commands.
+        self._rtts: deque[float] = deque(maxlen=9)
 
     @property
     def sysid(self) -> int:
@@ -98,23 +125,43 @@ class Vehicle:
         self,
         cmd: int,
         *params: float,
-        retries: int = 4,
-        timeout: float = 0.5,
+        retries: int = COMMAND_TRIES,
+        timeout: float = COMMAND_TIMEOUT,
         what: str = "command",
     ) -> mavlink.MAVLink_message:
+        """Send ``cmd`` until its COMMAND_ACK arrives; raise unless it is ACCEPTED.
+
+        ``timeout`` is vehicle seconds per try (see :data:`COMMAND_TIMEOUT`). The ACK of
+        any earlier try ends the wait too: on a link slower than a try, the second
+        try's wait gets the first one's answer.
+        """
         p = [*params, *[0.0] * (7 - len(params))]
+        loop = asyncio.get_running_loop()
+        first = loop.time()
         for attempt in range(retries):
             self.ch.send(M.MAVLink_command_long_message(self.sysid, 1, cmd, attempt, *p))
             try:
-                ack = await self.ch.wait_for("COMMAND_ACK", lambda m: m.command == cmd, timeout)
+                ack = await self.ch.wait_for(
+                    "COMMAND_ACK", lambda m: m.command == cmd, self.ack_wait(timeout)
+                )
             except TimeoutError:
                 continue
             if ack.result == M.MAV_RESULT_IN_PROGRESS:
                 continue
+            self._rtts.append(loop.time() - first)
             if ack.result != M.MAV_RESULT_ACCEPTED:
                 raise CommandRejected(cmd, ack.result, what)
             return ack
         raise CommandTimeout(f"{what}: no COMMAND_ACK from vehicle {self.id} after {retries} tries")
+
+    def ack_wait(self, timeout: float = COMMAND_TIMEOUT) -> float:
+        """Wall seconds one try waits: ``timeout`` vehicle seconds at the vehicles' clock
+        rate (the streamer's), at least :data:`MIN_COMMAND_WAIT`, and at least
+        :data:`RTT_FACTOR` times the median round trip of the recent commands."""
+        wait = max(MIN_COMMAND_WAIT, timeout / self.streamer.rate)
+        if self._rtts:
+            wait = max(wait, RTT_FACTOR * statistics.median(self._rtts))
+        return wait
 
     async def request_streams(
         self, position_rate: float | None = None, extra: dict[int, float] | None = None
@@ -142,6 +189,11 @@ class Vehicle:
                 # Turning off a stream the autopilot does not have (or will not change)
                 # costs nothing; a stream the bridge needs must be granted.
                 if rate > 0:
+                    raise
+            except CommandTimeout:
+                # Nor is a stream left on worth a flight, if the vehicle answers others
+                # (a lossy link); one that answers nothing is known here.
+                if rate > 0 or not self._rtts:
                     raise
 
     async def set_mode(self, name: str, timeout: float = 5.0) -> None:
@@ -184,22 +236,37 @@ class Vehicle:
         )
 
     async def takeoff(self, altitude: float, timeout: float = 30.0) -> None:
-        """Arm if needed and climb to ``altitude`` metres above home; returns once there."""
+        """Arm if needed and climb to ``altitude`` metres above home; returns once there.
+
+        A vehicle that disarms on the ground meanwhile is armed and sent the take-off
+        again, up to :data:`TAKEOFF_TRIES` times; ``timeout`` (wall s) is per try.
+        """
         if self.dialect.takeoff_in_velocity_mode and self.mode != self.dialect.velocity_mode:
             await self.set_mode(self.dialect.velocity_mode)
-        if not self.armed:
-            await self.arm()
         home = self.telemetry.home
         home_amsl = None if home is None else home[2]
-        await self.command(
-            M.MAV_CMD_NAV_TAKEOFF,
-            *self.dialect.takeoff_params(altitude, home_amsl),
-            what="take-off",
-        )
-        await self._until(
-            lambda: (self.relative_altitude or 0.0) >= 0.9 * altitude,
-            timeout,
-            TimeoutError(f"vehicle {self.id} did not reach {altitude} m"),
+
+        def there() -> bool:
+            return (self.relative_altitude or 0.0) >= 0.9 * altitude
+
+        for _ in range(TAKEOFF_TRIES):
+            if not self.armed:
+                await self.arm()
+            await self.command(
+                M.MAV_CMD_NAV_TAKEOFF,
+                *self.dialect.takeoff_params(altitude, home_amsl),
+                what="take-off",
+            )
+            await self._until(
+                lambda: there() or not self.armed,
+                timeout,
+                TakeoffFailed(f"vehicle {self.id} did not reach {altitude} m"),
+            )
+            if there():
+                return
+        raise TakeoffFailed(
+            f"vehicle {self.id} disarmed on the ground {TAKEOFF_TRIES} times before it "
+            f"reached {altitude} m"
         )
 
     @property
@@ -264,7 +331,18 @@ class Vehicle:
         self.streamer.add(self)
         if self.dialect.stream_before_velocity_mode:
             await asyncio.sleep(3 * self.streamer.period / self.streamer.rate)
-        await self.set_mode(self.dialect.velocity_mode)
+        for attempt in range(VELOCITY_MODE_TRIES):
+            try:
+                await self.set_mode(self.dialect.velocity_mode)
+                return
+            except CommandRejected as exc:
+                # "Not yet": the first setpoints were lost on the way (PX4 wants one
+                # fresher than its timeout), and the stream goes on meanwhile.
+                if exc.result != M.MAV_RESULT_TEMPORARILY_REJECTED:
+                    raise
+                if attempt == VELOCITY_MODE_TRIES - 1:
+                    raise
+            await asyncio.sleep(COMMAND_TIMEOUT / self.streamer.rate)
 
     async def stop_velocity_control(self) -> None:
         self.streamer.remove(self)
