@@ -171,7 +171,7 @@ class Bench:
             ned=self.ned.copy(),
             has_fix=np.ones(n, dtype=bool),
             position_age=rng.uniform(0.0, period, n),
-            heartbeat_age=rng.uniform(0.0, 0.5, n),
+            heard_age=rng.uniform(0.0, 0.5, n),
             armed=np.ones(n, dtype=bool),
             in_velocity_mode=np.array([m == Px4.velocity_mode for m in mode]),
             mode=mode,

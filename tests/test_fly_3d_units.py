@@ -236,7 +236,7 @@ def snap(t: float = 1.0, ned: np.ndarray = NED, velocity=None) -> Snapshot:
         ned=ned.copy(),
         has_fix=np.ones(N, dtype=bool),
         position_age=np.full(N, 0.1),
-        heartbeat_age=np.full(N, 0.1),
+        heard_age=np.full(N, 0.1),
         armed=np.ones(N, dtype=bool),
         in_velocity_mode=np.ones(N, dtype=bool),
         mode=("OFFBOARD",) * N,

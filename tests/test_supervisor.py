@@ -96,7 +96,7 @@ def snap(t: float = 1.0, **changes) -> Snapshot:
         ned=SQUARE.copy(),
         has_fix=np.ones(N, dtype=bool),
         position_age=np.full(N, 0.1),
-        heartbeat_age=np.full(N, 0.3),
+        heard_age=np.full(N, 0.3),
         armed=np.ones(N, dtype=bool),
         in_velocity_mode=np.ones(N, dtype=bool),
         mode=("OFFBOARD",) * N,
@@ -144,7 +144,9 @@ def test_the_controller_gets_each_commanded_position_s_age():
 def test_bug1_a_stall_then_every_vehicle_in_hold_is_our_own_failsafe():
     s = controlling()
     # The stalled tick itself: late, nothing judged, every vehicle told to stop.
-    late = s.decide(snap(since_last_tick=4.0, heartbeat_age=np.full(N, 9.0)))
+    late = s.decide(
+        snap(since_last_tick=4.0, heard_age=np.full(N, 9.0), position_age=np.full(N, 9.0))
+    )
     assert late.late and late.outcome is None and s.late_ticks == 1
     np.testing.assert_allclose(late.velocity, 0.0)
     assert list(late.targets) == [0, 1, 2, 3] and not late.notices
@@ -237,13 +239,22 @@ def test_a_disarmed_vehicle_has_left_control():
 )
 def test_a_silent_vehicle_is_lost_per_the_link_loss_policy(policy_name, outcome):
     s = controlling(policy(on_link_loss=policy_name))
-    d = s.decide(snap(heartbeat_age={1: 3.5}, position_age={1: 3.5}))
+    d = s.decide(snap(heard_age={1: 3.5}, position_age={1: 3.5}))
     assert d.outcome == outcome and d.retired == [1]
     (n,) = d.notices
-    assert n.kind == "vehicle-lost" and n.level == "error" and "no heartbeat" in n.message
+    assert n.kind == "vehicle-lost" and n.level == "error" and "nothing heard" in n.message
     assert s.states[1] == VehicleState.LOST and 1 not in s.commanded
     if outcome is None:
         assert list(d.targets) == [0, 2, 3]
+
+
+def test_heartbeats_alone_keep_no_vehicle_flown():
+    # HEARTBEATs arriving, positions not: lost once the position is link_timeout old.
+    s = controlling()
+    d = s.decide(snap(heard_age={1: 0.3}, position_age={1: 3.5}))
+    (n,) = d.notices
+    assert n.kind == "vehicle-lost" and "no position for 3 s" in n.message
+    assert s.states[1] == VehicleState.LOST
 
 
 def test_a_lost_vehicle_heard_again_is_back_and_not_reused_but_landed_at_the_end():
@@ -257,7 +268,9 @@ def test_a_lost_vehicle_heard_again_is_back_and_not_reused_but_landed_at_the_end
 
 def test_a_late_tick_judges_no_link():
     s = controlling()
-    d = s.decide(snap(since_last_tick=1.0, heartbeat_age=np.full(N, 10.0)))
+    d = s.decide(
+        snap(since_last_tick=1.0, heard_age=np.full(N, 10.0), position_age=np.full(N, 10.0))
+    )
     assert d.late and not d.retired and s.commanded == [0, 1, 2, 3]
     # Under a speedup, "late" is in wall seconds scaled to the control rate.
     assert s.policy.late_after(10.0) == pytest.approx(0.25)
@@ -398,7 +411,7 @@ def test_end_a_vehicle_never_armed_is_not_counted_and_all_down_is_landed():
 
 def test_end_a_lost_vehicle_heard_again_becomes_ours_to_land():
     s = controlling()
-    s.decide(snap(heartbeat_age={2: 4.0}))
+    s.decide(snap(heard_age={2: 4.0}, position_age={2: 4.0}))
     assert s.states[2] == VehicleState.LOST
     assert 2 not in to_bring_down(s.states, np.ones(N, dtype=bool))
     back, notes = s.heard_again(snap(t=9.0))

@@ -885,7 +885,7 @@ class Flight:
             ned=ned,
             has_fix=has_fix,
             position_age=position_age,
-            heartbeat_age=(wall - rows[:, 1]) * rate,
+            heard_age=(wall - np.fmax(rows[:, 0], rows[:, 1])) * rate,
             armed=rows[:, 2].astype(bool),
             in_velocity_mode=np.array(mode, dtype=object) == self._velocity_modes,
             mode=mode,
@@ -1049,7 +1049,7 @@ class Flight:
             np.array([t.ever_armed for t in tels], dtype=bool),
             snap.armed,
             snap.relative_altitude,
-            snap.heartbeat_age,
+            snap.heard_age,
             self.mission.failsafe.link_timeout,
         )
         self._report(notices)

@@ -98,6 +98,8 @@ def fault_schedule(faults: SitlFaultsSpec, first: int = 0, count: int = 1) -> li
         "gps_noise": faults.gps_noise,
     }
     link = {k: v for k, v in link.items() if v}
+    if faults.gps_noise:
+        link["gps_noise_tau"] = faults.gps_noise_tau
     if link:
         events.append({"t": 0.0, "vehicle": "all", **link})
     cut = faults.cut

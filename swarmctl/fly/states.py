@@ -52,7 +52,7 @@ class VehicleState(StrEnum):
     LANDING = "landing"
     RETURNING = "returning"
     LANDED = "landed"
-    #: No heartbeat or position for failsafe.link_timeout.
+    #: No position (nor anything else) for failsafe.link_timeout.
     LOST = "lost"
     #: Lost, heard again, not re-used (landed with the others at the end).
     BACK = "back"

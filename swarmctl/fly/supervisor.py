@@ -13,7 +13,7 @@ What it judges, in order:
 1. **a late tick**: our own loop stalled (a blocked event loop, a GC pause, a suspended
    process): what arrived meanwhile may not be read yet, so no link is judged; every
    commanded vehicle gets a zero velocity;
-2. **links**: a vehicle silent for ``failsafe.link_timeout`` is lost (policy
+2. **links**: a vehicle whose position is silent for ``failsafe.link_timeout`` is lost (policy
    ``on_link_loss``); a lost vehicle heard again is "back" and not re-used;
 3. **leaving the velocity mode**: a vehicle whose setpoint stream had a gap as long as
    its autopilot's setpoint timeout (or several vehicles leaving together) left because
@@ -83,7 +83,8 @@ class Snapshot:
     ned: np.ndarray  # (n, 3) north, east, down in the shared frame; NaN without a fix
     has_fix: np.ndarray  # (n,) bool
     position_age: np.ndarray  # (n,)
-    heartbeat_age: np.ndarray  # (n,)
+    #: Vehicle seconds since its newest HEARTBEAT or position, whichever is newer.
+    heard_age: np.ndarray  # (n,)
     armed: np.ndarray  # (n,) bool
     in_velocity_mode: np.ndarray  # (n,) bool
     mode: tuple[str, ...]
@@ -450,7 +451,7 @@ class Supervisor:
         return (
             ~commanded
             & (s.position_age < fs.link_timeout)
-            & (s.heartbeat_age < fs.link_timeout)
+            & (s.heard_age < fs.link_timeout)
             & flying
         )
 
@@ -468,7 +469,7 @@ class Supervisor:
             return back
         lost = [k for k, st in enumerate(self.states[: s.n]) if st == VehicleState.LOST]
         fresh = (np.asarray(s.position_age) < fs.stale_after) & (
-            np.asarray(s.heartbeat_age) < min(fs.link_timeout, 2.0)
+            np.asarray(s.heard_age) < min(fs.link_timeout, 2.0)
         )
         for k in lost:
             if fresh[k]:
@@ -485,17 +486,19 @@ class Supervisor:
     def _judge_links(self, s: Snapshot, d: Decision) -> Outcome | None:
         p, fs = self.policy, self.policy.failsafe
         self._back(s, d)
-        silent = (np.asarray(s.heartbeat_age) > fs.link_timeout) | (
-            np.asarray(s.position_age) > fs.link_timeout
-        )
+        # Lost: no position for the link timeout (nothing heard at all, or only its
+        # HEARTBEATs: a vehicle whose position does not arrive cannot be flown). Its
+        # HEARTBEAT alone is no sign of life or death: at 1 Hz, a link that loses 20 %
+        # of the frames loses three in a row every 20 s of four vehicles' flight.
+        silent = np.asarray(s.position_age) > fs.link_timeout
         # Judged on the snapshot, each silent vehicle in commanded order (as it is met).
         lost = [k for k in self.commanded if silent[k]] if silent.any() else []
         for k in lost:
-            what = "heartbeat" if s.heartbeat_age[k] > fs.link_timeout else "position"
+            what = "nothing heard" if s.heard_age[k] > fs.link_timeout else "no position"
             self._retire(k, s, d, VehicleState.LOST)
             d.notice(
                 "vehicle-lost",
-                f"vehicle {p.sysids[k]}: no {what} for {fs.link_timeout:g} s "
+                f"vehicle {p.sysids[k]}: {what} for {fs.link_timeout:g} s "
                 f"(policy: {fs.on_link_loss})",
                 "error",
                 sysid=p.sysids[k],
@@ -841,7 +844,7 @@ def end_report(
     ever_armed: np.ndarray,
     armed: np.ndarray,
     relative_altitude: np.ndarray,
-    heartbeat_age: np.ndarray,
+    heard_age: np.ndarray,
     link_timeout: float,
 ) -> tuple[bool, list[VehicleEnd], list[Notice]]:
     """Whether every vehicle armed during the flight is down and disarmed, each one's
@@ -856,7 +859,7 @@ def end_report(
         st = states[k]
         if not (ever_armed[k] or st in OURS):
             continue
-        heard = bool(heartbeat_age[k] < link_timeout)
+        heard = bool(heard_age[k] < link_timeout)
         alt = None if np.isnan(relative_altitude[k]) else float(relative_altitude[k])
         is_armed = bool(armed[k])
         if heard and not is_armed:
@@ -864,7 +867,7 @@ def end_report(
             continue
         if not heard:
             where = "unknown"
-            what = f"vehicle {sid} ({st}) not heard for {heartbeat_age[k]:.1f} s: state unknown"
+            what = f"vehicle {sid} ({st}) not heard for {heard_age[k]:.1f} s: state unknown"
         elif alt is not None and alt > AIRBORNE_ABOVE:
             where = "in the air"
             what = f"vehicle {sid} ({st}) is armed and in the air at {alt:.1f} m"
