@@ -25,6 +25,8 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, fields
 from typing import Any
 
+import numpy as np
+
 #: Values of :attr:`Faults.failure`.
 FAILURES = ("", "silent", "falls")
 
@@ -53,8 +55,12 @@ class Faults:
     #: (SET_POSITION_TARGET_*) the vehicle receives, i.e. after its offboard control
     #: starts, which no fixed time can say: they join ``cuts`` then (:meth:`on_target`).
     cuts_after_target: list[tuple[float, float]] = field(default_factory=list)
-    #: Standard deviation (m) of white noise on each GPS axis (north, east, down).
+    #: Standard deviation (m) of the GPS position error on each axis (north, east, down).
     gps_noise: float = 0.0
+    #: Its correlation time (s): the error is a first-order Gauss–Markov process
+    #: (:func:`gauss_markov`), as a receiver's is, which wanders over about a minute
+    #: rather than jumping from fix to fix; 0: white noise, a new draw every message.
+    gps_noise_tau: float = 60.0
     #: No fix: GLOBAL_POSITION_INT all zeros, GPS health bit clear, arming refused.
     gps_lost: bool = False
     #: "" (healthy), "silent" (stops sending and listening) or "falls" (motors stop).
@@ -165,12 +171,48 @@ class Faults:
 
 
 _RATES = {"loss", "duplicate", "reorder"}
-_NON_NEGATIVE = {"latency", "jitter", "reorder_delay", "gps_noise"}
+_NON_NEGATIVE = {"latency", "jitter", "reorder_delay", "gps_noise", "gps_noise_tau"}
 _WINDOWS = {"cuts", "cuts_after_target"}
 _SETTABLE = {f.name for f in fields(Faults)} - {"schedule"}
 _HEALTHY: dict[str, Any] = {
     f.name: ([] if f.name in _WINDOWS else f.default) for f in fields(Faults) if f.name in _SETTABLE
 }
+
+
+def gauss_markov(
+    error: np.ndarray, dt: float, sigma: np.ndarray, tau: np.ndarray, w: np.ndarray
+) -> np.ndarray:
+    """The error ``dt`` seconds on: ``e' = a e + sigma sqrt(1 - a²) w`` with
+    ``a = exp(-dt / tau)`` (an Ornstein–Uhlenbeck process sampled exactly), whose
+    stationary standard deviation is ``sigma`` and whose autocorrelation at lag ``s`` is
+    ``exp(-s / tau)``. Rows (vehicles) with ``tau`` 0 are white: ``sigma w``.
+
+    Why not white noise: the position an autopilot reports is its estimator's, which
+    smooths the receiver's jitter away but keeps its slow wander (single-frequency
+    receivers: an autocorrelation that bends at about a minute). White noise of the
+    same size would shake every position by metres between two messages, which no
+    flight controller reports.
+    """
+    tau = np.asarray(tau, float)[:, None]
+    sigma = np.asarray(sigma, float)[:, None]
+    with np.errstate(divide="ignore"):
+        a = np.where(tau > 0, np.exp(-dt / np.where(tau > 0, tau, 1.0)), 0.0)
+    return a * error + sigma * np.sqrt(1.0 - a * a) * w
+
+
+#: Time constant (s) of the autopilot's estimator on the GPS error: the reported
+#: position follows a jump of its GPS fix over about this long (EKF2 and ArduPilot's EKF3
+#: fuse GPS against the IMU; the receiver's error reaches the telemetry smoothed). An
+#: assumption, not measured: the recordings in shared/real-firmware have a simulated GPS
+#: without error.
+ESTIMATOR_LAG = 2.0
+
+
+def estimator_smoothing(reported: np.ndarray, error: np.ndarray, dt: float) -> np.ndarray:
+    """The reported error ``dt`` seconds on, as a first-order lag of ``ESTIMATOR_LAG`` s
+    behind the receiver's ``error``: a Gauss–Markov path is continuous but rough (its
+    increments are white), which no estimator's output is."""
+    return reported + (error - reported) * (1.0 - math.exp(-dt / ESTIMATOR_LAG))
 
 
 def apply_schedule(vehicles: Sequence[Any], events: Iterable[Mapping[str, Any]]) -> None:

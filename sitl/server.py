@@ -26,7 +26,7 @@ from swarmctl_sitl import telemetry as tm
 from swarmctl_sitl.autopilots import ACCEPTED, AUTOPILOTS, DENIED, UNSUPPORTED, ArduCopter
 from swarmctl_sitl.boot import make_boot
 from swarmctl_sitl.config import SitlConfig
-from swarmctl_sitl.faults import apply_schedule
+from swarmctl_sitl.faults import apply_schedule, estimator_smoothing, gauss_markov
 from swarmctl_sitl.fleet import Fleet
 from swarmctl_sitl.link import Address, Link, TcpLink
 from swarmctl_sitl.vehicle import Vehicle
@@ -63,6 +63,11 @@ class Sitl:
         self.fleet = Fleet(config.count, config.dynamics)
         rng = np.random.default_rng(config.seed)
         self.rng = random.Random(config.seed)
+        #: The GPS position errors (see _gps_noise) and the simulated time they are of.
+        self._gps_rng = np.random.default_rng([config.seed, 0x6770])
+        self._gps_error: np.ndarray | None = None  # as reported (estimator_smoothing)
+        self._gps_raw: np.ndarray | None = None  # the receiver's (gauss_markov)
+        self._gps_error_t = 0.0
         self.homes = grid_homes(config, rng)
         defaults = self._default_intervals()
         self.realistic = config.boot == "realistic"
@@ -386,14 +391,36 @@ class Sitl:
         return slow
 
     def _gps_noise(self) -> np.ndarray:
+        """Each vehicle's GPS position error (n, 3) now: ``faults.gps_noise`` as a
+        Gauss–Markov process of correlation time ``faults.gps_noise_tau``
+        (:func:`~swarmctl_sitl.faults.gauss_markov`) as the estimator reports it
+        (:func:`~swarmctl_sitl.faults.estimator_smoothing`), advanced to the simulated
+        time; the same error for every message of one instant. An RTK fix: centimetre white
+        noise instead (never more than the plain noise)."""
         sig = np.array([v.faults.gps_noise for v in self.vehicles])
         if not sig.any():
+            self._gps_error = None
             return np.zeros((self.fleet.n, 3))
         t = self.sim_time
+        if self._gps_error is None or self._gps_error_t != t:
+            w = self._gps_rng.normal(size=(self.fleet.n, 3))
+            tau = np.array([v.faults.gps_noise_tau for v in self.vehicles])
+            if self._gps_error is None:  # from the stationary distribution
+                raw = reported = sig[:, None] * w
+            else:
+                dt = t - self._gps_error_t
+                raw = gauss_markov(self._gps_raw, dt, sig, tau, w)
+                reported = estimator_smoothing(self._gps_error, raw, dt)
+            white = tau <= 0  # white noise is what it says: a new draw, unsmoothed
+            self._gps_raw = raw
+            self._gps_error = np.where(white[:, None], raw, reported)
+            self._gps_error_t = t
         rtk = [r.fresh(t) for r in self.rtk]
-        if any(rtk):  # an RTK fix: centimetre noise (never more than the plain noise)
-            sig = np.where(rtk, np.minimum(sig, rtk_rx.RTK_NOISE), sig)
-        return np.random.default_rng(self.steps).normal(size=(self.fleet.n, 3)) * sig[:, None]
+        if not any(rtk):
+            return self._gps_error
+        cm = np.random.default_rng(self.steps).normal(size=(self.fleet.n, 3))
+        cm *= np.minimum(sig, rtk_rx.RTK_NOISE)[:, None]
+        return np.where(np.array(rtk)[:, None], cm, self._gps_error)
 
     def _build(
         self, v: Vehicle, msg_id: int, t: float, lla: np.ndarray

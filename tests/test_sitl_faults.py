@@ -24,7 +24,7 @@ from udp_ports import bind_consecutive
 from waiting import sim_wait, until
 
 from swarmctl_sitl.config import SitlConfig
-from swarmctl_sitl.faults import Faults, apply_schedule, drive
+from swarmctl_sitl.faults import Faults, apply_schedule, drive, gauss_markov
 from swarmctl_sitl.fleet import GRAVITY
 from swarmctl_sitl.server import Sitl
 
@@ -315,12 +315,47 @@ def ned_of(m: mavlink.MAVLink_message, home) -> tuple[float, float, float]:
     return pymap3d.geodetic2ned(m.lat / 1e7, m.lon / 1e7, m.alt / 1000, *home)
 
 
+def test_the_gps_error_wanders_with_its_correlation_time_and_size() -> None:
+    """gauss_markov: stationary s.d. sigma, autocorrelation exp(-lag / tau); tau 0 white."""
+    rng = np.random.default_rng(5)
+    dt, steps = 0.5, 40_000  # 20 000 s: 333 correlation times of 60 s
+    sigma, tau = np.array([2.0, 0.5]), np.array([60.0, 0.0])
+    e = sigma[:, None] * rng.normal(size=(2, 3))
+    series = np.empty((steps, 2, 3))
+    for k in range(steps):
+        e = gauss_markov(e, dt, sigma, tau, rng.normal(size=(2, 3)))
+        series[k] = e
+    sd = series.std(axis=0)
+    assert np.all(np.abs(sd[0] / 2.0 - 1) < 0.15) and np.all(np.abs(sd[1] / 0.5 - 1) < 0.03)
+
+    def autocorrelation(x: np.ndarray, lag: int) -> float:
+        return float(np.corrcoef(x[:-lag], x[lag:])[0, 1])
+
+    for axis in range(3):
+        slow, white = series[:, 0, axis], series[:, 1, axis]
+        assert abs(autocorrelation(slow, 2) - math.exp(-1 / 60)) < 0.01  # 1 s apart
+        assert abs(autocorrelation(slow, 120) - math.exp(-1)) < 0.12  # 60 s apart
+        assert abs(autocorrelation(white, 1)) < 0.03
+
+
+def test_the_stand_ins_gps_error_is_one_per_instant_and_moves_slowly() -> None:
+    sitl = Sitl(SitlConfig(count=2, autopilot="px4", seed=3))
+    sitl.vehicles[0].faults.gps_noise = 2.0
+    first = sitl._gps_noise()
+    assert np.all(first[1] == 0) and np.any(first[0] != 0)
+    assert np.array_equal(sitl._gps_noise(), first)  # every message of one instant
+    sitl.sim_time += 0.1  # one position message later: ~0.1 m (white noise: ~2.8 m)
+    step = np.abs(sitl._gps_noise()[0] - first[0])
+    assert np.all(step < 0.5) and np.any(step > 0)
+
+
 @pytest.mark.integration
 def test_gps_noise_scatters_positions_around_truth() -> None:
     async def main() -> None:
         async with running(2) as (sitl, gcs):
             sigma = 2.0
             sitl.vehicles[0].faults.gps_noise = sigma
+            sitl.vehicles[0].faults.gps_noise_tau = 0.0  # white: a new draw every message
             start = [len(g.msgs) for g in gcs]
             await sim_wait(sitl, 20.0)
             for i, (g, s) in enumerate(zip(gcs, start, strict=True)):

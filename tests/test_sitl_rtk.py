@@ -103,12 +103,15 @@ def test_the_position_noise_is_centimetres_while_rtk_is_fixed() -> None:
     sitl = Sitl(SitlConfig(count=2, autopilot="px4"))
     for v in sitl.vehicles:
         v.faults.gps_noise = 2.0
+        v.faults.gps_noise_tau = 0.0  # white: independent draws to take the spread of
     sitl.rtk[0].last_good = sitl.sim_time  # vehicle 0 has fresh corrections
+    t0 = sitl.sim_time
 
     def spread() -> np.ndarray:
         draws = []
         for k in range(200):
-            sitl.steps = k  # (the noise is seeded by the step)
+            sitl.steps = k  # (the RTK noise is seeded by the step)
+            sitl.sim_time = t0 + k * 1e-3  # (the plain error is one per instant)
             draws.append(sitl._gps_noise())
         return np.array(draws).std(axis=0)  # (vehicle, axis)
 

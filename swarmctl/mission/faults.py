@@ -48,8 +48,11 @@ class SitlFaultsSpec(Section):
     #: Also as a share of the latency, ``"50%"`` (± half the latency, whatever it is):
     #: what a sweep over ``latency`` needs to keep the spread proportional.
     jitter: Annotated[float, Field(ge=0, le=MAX_LATENCY)] = 0.0
-    #: Standard deviation (m) of white noise on each GPS axis (north, east, down).
+    #: Standard deviation (m) of the GPS position error on each axis (north, east, down).
     gps_noise: Annotated[float, Field(ge=0, le=100)] = 0.0
+    #: Its correlation time (s): the error wanders as a first-order Gauss–Markov process
+    #: (a receiver's, as the autopilot's estimator reports it); 0: white noise.
+    gps_noise_tau: Annotated[float, Field(ge=0, le=3600)] = 60.0
     #: A steady wind [north, east] (m/s) that pushes every vehicle (the velocity loop
     #: does not know it: it shows up as drift the formation control has to cancel).
     wind: Annotated[list[float], Field(min_length=2, max_length=2)] = [0.0, 0.0]
