@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 from swarmctl.control.methods import METHODS
@@ -237,12 +238,24 @@ def _fmt(value: float | None, digits: int) -> str:
     return "—" if value is None else f"{value:.{digits}f}"
 
 
-def _print_table(table: list[dict], params) -> None:
+def _param_columns(table: list[dict], params, least: int) -> tuple[str, Callable[[dict], str]]:
+    """The header of the swept fields' columns and the cells of a row: each column as
+    wide as its path and its widest value (a ``cut`` mapping is wide), at least ``least``."""
     paths = [p.path for p in params]
-    head = "".join(f"{p:>16}" for p in paths)
+    widths = [max([least - 1, len(p)] + [len(str(r[p])) for r in table]) + 1 for p in paths]
+    head = "".join(f"{p:>{w}}" for p, w in zip(paths, widths, strict=True))
+
+    def cells(r: dict) -> str:
+        return "".join(f"{r[p]!s:>{w}}" for p, w in zip(paths, widths, strict=True))
+
+    return head, cells
+
+
+def _print_table(table: list[dict], params) -> None:
+    head, row_cells = _param_columns(table, params, 16)
     print(f"{head}  {'method':<14}{'success':>9}{'p50':>8}{'p95':>8}{'min sep':>9}  failure modes")
     for r in table:
-        cells = "".join(f"{r[p]!s:>16}" for p in paths)
+        cells = row_cells(r)
         modes = ", ".join(f"{k} {v}" for k, v in (r["failure_modes"] or {}).items()) or "—"
         print(
             f"{cells}  {r['method']:<14}{100 * r['success_rate']:>8.1f}%"
@@ -311,14 +324,13 @@ def _sweep_flights(args: argparse.Namespace) -> int:
 
 
 def _print_flight_table(table: list[dict], params) -> None:
-    paths = [p.path for p in params]
-    head = "".join(f"{p:>20}" for p in paths)
+    head, row_cells = _param_columns(table, params, 12)
     print(
         f"{head}{'flights':>8}{'success':>9}{'unsafe':>7}{'min sep':>9}"
         f"{'detect p50':>11}{'max':>7}  failure reasons"
     )
     for r in table:
-        cells = "".join(f"{r[p]!s:>20}" for p in paths)
+        cells = row_cells(r)
         why = ", ".join(f"{k} {v}" for k, v in (r["failure_reasons"] or {}).items()) or "—"
         print(
             f"{cells}{r['flights']:>8}{100 * r['success_rate']:>8.1f}%{r['failed_unsafe']:>7}"
