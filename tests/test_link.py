@@ -173,6 +173,38 @@ def test_commands_time_out_clearly_when_the_vehicle_stops_answering() -> None:
     asyncio.run(main())
 
 
+@pytest.mark.integration
+def test_a_take_off_after_an_auto_disarm_arms_again_and_climbs() -> None:
+    """PX4 disarms an arm that no take-off followed within COM_DISARM_PRFLT (10 s): when
+    the link eats the take-off command until then, ``takeoff`` arms again and climbs."""
+
+    async def main() -> None:
+        port = free_udp_base(1)
+        async with (
+            Connection(Endpoint.parse(f"udpin:127.0.0.1:{port}")) as link,
+            _sitl("px4", port, count=1) as sitl,
+        ):
+            (ch,) = await link.vehicles(1)
+            v = Vehicle(ch)
+            v.streamer.rate = SPEEDUP
+            await v.request_streams()
+            await v.wait_ready(10.0)
+            await v.arm()
+            sv = sitl.vehicles[0]
+            armed_at = sv.armed_at
+            # The take-off's first tries are lost until 0.3 s after the auto-disarm.
+            sv.faults.cuts = [(armed_at + 5.0, armed_at + 10.3)]
+            while sitl.sim_time < armed_at + 5.2:
+                await asyncio.sleep(0.01)
+            await v.takeoff(3.0, timeout=10.0)
+            assert v.relative_altitude >= 2.7 and v.armed and -sitl.fleet.pos[0, 2] > 2.5
+            # Armed twice (the auto-disarm's own STATUSTEXT went out during the cut).
+            texts = [text for _sev, text, _wall in ch.telemetry.texts]
+            assert texts.count("Armed by external command") == 2
+
+    asyncio.run(main())
+
+
 @pytest.mark.parametrize("text", ["udp:1.2.3.4:5", "udpin:host", "udpout:h:port", "udpin:h:70000"])
 def test_bad_endpoints_are_named(text: str) -> None:
     with pytest.raises(EndpointError, match=text.split(":")[0]):
