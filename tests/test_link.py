@@ -3,13 +3,16 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import os
 import time
+from collections.abc import AsyncIterator
 
 import numpy as np
 import pytest
 from udp_ports import free_udp_base
 
+from swarmctl.link.channel import Channel
 from swarmctl.link.connection import Connection
 from swarmctl.link.endpoint import Endpoint
 from swarmctl.link.errors import CommandTimeout, DuplicateSystemId, EndpointError
@@ -150,18 +153,26 @@ def test_signed_link_flies_and_an_unsigned_one_is_ignored() -> None:
     asyncio.run(main())
 
 
+@contextlib.asynccontextmanager
+async def _one_px4() -> AsyncIterator[tuple[Sitl, Channel, Vehicle]]:
+    """One PX4 stand-in vehicle on a link, its channel, and a Vehicle on the vehicles'
+    clock rate (vehicle seconds per wall second), as a flight sets it."""
+    port = free_udp_base(1)
+    async with (
+        Connection(Endpoint.parse(f"udpin:127.0.0.1:{port}")) as link,
+        _sitl("px4", port, count=1) as sitl,
+    ):
+        (ch,) = await link.vehicles(1)
+        v = Vehicle(ch)
+        v.streamer.rate = SPEEDUP
+        yield sitl, ch, v
+
+
 @pytest.mark.integration
 def test_commands_time_out_clearly_when_the_vehicle_stops_answering() -> None:
     async def main() -> None:
-        port = free_udp_base(1)
-        async with (
-            Connection(Endpoint.parse(f"udpin:127.0.0.1:{port}")) as link,
-            _sitl("px4", port, count=1) as sitl,
-        ):
-            (ch,) = await link.vehicles(1)
+        async with _one_px4() as (sitl, _ch, v):
             sitl.vehicles[0].faults.failure = "silent"
-            v = Vehicle(ch)
-            v.streamer.rate = SPEEDUP  # vehicle seconds per wall second, as a flight sets it
             start = time.monotonic()
             with pytest.raises(
                 CommandTimeout, match="no COMMAND_ACK from vehicle 1 after 12 tries"
@@ -179,14 +190,7 @@ def test_a_take_off_after_an_auto_disarm_arms_again_and_climbs() -> None:
     the link eats the take-off command until then, ``takeoff`` arms again and climbs."""
 
     async def main() -> None:
-        port = free_udp_base(1)
-        async with (
-            Connection(Endpoint.parse(f"udpin:127.0.0.1:{port}")) as link,
-            _sitl("px4", port, count=1) as sitl,
-        ):
-            (ch,) = await link.vehicles(1)
-            v = Vehicle(ch)
-            v.streamer.rate = SPEEDUP
+        async with _one_px4() as (sitl, ch, v):
             await v.request_streams()
             await v.wait_ready(10.0)
             await v.arm()
