@@ -219,6 +219,35 @@ def test_a_second_vehicle_leaving_soon_after_the_first_makes_both_ours():
     assert 0 in to_bring_down(s.states, np.ones(N, dtype=bool))
 
 
+@pytest.mark.parametrize(
+    ("policy_name", "outcome"),
+    [("continue", None), ("hold", Outcome.FAILSAFE_HOLD), ("land", Outcome.LAND_ALL)],
+)
+def test_a_vehicle_that_left_after_its_link_fell_silent_is_lost_not_taken_over(
+    policy_name, outcome
+):
+    # Its positions stopped for 8 s (a cut link): PX4 left OFFBOARD on its own failsafe.
+    s = controlling(policy(on_link_loss=policy_name))
+    silence = np.full(N, 0.1)
+    silence[1] = 8.0
+    d = s.decide(snap(in_velocity_mode={1: False}, mode={1: "HOLD"}, silence=silence))
+    (n,) = d.notices
+    assert n.kind == "vehicle-lost" and n.sysid == 2 and "its link, not a pilot" in n.message
+    assert d.outcome == outcome and d.retired == [1] and 1 not in s.commanded
+    # Ours to land at the end, unlike a pilot's vehicle.
+    assert s.states[1] == VehicleState.BACK
+    assert 1 in to_bring_down(s.states, np.ones(N, dtype=bool))
+
+
+def test_a_silence_shorter_than_the_setpoint_timeout_explains_no_mode_change():
+    s = controlling()
+    silence = np.full(N, 0.1)
+    silence[1] = 0.8  # PX4's COM_OF_LOSS_T is 1 s: it did not time out on us
+    d = s.decide(snap(in_velocity_mode={1: False}, mode={1: "POSCTL"}, silence=silence))
+    assert kinds(d) == ["takeover"] and s.states[1] == VehicleState.TAKEN_OVER
+    assert 1 not in to_bring_down(s.states, np.ones(N, dtype=bool))
+
+
 def test_a_second_takeover_long_after_the_first_is_a_takeover_too():
     s = controlling()
     s.decide(snap(t=1.0, in_velocity_mode={0: False}))
@@ -419,3 +448,20 @@ def test_end_a_lost_vehicle_heard_again_becomes_ours_to_land():
     assert s.states[2] == VehicleState.BACK
     assert 2 in to_bring_down(s.states, np.ones(N, dtype=bool))
     assert s.heard_again(snap(t=9.1)) == ([], [])  # once
+
+
+def test_the_telemetry_keeps_the_long_silences_of_a_link() -> None:
+    from swarmctl.link.telemetry import Telemetry
+
+    t = Telemetry()
+    fix = (0, 473977420, 85455940, 488000, 10000, 0, 0, 0, 0)
+    wall = 100.0
+    for _ in range(50):  # 10 Hz
+        t.position_fields(fix, wall)
+        wall += 0.1
+    assert t.silence_since(0.0, wall) == pytest.approx(0.1)  # none kept, 0.1 s open
+    wall += 2.0  # a cut link
+    t.position_fields(fix, wall)
+    assert list(t.silences) == [(wall, pytest.approx(2.1))]
+    assert t.silence_since(wall - 1.0, wall + 0.1) == pytest.approx(2.1)
+    assert t.silence_since(wall + 0.05, wall + 0.3) == pytest.approx(0.3)  # the open gap

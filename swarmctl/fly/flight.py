@@ -187,6 +187,8 @@ class Flight:
         self.supervisor = Supervisor(self._policy())
         self.recorder = FlightRecorder(mission, self.status, out_dir)
         self.t0 = 0.0
+        #: Wall time the vehicles were sent into the velocity mode (_start_control).
+        self._velocity_since: float | None = None
         self._abort = asyncio.Event()
         self._abort_count = 0
         self._last_tick_wall = 0.0
@@ -776,6 +778,7 @@ class Flight:
         return max(self.mission.failsafe.min_separation, 1.0)
 
     async def _start_control(self) -> None:
+        self._velocity_since = time.monotonic()
         await _all(v.start_velocity_control() for v in self.vehicles)
         fs = self.mission.failsafe
         self.control = FormationControl(
@@ -891,8 +894,19 @@ class Flight:
             mode=mode,
             relative_altitude=rows[:, 3].copy(),
             stream_gap=np.array([v.stream_gap(lookback, wall) * rate for v in self.vehicles]),
+            silence=np.array([t.silence_since(self._silence_since(lookback), wall) for t in tels])
+            * rate,
             velocity=rows[:, 4:7].copy(),
         )
+
+    def _silence_since(self, lookback: float) -> float:
+        """Wall time from which a link's silence explains a vehicle leaving the velocity
+        mode: the lookback, but in the first GAP_LOOKBACK s of control from when the
+        vehicles entered it (a cut while the others still did is seen at the start)."""
+        began = self._velocity_since
+        if began is None or self.mission_time() > GAP_LOOKBACK:
+            return lookback
+        return min(lookback, began)
 
     def positions(
         self, frame: SharedFrame | None = None, telemetry: list | None = None

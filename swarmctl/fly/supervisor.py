@@ -51,6 +51,10 @@ LATE_TICK = 0.25
 #: vehicle leaving the velocity mode (measured gaps are a tick or two short of the
 #: vehicle's own view of them).
 GAP_SHARE = 0.5
+#: A silence of the vehicle's link (no position) of at least this share of its
+#: setpoint timeout explains it leaving the velocity mode: our setpoints did not reach
+#: it either (a cut link), so the autopilot's own failsafe took it, not a pilot.
+SILENCE_SHARE = 0.9
 #: Vehicle seconds within which two vehicles leaving the velocity mode count as together.
 TOGETHER = 3.0
 #: A vehicle above this (m above home) is in the air.
@@ -94,6 +98,9 @@ class Snapshot:
     #: (n, 3) measured velocity, north, east, down (m/s, ``Telemetry.velocity``); NaN
     #: when unknown (None: unknown for every vehicle).
     velocity: np.ndarray | None = None
+    #: Longest recent silence of each vehicle's link, no position (vehicle s); None:
+    #: unknown for every vehicle.
+    silence: np.ndarray | None = None
 
     @property
     def n(self) -> int:
@@ -518,6 +525,10 @@ class Supervisor:
             return None
         self._takeovers = [(k, t) for k, t in self._takeovers if s.t - t <= TOGETHER]
         ours = [k for k in left if s.stream_gap[k] >= GAP_SHARE * p.setpoint_timeout[k]]
+        if s.silence is not None and not ours:
+            cut = [k for k in left if s.silence[k] >= SILENCE_SHARE * p.setpoint_timeout[k]]
+            if cut:
+                return self._cut_off(cut, s, d)
         together = len(left) + len(self._takeovers) >= 2
         if ours or together:
             earlier = [k for k, _ in self._takeovers]
@@ -553,6 +564,27 @@ class Supervisor:
             "warning",
             sysid=p.sysids[k],
         )
+        return None
+
+    def _cut_off(self, cut: list[int], s: Snapshot, d: Decision) -> Outcome | None:
+        """Vehicles that left the velocity mode after their link fell silent: lost to
+        the link, as a silent one is (policy ``on_link_loss``), and heard again, so
+        ours to land at the end ("back"), never a pilot's to leave in the air."""
+        p, fs = self.policy, self.policy.failsafe
+        for k in cut:
+            self._retire(k, s, d, VehicleState.BACK)
+            d.notice(
+                "vehicle-lost",
+                f"vehicle {p.sysids[k]} left {p.velocity_mode[k]} (now {s.mode[k] or 'unknown'}) "
+                f"after {s.silence[k]:.1f} s without a position: its link, not a pilot; not "
+                f"re-used, landed with the others (policy: {fs.on_link_loss})",
+                "error",
+                sysid=p.sysids[k],
+            )
+        if fs.on_link_loss == "hold":
+            return Outcome.FAILSAFE_HOLD
+        if fs.on_link_loss == "land":
+            return Outcome.LAND_ALL
         return None
 
     def _retire(self, k: int, s: Snapshot, d: Decision, state: VehicleState) -> None:

@@ -19,6 +19,8 @@ from dataclasses import dataclass, field
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 M = mavlink
+#: Gaps between two positions shorter than this (wall s) are never kept as silences.
+SILENCE_NOTED = 0.05
 #: A position, as (latitude °, longitude °, altitude m AMSL).
 Geodetic = tuple[float, float, float]
 
@@ -47,6 +49,11 @@ class Telemetry:
     # GLOBAL_POSITION_INT
     position_at: float | None = None
     positions: int = 0
+    #: (wall time a silence ended, its length in wall s) for the recent long ones: gaps
+    #: between two positions of over three times the usual interval (see silence_since).
+    silences: deque = field(default_factory=lambda: deque(maxlen=16), repr=False)
+    #: The usual interval between two positions (wall s, a running average).
+    position_interval: float = 0.0
     #: None until the vehicle has a fix (and whenever it reports all zeros).
     geodetic: Geodetic | None = None
     relative_altitude: float | None = None  # m above home
@@ -89,6 +96,15 @@ class Telemetry:
         """A GLOBAL_POSITION_INT as raw fields (time_boot_ms, lat, lon, alt, relative_alt,
         vx, vy, vz, hdg: ``fastpath.unpack_position``), folded in as :meth:`update` would."""
         ms, lat, lon, alt, rel, vx, vy, vz, hdg = fields
+        last = self.position_at
+        if last is not None:
+            gap = wall - last
+            if not self.position_interval:
+                self.position_interval = gap  # the first interval: the usual one so far
+            elif gap > SILENCE_NOTED and gap > 3.0 * self.position_interval:
+                self.silences.append((wall, gap))
+            else:
+                self.position_interval += 0.1 * (gap - self.position_interval)
         self.position_at = wall
         self.positions += 1
         self.boot_time = ms / 1000.0
@@ -101,6 +117,15 @@ class Telemetry:
         self.relative_altitude = rel / 1000.0
         self.velocity = (vx / 100.0, vy / 100.0, vz / 100.0)
         self.heading = None if hdg == 65535 else hdg / 100.0  # UINT16_MAX: unknown
+
+    def silence_since(self, since: float, now: float) -> float:
+        """The longest wall-time gap between two positions that ended after ``since``
+        (wall), counting the one still open ``now``: how long the vehicle's link was
+        silent, which explains it leaving the velocity mode as much as a pilot would."""
+        worst = max((g for end, g in self.silences if end >= since), default=0.0)
+        if self.position_at is not None:
+            worst = max(worst, now - self.position_at)
+        return worst
 
     def set_mode_names(self, mode_names: Callable[[int], str]) -> None:
         self.mode_names = mode_names

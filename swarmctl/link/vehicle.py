@@ -45,6 +45,8 @@ COMMAND_TRIES = 12
 #: A try waits at least this many times the median of the recent ACK round trips, so a
 #: slow link (300 ms each way) is not sent every command twice.
 RTT_FACTOR = 1.5
+#: ... but never more than this many times the plain wait.
+MAX_WAIT = 4.0
 #: Take-offs tried when the autopilot disarms on the ground before it climbs: PX4
 #: (COM_DISARM_PRFLT, 10 s) and ArduCopter (DISARM_DELAY) disarm an arm that no take-off
 #: followed soon enough, as when a lossy link ate the take-off command a few times.
@@ -88,8 +90,10 @@ class Vehicle:
         self.setpoint_sent_at = 0.0
         #: (wall time a gap ended, its length in wall s) for recent long gaps.
         self._gaps: deque[tuple[float, float]] = deque(maxlen=32)
-        #: Wall seconds from a command's first try to its ACK, for the recent commands.
+        #: Wall seconds from a command's try to its ACK, of recent ones answered at once.
         self._rtts: deque[float] = deque(maxlen=9)
+        #: COMMAND_ACKs this vehicle has sent us (answered commands, at any try).
+        self.acks = 0
 
     @property
     def sysid(self) -> int:
@@ -148,7 +152,12 @@ class Vehicle:
                 continue
             if ack.result == M.MAV_RESULT_IN_PROGRESS:
                 continue
-            self._rtts.append(loop.time() - first)
+            self.acks += 1
+            if attempt == 0:
+                # Karn's rule: only an answer to the one try sent is a round trip. One
+                # that came after a retry would count the waits (sample > wait, so the
+                # next wait longer, the next sample longer still, without end).
+                self._rtts.append(loop.time() - first)
             if ack.result != M.MAV_RESULT_ACCEPTED:
                 raise CommandRejected(cmd, ack.result, what)
             return ack
@@ -157,10 +166,11 @@ class Vehicle:
     def ack_wait(self, timeout: float = COMMAND_TIMEOUT) -> float:
         """Wall seconds one try waits: ``timeout`` vehicle seconds at the vehicles' clock
         rate (the streamer's), at least :data:`MIN_COMMAND_WAIT`, and at least
-        :data:`RTT_FACTOR` times the median round trip of the recent commands."""
+        :data:`RTT_FACTOR` times the median round trip of the recent commands answered
+        at their first try (up to :data:`MAX_WAIT` times the plain wait)."""
         wait = max(MIN_COMMAND_WAIT, timeout / self.streamer.rate)
         if self._rtts:
-            wait = max(wait, RTT_FACTOR * statistics.median(self._rtts))
+            wait = min(max(wait, RTT_FACTOR * statistics.median(self._rtts)), MAX_WAIT * wait)
         return wait
 
     async def request_streams(
@@ -193,7 +203,7 @@ class Vehicle:
             except CommandTimeout:
                 # Nor is a stream left on worth a flight, if the vehicle answers others
                 # (a lossy link); one that answers nothing is known here.
-                if rate > 0 or not self._rtts:
+                if rate > 0 or not self.acks:
                     raise
 
     async def set_mode(self, name: str, timeout: float = 5.0) -> None:
