@@ -395,7 +395,11 @@ class Sitl:
         Gauss–Markov process of correlation time ``faults.gps_noise_tau``
         (:func:`~swarmctl_sitl.faults.gauss_markov`) as the estimator reports it
         (:func:`~swarmctl_sitl.faults.estimator_smoothing`), advanced to the simulated
-        time; the same error for every message of one instant. An RTK fix: centimetre white
+        time; the same error for every message of one instant. Horizontal only: both
+        autopilots estimate height from the barometer by default (EKF2_HGT_REF,
+        EK3_SRC1_POSZ), so the GPS's vertical error does not reach the reported
+        altitude (with which they also fly their own take-off and hold). White noise
+        (``gps_noise_tau`` 0) stays on all three axes, as before. An RTK fix: centimetre white
         noise instead (never more than the plain noise)."""
         sig = np.array([v.faults.gps_noise for v in self.vehicles])
         if not sig.any():
@@ -414,6 +418,7 @@ class Sitl:
             white = tau <= 0  # white noise is what it says: a new draw, unsmoothed
             self._gps_raw = raw
             self._gps_error = np.where(white[:, None], raw, reported)
+            self._gps_error[~white, 2] = 0.0  # the estimated height is the barometer's
             self._gps_error_t = t
         rtk = [r.fresh(t) for r in self.rtk]
         if not any(rtk):

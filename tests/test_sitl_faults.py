@@ -347,6 +347,8 @@ def test_the_stand_ins_gps_error_is_one_per_instant_and_moves_slowly() -> None:
     sitl.sim_time += 0.1  # one position message later: ~0.1 m (white noise: ~2.8 m)
     step = np.abs(sitl._gps_noise()[0] - first[0])
     assert np.all(step < 0.5) and np.any(step > 0)
+    # Horizontal: the reported height is the barometer's (white noise keeps all three).
+    assert first[0, 2] == 0.0 and np.all(first[0, :2] != 0)
 
 
 @pytest.mark.integration

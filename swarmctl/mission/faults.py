@@ -48,7 +48,8 @@ class SitlFaultsSpec(Section):
     #: Also as a share of the latency, ``"50%"`` (± half the latency, whatever it is):
     #: what a sweep over ``latency`` needs to keep the spread proportional.
     jitter: Annotated[float, Field(ge=0, le=MAX_LATENCY)] = 0.0
-    #: Standard deviation (m) of the GPS position error on each axis (north, east, down).
+    #: Standard deviation (m) of the GPS position error on north and east (the height
+    #: the autopilots report is the barometer's; white noise is on all three axes).
     gps_noise: Annotated[float, Field(ge=0, le=100)] = 0.0
     #: Its correlation time (s): the error wanders as a first-order Gauss–Markov process
     #: (a receiver's, as the autopilot's estimator reports it); 0: white noise.
