@@ -268,7 +268,8 @@ def test_a_two_cell_fault_sweep_of_rect4_runs_and_resumes(
 
     data = mission_data(load_mission(RECT4))
     data["leader"].update(SHORT)
-    data["sitl"]["faults"] = {"cut": CUT}
+    # The goal: every flight succeeds at 20 % loss with 100 ± 50 ms.
+    data["sitl"]["faults"] = {"cut": CUT, "loss": 0.2, "jitter": "50%"}
     mission = tmp_path / "rect4-short.yaml"
     mission.write_text(yaml.safe_dump(data, sort_keys=False))
     out = tmp_path / "faults"
@@ -277,7 +278,7 @@ def test_a_two_cell_fault_sweep_of_rect4_runs_and_resumes(
         "--mission",
         str(mission),
         "--param",
-        "sitl.faults.latency=0,0.05",
+        "sitl.faults.latency=0,0.1",
         "--flights",
         "1",
         "--speedup",
@@ -292,7 +293,7 @@ def test_a_two_cell_fault_sweep_of_rect4_runs_and_resumes(
     report = json.loads((out / "sweep.json").read_text())
     assert report["kind"] == "flight" and report["submitted"] == 2
     rows = report["rows"]
-    assert [r["sitl.faults.latency"] for r in rows] == [0.0, 0.05]
+    assert [r["sitl.faults.latency"] for r in rows] == [0.0, 0.1]
     timeout = load_mission(RECT4).failsafe.link_timeout
     for r in rows:
         assert r["flights"] == 1 and r["success_rate"] == 1.0, r
