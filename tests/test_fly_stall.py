@@ -125,10 +125,13 @@ class Flown:
         )
 
 
-def _mission(tmp_path: Path, port: int) -> Path:
-    """configs/rect4.yaml, flying the stand-in's vehicles: its link, no sitl: section."""
+def _mission(tmp_path: Path, port: int, route: list | None = None) -> Path:
+    """configs/rect4.yaml, flying the stand-in's vehicles: its link, no sitl: section
+    (and ``route`` for its leader's waypoints, when given)."""
     data = yaml.safe_load(RECT4.read_text())
     data.pop("sitl", None)
+    if route is not None:
+        data["leader"]["waypoints"] = route
     data["vehicles"]["links"] = [f"udpin:127.0.0.1:{port}"]
     path = tmp_path / "rect4-standin.yaml"
     path.write_text(yaml.safe_dump(data, sort_keys=False))
@@ -147,7 +150,7 @@ def _stop(proc: subprocess.Popen, timeout: float = 10.0) -> None:
         proc.wait(5.0)
 
 
-def fly_against_standin(tmp_path: Path, stalls: int) -> Flown:
+def fly_against_standin(tmp_path: Path, stalls: int, route: list | None = None) -> Flown:
     """Fly rect4 on a stand-in process; stop the fly process ``stalls`` times in control."""
     port = free_udp_base(1)
     env = dict(os.environ, PYTHONUNBUFFERED="1")
@@ -158,7 +161,7 @@ def fly_against_standin(tmp_path: Path, stalls: int) -> Flown:
     standin_cmd += ["--F", "0,0", "--G", "1", "--spacing", "6"]
     standin_cmd += ["--layout", "shared", "--shared-port", str(port), "--tcp", "0"]
     fly_cmd = [sys.executable, "-m", "swarmctl", "fly", "--no-sitl", "--json", "--no-plots"]
-    fly_cmd += ["--mission", str(_mission(tmp_path, port)), "--out", str(tmp_path / "out")]
+    fly_cmd += ["--mission", str(_mission(tmp_path, port, route)), "--out", str(tmp_path / "out")]
     standin_log = tmp_path / "standin.log"
     fly_err = tmp_path / "fly.stderr"
 
@@ -289,8 +292,9 @@ def test_stalled_bridge_lands_every_vehicle_and_reports_the_truth(tmp_path: Path
 
 
 def test_unstalled_flight_on_the_standin_lands_and_exits_0(tmp_path: Path) -> None:
-    """The control case for the harness: the same setup, no stall, a clean flight."""
-    flown = fly_against_standin(tmp_path, stalls=0)
+    """The control case for the harness: the same setup, no stall, a clean flight (on a
+    20 m route: the stalls need rect4's whole route, a clean landing does not)."""
+    flown = fly_against_standin(tmp_path, stalls=0, route=[[20, 0]])
     flew = {s: a for s, a in flown.max_alt.items() if a > 5.0}
     assert sorted(flew) == SYSIDS, f"not every vehicle flew: {flown.max_alt}; {flown.report()}"
     assert flown.returncode == 0, flown.report()
