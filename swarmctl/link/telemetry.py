@@ -122,10 +122,10 @@ class Telemetry:
         """The longest wall-time gap between two positions that ended after ``since``
         (wall), counting the one still open ``now``: how long the vehicle's link was
         silent, which explains it leaving the velocity mode as much as a pilot would."""
-        worst = max((g for end, g in self.silences if end >= since), default=0.0)
-        if self.position_at is not None:
-            worst = max(worst, now - self.position_at)
-        return worst
+        open_gap = 0.0 if self.position_at is None else now - self.position_at
+        if not self.silences:  # the usual case, once per vehicle per control tick
+            return open_gap
+        return max(max((g for end, g in self.silences if end >= since), default=0.0), open_gap)
 
     def set_mode_names(self, mode_names: Callable[[int], str]) -> None:
         self.mode_names = mode_names
