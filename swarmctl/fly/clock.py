@@ -48,15 +48,5 @@ class VehicleClock:
                 self.rate = min(max(rate, 0.01), 1000.0)
                 self.calibrated = True
 
-    def assume(self, rate: float, wall: float | None = None) -> None:
-        """Take ``rate`` until it is measured (a bundled SITL's configured speedup):
-        what waits in vehicle time before the first samples then waits as long as it
-        will after them."""
-        if self.calibrated:
-            return
-        wall = time.monotonic() if wall is None else wall
-        self._anchor_t, self._anchor_wall = self.now(wall), wall
-        self.rate = rate
-
     def wall_seconds(self, vehicle_seconds: float) -> float:
         return vehicle_seconds / self.rate

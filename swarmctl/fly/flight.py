@@ -436,8 +436,6 @@ class Flight:
         sitl = Sitl(cfg)
         self.sitls.append(sitl)
         await sitl.start()
-        self.clock.assume(cfg.speedup)
-        self.streamer.rate = self.clock.rate
         self.emit(
             "sitl", f"bundled SITL: {cfg.count} {cfg.autopilot} vehicles, speedup {cfg.speedup:g}"
         )
