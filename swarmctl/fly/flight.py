@@ -881,6 +881,7 @@ class Flight:
         position_age[np.isnan(position_age)] = np.inf
         mode = tuple(t.mode for t in tels)
         lookback = wall - GAP_LOOKBACK / rate
+        quiet_since = self._silence_since(lookback)
         return Snapshot(
             t=self.mission_time(wall),
             since_last_tick=since_last_tick,
@@ -894,8 +895,7 @@ class Flight:
             mode=mode,
             relative_altitude=rows[:, 3].copy(),
             stream_gap=np.array([v.stream_gap(lookback, wall) * rate for v in self.vehicles]),
-            silence=np.array([t.silence_since(self._silence_since(lookback), wall) for t in tels])
-            * rate,
+            silence=np.array([t.silence_since(quiet_since, wall) for t in tels]) * rate,
             velocity=rows[:, 4:7].copy(),
         )
 

@@ -55,6 +55,9 @@ GAP_SHARE = 0.5
 #: setpoint timeout explains it leaving the velocity mode: our setpoints did not reach
 #: it either (a cut link), so the autopilot's own failsafe took it, not a pilot.
 SILENCE_SHARE = 0.9
+#: What the swarm does when a vehicle is lost to its link (``failsafe.on_link_loss``);
+#: "continue" is absent: the others fly on.
+LINK_LOSS_OUTCOME = {"hold": Outcome.FAILSAFE_HOLD, "land": Outcome.LAND_ALL}
 #: Vehicle seconds within which two vehicles leaving the velocity mode count as together.
 TOGETHER = 3.0
 #: A vehicle above this (m above home) is in the air.
@@ -510,10 +513,8 @@ class Supervisor:
                 "error",
                 sysid=p.sysids[k],
             )
-            if fs.on_link_loss == "hold":
-                return Outcome.FAILSAFE_HOLD
-            if fs.on_link_loss == "land":
-                return Outcome.LAND_ALL
+            if fs.on_link_loss in LINK_LOSS_OUTCOME:
+                return LINK_LOSS_OUTCOME[fs.on_link_loss]
         return self._judge_modes(s, d)
 
     def _judge_modes(self, s: Snapshot, d: Decision) -> Outcome | None:
@@ -581,11 +582,7 @@ class Supervisor:
                 "error",
                 sysid=p.sysids[k],
             )
-        if fs.on_link_loss == "hold":
-            return Outcome.FAILSAFE_HOLD
-        if fs.on_link_loss == "land":
-            return Outcome.LAND_ALL
-        return None
+        return LINK_LOSS_OUTCOME.get(fs.on_link_loss)
 
     def _retire(self, k: int, s: Snapshot, d: Decision, state: VehicleState) -> None:
         j = self.commanded.index(k)
