@@ -100,6 +100,21 @@ def test_px4_sih_steps_fast_start_and_horizontal_deficit() -> None:
 
 
 # --- over UDP, through the whole stand-in ---------------------------------------------------
+def _received_setpoints(vehicle) -> list[tuple[float, float]]:
+    """(vehicle time, north velocity) of every local setpoint ``vehicle`` takes, as it
+    takes it: the step starts when the stand-in received it, which a process stall
+    between the test's send and the stand-in's read moves by a tenth of a second."""
+    seen: list[tuple[float, float]] = []
+    take = vehicle.on_local_target
+
+    def on_local_target(m, t: float) -> None:
+        seen.append((t, m.vx))
+        take(m, t)
+
+    vehicle.on_local_target = on_local_target
+    return seen
+
+
 async def _fly_step(flavour: str) -> tuple[cal.Recording, Dynamics]:
     """Take off, hover on a zero velocity stream, then [2, 0, 0] for 5 s; the recorded
     LOCAL_POSITION_NED velocity and the step's vehicle-time start."""
@@ -107,6 +122,7 @@ async def _fly_step(flavour: str) -> tuple[cal.Recording, Dynamics]:
     current = [0.0, 0.0, 0.0]
     async with run_sitl(flavour, speedup=5.0) as h:
         f = h.sitl.fleet
+        received = _received_setpoints(h.vehicle())
         if flavour == "ardupilot":
             h.send(M.MAVLink_request_data_stream_message(1, 1, M.MAV_DATA_STREAM_ALL, 10, 1))
         await h.until(lambda: h.vehicle().ready(h.t), 15, "ready")
@@ -126,11 +142,11 @@ async def _fly_step(flavour: str) -> tuple[cal.Recording, Dynamics]:
                 assert ack.result == M.MAV_RESULT_ACCEPTED
             await h.sleep(4.0)
             since = h.mark()
-            start = h.sitl.sim_time
             current[:] = step
             await h.sleep(5.0)
         finally:
             task.cancel()
+        start = next(t for t, vx in received if vx == step[0])
         msgs = h.received("LOCAL_POSITION_NED", since)
         dynamics = h.sitl.fleet.dyn
     t = np.array([m.time_boot_ms / 1000 for m in msgs])
@@ -148,7 +164,8 @@ def test_stand_in_over_udp_flies_the_calibrated_step(flavour: str) -> None:
     assert w.sum() > 30
     # The same step replayed through the dynamics alone, and the firmware's own.
     replay = cal.replay_fleet(flown, dynamics)
-    assert np.all(cal.rms(flown, replay) <= 0.06), cal.rms(flown, replay)
+    # Timed from the setpoint's arrival, the two differ by the integration only (~0.001).
+    assert np.all(cal.rms(flown, replay) <= 0.01), cal.rms(flown, replay)
     ours = cal.step_metrics(flown.steps, flown.t[w], flown.v[w])[0]
     real = next(r for r, _ in step_pairs(flavour) if r.v == [2, 0, 0])
     assert close(real.t10, ours.t10, 0.15) and close(real.t63, ours.t63, 0.2), (real, ours)

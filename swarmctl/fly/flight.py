@@ -343,8 +343,8 @@ class Flight:
         except Aborted:
             self.emit("end", "aborted before take-off: nothing was armed", level="warning")
         finally:
-            await self._close(outcome, landed, ends)
-        return self._result(outcome, landed, ends)
+            result = await self._close(outcome, landed, ends)
+        return result
 
     def _result(self, outcome: Outcome, landed: bool, ends: list[VehicleEnd]) -> FlightResult:
         formed_at = None if self.control is None else self.control.formed_at
@@ -445,7 +445,9 @@ class Flight:
         """The bundled stand-in of the first network (None without one)."""
         return self.sitls[0] if self.sitls else None
 
-    async def _close(self, outcome: Outcome, landed: bool, ends: list[VehicleEnd]) -> None:
+    async def _close(self, outcome: Outcome, landed: bool, ends: list[VehicleEnd]) -> FlightResult:
+        """Stop everything and write the summary; the result returned is the one the
+        summary says (frames still arriving while the sockets close count in neither)."""
         if self._clock_task is not None:
             self._clock_task.cancel()
         with contextlib.suppress(Exception):
@@ -453,13 +455,15 @@ class Flight:
         for interface in self.interfaces:
             await interface.stop()
         await self.streamer.close()
-        self.recorder.close(self._result(outcome, landed, ends).summary())
+        result = self._result(outcome, landed, ends)
+        self.recorder.close(result.summary())
         for conn in self.connections:
             await conn.close()
         for tlog in self.recorder.tlogs:
             tlog.close()
         for sitl in self.sitls:
             await sitl.stop()
+        return result
 
     # --- connect and identify -----------------------------------------------------------
     async def _connect(self) -> None:
