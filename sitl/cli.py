@@ -41,6 +41,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--home-noise", type=float, default=0.0, help="std. dev. of home offsets (m)")
     p.add_argument("--sysid-base", type=int, default=1, help="system id of the first vehicle")
     p.add_argument("--speedup", type=float, default=1.0, help="simulated seconds per wall second")
+    p.add_argument(
+        "--max-host-stall",
+        type=float,
+        default=0.05,
+        help="wall seconds this process may be held up before the simulated world waits"
+        " for the rest (lockstep; 0: never, a stall leaps speedup x its length)",
+    )
     p.add_argument("--rate", type=float, default=50.0, help="physics rate (Hz, simulated)")
     p.add_argument(
         "--position-rate",
@@ -172,6 +179,7 @@ def config_from_args(a: argparse.Namespace) -> SitlConfig:
         home_noise=a.home_noise,
         sysids=list(range(a.sysid_base, a.sysid_base + a.count)),
         speedup=a.speedup,
+        max_host_stall=a.max_host_stall,
         physics_rate=a.rate,
         position_rate=a.position_rate,
         layout=a.layout,
@@ -237,6 +245,9 @@ async def serve(
                 if few:
                     _print_vehicles(sitl, indent="    ")
         await stop.wait()
+        for sitl in sitls:
+            if sitl.host_stalls:
+                print(f"SITL: {sitl.host_stall_summary()}", flush=True)
         print("SITL: stopping", flush=True)
     finally:
         for sitl in sitls:

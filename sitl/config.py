@@ -22,6 +22,12 @@ class SitlConfig:
     home_offsets: list[tuple[float, float]] | None = None
     sysids: list[int] | None = None  # default 1..N
     speedup: float = 1.0
+    #: Wall seconds the stand-in's own event loop may be held up (the host stalled it: a
+    #: scheduler, a garbage collection, a long callback of a bridge in the same process)
+    #: before its simulated world waits for the rest, as a lockstep SITL does; 0: never
+    #: wait. A host stall of d wall seconds is d x speedup of vehicle time, which no
+    #: real autopilot would see; a link or a bridge in another process stalls as before.
+    max_host_stall: float = 0.05
     physics_rate: float = 50.0
     logic_rate: float = 10.0
     #: PX4's unasked rate (Hz, simulated time) of GLOBAL_POSITION_INT, LOCAL_POSITION_NED

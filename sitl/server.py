@@ -116,6 +116,9 @@ class Sitl:
         self.next_due[slow] = (share * np.where(slow, self.interval_table, 0.0))[slow]
         self._tasks: list[asyncio.Task] = []
         self._wall0 = 0.0
+        #: Wall seconds the simulated world waited for each host stall beyond
+        #: ``max_host_stall`` (``SitlConfig``), in order.
+        self.host_stalls: list[float] = []
         self._next_logic = 0.0
         self.steps = 0
         self.telemetry_errors = 0
@@ -248,7 +251,9 @@ class Sitl:
         dt = 1.0 / self.cfg.physics_rate
         period = self._wall_period(self.cfg.physics_rate)
         logic_dt = 1.0 / self.cfg.logic_rate
+        away_since, asked = loop.time(), 0.0
         while True:
+            self._wait_out_host_stall(loop.time() - away_since - asked)
             target = self._target_time(loop)
             budget = loop.time() + 0.02  # when overloaded, still read the sockets
             while self.sim_time + dt <= target and loop.time() < budget:
@@ -264,7 +269,35 @@ class Sitl:
                 # whole budget: read what waits, as a firmware reads its link.
                 for link in self.links:
                     link.drain()
-            await asyncio.sleep(0 if behind else period)  # behind: just let the sockets in
+            asked = 0.0 if behind else period  # behind: just let the sockets in
+            away_since = loop.time()
+            await asyncio.sleep(asked)
+
+    def _wait_out_host_stall(self, late: float) -> None:
+        """The ticker woke ``late`` wall seconds after it asked to: beyond
+        ``max_host_stall`` the host, not the link, held the simulation up, so the world
+        resumes where it stopped instead of leaping ``late x speedup`` seconds on.
+
+        Only time away from the ticker counts (other callbacks, the scheduler); its own
+        physics turns, slow when the fleet is large, catch up as before.
+        """
+        limit = self.cfg.max_host_stall
+        if limit > 0 and late > limit:
+            self._wall0 += late - limit
+            self.host_stalls.append(late - limit)
+
+    def host_stall_summary(self) -> str:
+        """One line on the host stalls the world waited out (for logs and the CLI)."""
+        held = self.host_stalls
+        if not held:
+            return "no host stall held the simulation up"
+        limit_ms = self.cfg.max_host_stall * 1000
+        return (
+            f"the host held the simulation up {len(held)} time{'s' * (len(held) != 1)}"
+            f" past {limit_ms:.0f} ms"
+            f" (longest {max(held) * 1000 + limit_ms:.0f} ms); its world waited"
+            f" {sum(held):.2f} s of wall for them"
+        )
 
     def step(self, dt: float) -> None:
         """One physics step of the whole fleet (public so tests can run it without I/O)."""

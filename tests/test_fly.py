@@ -383,6 +383,25 @@ def test_a_crash_in_the_control_loop_stops_and_lands_every_vehicle(tmp_path) -> 
     assert result.landed and all_down(truth)
 
 
+def test_a_stall_of_the_whole_process_is_waited_out_by_the_bundled_sitl(tmp_path) -> None:
+    """0.2 s of wall with nothing running, mid-route, at speedup 10: leapt, 2 s without
+    setpoints would take PX4 out of OFFBOARD (COM_OF_LOSS_T 1 s) and end the flight
+    ``stream-gap``. The in-process stand-in waits out all but 50 ms of it and says so."""
+    m = mission(leader={**BASE["leader"], "waypoints": [[12, 0]]}, obstacles=[])
+
+    async def stall(flight: Flight) -> None:
+        await wait_phase(flight, "trajectory")
+        time.sleep(0.2)
+
+    result, flight, truth = fly(m, tmp_path, stall)
+    assert result.outcome == DONE and result.landed and all_down(truth), kinds(result)
+    assert not events(result, "stream-gap") and not events(result, "vehicle-lost")
+    (held,) = flight.sitl.host_stalls
+    assert 0.13 < held < 0.2
+    (warning,) = [e for e in events(result, "sitl") if e.level == "warning"]
+    assert "held the simulation up 1 time past 50 ms" in warning.message
+
+
 def test_bad_mission_file_commands_nothing(tmp_path) -> None:
     import subprocess
     import sys

@@ -9,6 +9,7 @@ from __future__ import annotations
 import asyncio
 import itertools
 import math
+import time
 
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
@@ -61,9 +62,9 @@ async def start_offboard(h: Harness, make) -> asyncio.Task:
     One more setpoint goes just before the mode command, as MAVSDK's ``offboard.start()``
     sends one: the two datagrams are read in one turn. The stream alone is paced in
     simulated time by a task that shares the loop with the stand-in; after a stall of
-    the process the stand-in catches up in one burst of steps (up to 20 ms of wall
-    clock, seconds of simulated time at speedup 10), and the newest streamed setpoint
-    can then be older than the 0.5 s PX4's OFFBOARD check asks for.
+    the process the stand-in catches up in one burst of steps (the first 50 ms of the
+    stall, 0.5 s of simulated time at speedup 10, are not waited out), and the newest
+    streamed setpoint can then be older than the 0.5 s PX4's OFFBOARD check asks for.
     """
     task = h.stream(make, 10.0)
     await h.sleep(1.0)
@@ -369,6 +370,35 @@ def test_setpoint_loss_holds_after_com_of_loss_t() -> None:
             await h.sleep(2.0)
             b = h.ned(await h.position())
             assert horizontal(a, b) < 0.3
+
+    run(scenario())
+
+
+@pytest.mark.parametrize("max_host_stall", [0.05, 0.0])
+def test_a_host_stall_is_waited_out_not_leapt(max_host_stall: float) -> None:
+    """The process stops for 0.3 s of wall mid-stream at speedup 10. Leapt (0: off), that
+    is 3 s of vehicle time without a setpoint, past COM_OF_LOSS_T (1 s): PX4 leaves
+    OFFBOARD. Waited out (the default), the world resumes 0.5 s on and flies on."""
+
+    async def scenario() -> None:
+        async with run_sitl("px4", max_host_stall=max_host_stall) as h:
+            await takeoff(h, 3.0)
+            task = await start_offboard(h, velocity_ned(1.0, 0, 0))
+            await h.sleep(1.0)
+            v = h.vehicle()
+            before = h.t
+            time.sleep(0.3)  # the host holds the whole process up
+            await h.sleep(0.5)
+            task.cancel()
+            if max_host_stall:
+                assert v.mode == Mode.OFFBOARD
+                (held,) = h.sitl.host_stalls
+                assert 0.24 < held < 0.3
+                assert h.t - before < 1.5  # 0.05 s of the stall, then 0.5 s of sleep
+                assert "up 1 time past 50 ms" in h.sitl.host_stall_summary()
+            else:
+                assert v.mode != Mode.OFFBOARD and not h.sitl.host_stalls
+                assert h.t - before > 3.0
 
     run(scenario())
 

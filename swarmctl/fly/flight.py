@@ -452,6 +452,9 @@ class Flight:
             self._clock_task.cancel()
         with contextlib.suppress(Exception):
             self._refresh_status()  # the final states (landed) for every view
+        for sitl in self.sitls:
+            if sitl.host_stalls:
+                self.emit("sitl", f"bundled SITL: {sitl.host_stall_summary()}", level="warning")
         for interface in self.interfaces:
             await interface.stop()
         await self.streamer.close()
