@@ -208,11 +208,17 @@ def test_missing_vehicle_sends_no_command(tmp_path) -> None:
     assert not truth["armed"].any()
 
 
+#: The link-loss flights' 2 s link timeout at this speedup is 0.33 s of wall: longer
+#: than any stall the bridge still judges links after (a tick over 0.25 s late judges
+#: none), so no stall of this machine reads as a lost link.
+LINK_LOSS_SPEEDUP = 6.0
+
+
 def test_link_loss_continue_flies_on_with_three_and_does_not_reuse_the_vehicle(tmp_path) -> None:
     # No obstacle: it slows the leader and has nothing to do with a lost link (time).
     m = mission(
         failsafe={"link_timeout": 2.0, "on_link_loss": "continue"},
-        sitl={"speedup": 4.0},
+        sitl={"speedup": LINK_LOSS_SPEEDUP},
         obstacles=[],
     )
 
@@ -237,7 +243,7 @@ def test_link_loss_continue_flies_on_with_three_and_does_not_reuse_the_vehicle(t
 def test_link_loss_land_policy_lands_everyone(tmp_path) -> None:
     m = mission(
         failsafe={"link_timeout": 2.0, "on_link_loss": "land"},
-        sitl={"speedup": 4.0},
+        sitl={"speedup": LINK_LOSS_SPEEDUP},
         obstacles=[],  # (it only slows the leader)
     )
 
@@ -259,7 +265,7 @@ def test_a_vehicle_lost_then_heard_again_during_the_end_is_landed_too(tmp_path) 
     """Lost in a short radio gap, back while the others land: ours to bring down."""
     m = mission(
         failsafe={"link_timeout": 2.0, "on_link_loss": "land"},
-        sitl={"speedup": 4.0},
+        sitl={"speedup": LINK_LOSS_SPEEDUP},
         obstacles=[],  # (it only slows the leader)
     )
 

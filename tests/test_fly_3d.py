@@ -162,9 +162,10 @@ def check_formed_in_3d(m, tmp_path: Path, layers: list[float]) -> None:
     assert "to-landing" in log.phase
 
 
-@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
-def test_a_cube_of_eight_forms_in_3d_flies_and_lands_in_a_safe_order(autopilot, tmp_path):
-    m = mission(CUBE, sitl={"autopilot": autopilot})
+def test_a_cube_of_eight_forms_in_3d_flies_and_lands_in_a_safe_order(tmp_path):
+    # PX4 only (the suite's time): ArduCopter's 3D flight and landing order are the
+    # column's, below, with both autopilots.
+    m = mission(CUBE, sitl={"autopilot": "px4"})
     result, _flight, truth = fly(m, tmp_path)
     assert result.outcome == Outcome.DONE and result.formed and result.landed, trouble(result)
     assert all_down(truth)
