@@ -18,9 +18,9 @@ from dataclasses import dataclass, field
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from swarmctl.link.gaps import GapLog
+
 M = mavlink
-#: Gaps between two positions shorter than this (wall s) are never kept as silences.
-SILENCE_NOTED = 0.05
 #: A position, as (latitude °, longitude °, altitude m AMSL).
 Geodetic = tuple[float, float, float]
 
@@ -49,9 +49,8 @@ class Telemetry:
     # GLOBAL_POSITION_INT
     position_at: float | None = None
     positions: int = 0
-    #: (wall time a silence ended, its length in wall s) for the recent long ones: gaps
-    #: between two positions of over three times the usual interval (see silence_since).
-    silences: deque = field(default_factory=lambda: deque(maxlen=16), repr=False)
+    #: The recent long gaps between two positions: the link's silences (silence_since).
+    silences: GapLog = field(default_factory=GapLog, repr=False)
     #: The usual interval between two positions (wall s, a running average).
     position_interval: float = 0.0
     #: None until the vehicle has a fix (and whenever it reports all zeros).
@@ -101,9 +100,7 @@ class Telemetry:
             gap = wall - last
             if not self.position_interval:
                 self.position_interval = gap  # the first interval: the usual one so far
-            elif gap > SILENCE_NOTED and gap > 3.0 * self.position_interval:
-                self.silences.append((wall, gap))
-            else:
+            elif not self.silences.note(gap, wall, self.position_interval):
                 self.position_interval += 0.1 * (gap - self.position_interval)
         self.position_at = wall
         self.positions += 1
@@ -123,9 +120,7 @@ class Telemetry:
         (wall), counting the one still open ``now``: how long the vehicle's link was
         silent, which explains it leaving the velocity mode as much as a pilot would."""
         open_gap = 0.0 if self.position_at is None else now - self.position_at
-        if not self.silences:  # the usual case, once per vehicle per control tick
-            return open_gap
-        return max(max((g for end, g in self.silences if end >= since), default=0.0), open_gap)
+        return self.silences.longest(since, open_gap)
 
     def set_mode_names(self, mode_names: Callable[[int], str]) -> None:
         self.mode_names = mode_names

@@ -19,6 +19,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from swarmctl.link.channel import Channel
 from swarmctl.link.dialects import Dialect, dialect_for
 from swarmctl.link.errors import CommandRejected, CommandTimeout, ModeTimeout, TakeoffFailed
+from swarmctl.link.gaps import GapLog
 from swarmctl.link.streamer import SetpointStreamer
 from swarmctl.link.telemetry import Telemetry
 
@@ -26,9 +27,6 @@ M = mavlink
 #: SET_POSITION_TARGET_LOCAL_NED: velocity only (ignore position, acceleration, yaw, yaw rate).
 VELOCITY_MASK = 0x0DC7
 FORCE = 21196
-#: Gaps between two setpoints longer than this (wall s), and than three stream periods,
-#: are remembered (see stream_gap).
-GAP_NOTED = 0.05
 #: Vehicle seconds a command waits for its ACK before it is sent again (MAVSDK's 0.5 s).
 #: In vehicle time: under a SITL speedup the vehicle's own timers run as fast as its
 #: clock (PX4 disarms 10 s after an arm that no take-off followed), and the retries
@@ -88,8 +86,8 @@ class Vehicle:
         self.velocity = (0.0, 0.0, 0.0)
         self.velocity_set_at = 0.0
         self.setpoint_sent_at = 0.0
-        #: (wall time a gap ended, its length in wall s) for recent long gaps.
-        self._gaps: deque[tuple[float, float]] = deque(maxlen=32)
+        #: The recent long gaps between two setpoints we sent (stream_gap).
+        self._gaps = GapLog(32)
         #: Wall seconds from a command's try to its ACK, of recent ones answered at once.
         self._rtts: deque[float] = deque(maxlen=9)
         #: COMMAND_ACKs this vehicle has sent us (answered commands, at any try).
@@ -119,10 +117,8 @@ class Vehicle:
         left the velocity mode because of us, not because a pilot took it over.
         """
         now = time.monotonic() if now is None else now
-        worst = max((g for end, g in self._gaps if end >= since), default=0.0)
-        if self.streaming and self.setpoint_sent_at:
-            worst = max(worst, now - self.setpoint_sent_at)
-        return worst
+        streaming = self.streaming and self.setpoint_sent_at
+        return self._gaps.longest(since, now - self.setpoint_sent_at if streaming else 0.0)
 
     # --- commands -----------------------------------------------------------------------
     async def command(
@@ -296,9 +292,7 @@ class Vehicle:
         and a short history keeps ``stream_gap`` cheap for a thousand vehicles."""
         last = self.setpoint_sent_at
         if last:
-            gap = now - last
-            if gap > GAP_NOTED and gap > 3.0 * self.streamer.period / self.streamer.rate:
-                self._gaps.append((now, gap))
+            self._gaps.note(now - last, now, self.streamer.period / self.streamer.rate)
         self.setpoint_sent_at = now
 
     @property
