@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from test_fly import mission
@@ -47,6 +49,86 @@ def test_a_new_route_starts_where_the_formation_centre_is() -> None:
     assert np.allclose(route.position(0.0), here)
     assert route.nominal.duration == pytest.approx(np.linalg.norm([10, 0] - here) / 2.0)
     assert route.duration == pytest.approx(route.nominal.duration + route.t_accel + route.t_jerk)
+
+
+def _flying(fc: FormationControl, until: float) -> float:
+    """Step ``fc`` with its vehicles riding their slots until ``until``; the last t."""
+    t = 0.0
+    for t in np.arange(0.0, until, 0.05):
+        fc.step(t, fc.formation.slots(fc.leader.position))
+    return float(t)
+
+
+def test_a_new_route_while_flying_runs_on_from_the_reference_being_flown() -> None:
+    """Eq. R4: the reference keeps its position and velocity through a move-leader; it
+    used to stop dead and start the new route from rest (the formation error jumped)."""
+    fc = FormationControl(setup_from_mission(mission(leader={"start_when": "start"})), 1.0, 1.0)
+    t = _flying(fc, 8.0) + 0.05
+    old, tau = fc.leader.trajectory, t - fc.released_at
+    assert np.linalg.norm(old.velocity_at(tau)) > 1.9  # at speed on the first leg
+    fc.set_route(t, [[10.0, -30.0]], None, 2.0)
+    new = fc.leader.trajectory
+    assert new is not old and new.entry_velocity is not None
+    assert np.allclose(new.position(0.0), old.position(tau), atol=1e-6)
+    assert np.allclose(new.velocity_at(0.0), old.velocity_at(tau), atol=1e-6)
+    assert np.allclose(new.position(new.duration + 1.0), [10.0, -30.0])
+
+
+def test_a_new_route_while_paused_starts_from_rest_where_the_centre_is() -> None:
+    fc = FormationControl(setup_from_mission(mission(leader={"start_when": "start"})), 1.0, 1.0)
+    t = _flying(fc, 8.0) + 0.05
+    here = fc.leader.position.copy()
+    fc.set_route(t, [[10.0, -30.0]], None, 2.0, moving=False)
+    new = fc.leader.trajectory
+    assert new.entry_velocity is None
+    assert np.allclose(new.position(0.0), here) and np.allclose(new.velocity_at(0.0), 0.0)
+
+
+def _errors_around_a_move(target: list[float], moving: bool) -> tuple[float, float]:
+    """rect4 on PX4's calibrated response (the stand-in's physics, no I/O), a move-leader
+    to ``target`` 15 s after forming: the largest slot error in the 8 s before, and in
+    the 12 s after."""
+    from pymavlink.dialects.v20 import common as mavlink
+
+    from swarmctl.link.dialects import DIALECTS
+    from swarmctl.mission import load_mission
+    from swarmctl_sitl.config import SitlConfig
+    from swarmctl_sitl.fleet import Dynamics, Fleet
+    from swarmctl_sitl.modes import Mode
+
+    m = load_mission(Path(__file__).parent.parent / "configs" / "rect4.yaml")
+    loop = DIALECTS[mavlink.MAV_AUTOPILOT_PX4].velocity_loop
+    fc = FormationControl(setup_from_mission(m, loop=loop), 3.0, 2.0)
+    fleet = Fleet(4, SitlConfig(autopilot="px4", dynamics=Dynamics(F=[0, 0], G=np.eye(2))).dynamics)
+    fleet.pos[:] = [[-3, -3, -10], [-3, 3, -12], [3, -3, -14], [3, 3, -16]]
+    fleet.armed[:] = fleet.in_air[:] = True
+    fleet.mode[:] = int(Mode.OFFBOARD)
+    sp, moved, errors = np.zeros((4, 3)), None, []
+    for k in range(40 * 20):
+        t = k / 20
+        step = fc.step(t, fleet.pos[:, :2].copy(), velocity=fleet.vel[:, :2].copy())
+        if moved is None and fc.formed_at is not None and t - fc.formed_at >= 15.0:
+            fc.set_route(t, [target], None, 2.0, moving=moving)
+            moved = t
+        sp[:, :2] = step.v
+        for _ in range(5):
+            fleet.step(sp, 0.01)
+        errors.append((t, float(step.errors.max())))
+        if moved is not None and t > moved + 12:
+            break
+    e = np.array(errors)
+    return e[(e[:, 0] > moved - 8) & (e[:, 0] < moved), 1].max(), e[e[:, 0] >= moved, 1].max()
+
+
+@pytest.mark.parametrize(("target", "bound"), [([100.0, 0.0], 0.05), ([30.0, -40.0], 0.1)])
+def test_a_move_leader_in_flight_turns_the_formation_as_at_a_corner(target, bound) -> None:
+    """Straight on, or a right angle away from the obstacle, the error after a
+    move-leader stays within ``bound`` of its level before. From rest (as it was, and
+    still is when paused) the same moves raised it from 0.33 to 0.86 and 0.97 m."""
+    before, after = _errors_around_a_move(target, moving=True)
+    assert after <= before + bound, (before, after)
+    stop_and_go = _errors_around_a_move(target, moving=False)[1]
+    assert stop_and_go > after + 0.3, (stop_and_go, after)
 
 
 def test_a_new_formation_is_reassigned_in_phase_two() -> None:

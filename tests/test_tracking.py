@@ -78,6 +78,30 @@ def test_close_corners_widen_the_window_to_keep_the_limit():
     assert np.linalg.norm(ref.acceleration_at(t), axis=1).max() <= 1.002
 
 
+@pytest.mark.parametrize("turn", [0.0, 90.0, 180.0])
+def test_a_route_entered_at_speed_turns_onto_its_leg_within_the_limits(turn: float):
+    """Eq. R4: with an entry velocity the reference comes in at it (a line before τ = 0)
+    and turns onto the new leg as at a corner, not from rest."""
+    entry = np.array([2.0, 0.0])
+    heading = np.radians(turn)
+    leg = Waypoints(np.array([[0.0, 0.0], [20 * np.cos(heading), 20 * np.sin(heading)]]), 2.0)
+    ref = SmoothedTrajectory(leg, 1.0, 1.0, tuple(entry))
+    assert np.allclose(ref.velocity_at(0.0), entry) and np.allclose(ref.velocity_at(-1.0), entry)
+    assert np.allclose(ref.acceleration_at(0.0), 0.0, atol=1e-9)
+    # On the entry line, one lag behind the nominal's start (a box mean of a line).
+    assert np.allclose(ref.position(0.0), -entry * ref.lag, atol=1e-6)
+    t = np.arange(0.0, ref.duration + 1.0, 0.005)
+    a = ref.acceleration_at(t)
+    assert np.linalg.norm(a, axis=1).max() <= 1.002
+    assert (np.linalg.norm(np.diff(a, axis=0), axis=1) / 0.005).max() <= 1.01
+    p, v = ref.position(t), ref.velocity_at(t)
+    assert np.abs(np.diff(p, axis=0) / 0.005 - v[:-1]).max() < 0.01
+    assert np.allclose(ref.position(ref.duration + 1), leg.points[-1])
+    # Straight on, nothing changes speed: no window at all is needed.
+    if turn == 0.0:
+        assert np.allclose(v[t < 9.0], entry, atol=1e-9)
+
+
 # --- the tracking terms (eqs. T2-T7) ----------------------------------------------------
 def test_predicted_error_is_zero_for_a_vehicle_riding_its_moving_slot():
     x = np.array([[1.0, 2.0], [3.0, 4.0]])

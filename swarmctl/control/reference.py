@@ -19,6 +19,13 @@ smoothed route stays inside the convex hull of the route (a fence around the rou
 still holds it) and cuts each corner by about ``V (T_a + T_j) / 8`` for a right angle.
 The reference lags the nominal one by ``(T_a + T_j) / 2``: the time it needs to turn.
 Velocity and acceleration are known in closed form, so they can be fed forward.
+
+A route that takes over from one being flown (an operator's move-leader) is given a
+past: before τ = 0 its nominal came in along a line at the entry velocity ``v_0``,
+
+    v(τ) = v_0,   x^r(τ) = x^r(0) + v_0 τ          (τ < 0)                     (R4)
+
+so its reference starts in motion and turns onto the new route as at a corner.
 """
 
 from __future__ import annotations
@@ -49,11 +56,15 @@ def reference_limits(max_accel: float, response_time: float) -> ReferenceLimits:
     return ReferenceLimits(a, a / response_time if response_time > 0 else a)
 
 
-def smooth(trajectory, limits: ReferenceLimits | None):
-    """The trajectory to fly: smoothed to ``limits`` (eq. R1), or as it is without."""
+def smooth(trajectory, limits: ReferenceLimits | None, entry_velocity: Array | None = None):
+    """The trajectory to fly: smoothed to ``limits`` (eq. R1), or as it is without.
+
+    ``entry_velocity``: the nominal velocity before ``τ = 0`` (default: at rest), for a
+    route that takes over from one being flown (eq. R4)."""
     if limits is None or isinstance(trajectory, SmoothedTrajectory):
         return trajectory
-    return SmoothedTrajectory(trajectory, limits.max_accel, limits.max_jerk)
+    entry = None if entry_velocity is None else tuple(float(x) for x in entry_velocity)
+    return SmoothedTrajectory(trajectory, limits.max_accel, limits.max_jerk, entry)
 
 
 def box_mean(a: np.ndarray, n: int, before: np.ndarray | float) -> np.ndarray:
@@ -87,6 +98,8 @@ class SmoothedTrajectory:
     nominal: object  # swarmctl.control.leader.Trajectory (no import: leader imports us)
     max_accel: float
     max_jerk: float
+    #: The nominal velocity before τ = 0 (None: at rest), eq. R4.
+    entry_velocity: tuple[float, ...] | None = None
     t_accel: float = field(init=False)
     t_jerk: float = field(init=False)
     _t: np.ndarray = field(init=False, repr=False)
@@ -120,9 +133,13 @@ class SmoothedTrajectory:
         for name, value in (("_t", t), ("_p", p.reshape(-1, d)), ("_v", v), ("_a", a)):
             object.__setattr__(self, name, value)
 
+    def _entry(self, d: int) -> np.ndarray:
+        return np.zeros(d) if self.entry_velocity is None else np.array(self.entry_velocity)
+
     def _largest_change(self, span: float) -> float:
         tau = np.arange(-GRID, span + 2 * GRID, GRID)
-        v = np.where((tau < 0)[:, None], 0.0, self.nominal.velocity_at(tau))
+        entry = self._entry(np.asarray(self.nominal.position(0.0)).shape[-1])
+        v = np.where((tau < 0)[:, None], entry, self.nominal.velocity_at(tau))
         return float(np.linalg.norm(np.diff(v, axis=0), axis=-1).max()) if len(v) > 1 else 0.0
 
     def _filtered(self, span: float, t_a: float, t_j: float):
@@ -131,15 +148,25 @@ class SmoothedTrajectory:
         # The nominal one sample late, so that the reference is at rest at τ = 0 (and
         # its acceleration starts from zero there, not from its first ramp step).
         late = t - GRID
-        v = np.where((late < 0)[:, None], 0.0, self.nominal.velocity_at(late))
-        p = self.nominal.position(np.maximum(late, 0.0))
+        p0 = np.asarray(self.nominal.position(0.0), float)
+        entry = self._entry(p0.shape[-1])
+        # Before τ = 0 the nominal came in along a line at the entry velocity (eq. R4):
+        # the boxes are given that much of it, and its samples dropped after.
+        back = n_a + n_j
+        late = np.concatenate([GRID * np.arange(-back, 0) - GRID, late])
+        v = np.where((late < 0)[:, None], entry, self.nominal.velocity_at(late))
+        p = np.where(
+            (late < 0)[:, None],
+            p0 + np.minimum(late, 0.0)[:, None] * entry,
+            self.nominal.position(np.maximum(late, 0.0)),
+        )
         # One box each for position and velocity keeps them consistent; the acceleration
         # is the exact difference of the first box, averaged by the second.
-        vb = box_mean(box_mean(v, n_a, 0.0), n_j, 0.0)
+        vb = box_mean(box_mean(v, n_a, entry), n_j, entry)
         pb = box_mean(box_mean(p, n_a, p[0]), n_j, p[0])
-        shifted = np.concatenate([np.zeros_like(v[:n_a]), v[:-n_a]])[: len(v)]
+        shifted = np.concatenate([np.broadcast_to(entry, v[:n_a].shape), v[:-n_a]])[: len(v)]
         ab = box_mean((v - shifted) / (n_a * GRID), n_j, 0.0)
-        return t, pb, vb, ab
+        return t, pb[back:], vb[back:], ab[back:]
 
     @staticmethod
     def _jerk(a: np.ndarray) -> float:
@@ -176,7 +203,7 @@ class SmoothedTrajectory:
     def velocity_at(self, tau: Array | float) -> Array:
         tau = np.asarray(tau, dtype=float)
         v = self._interp(self._v, tau)
-        v = np.where((tau < 0)[..., None], 0.0, v)
+        v = np.where((tau < 0)[..., None], self._v[0], v)
         beyond = tau > self._t[-1]
         if np.any(beyond):
             late = self.nominal.velocity_at(np.maximum(tau - self.lag, 0.0))

@@ -19,9 +19,12 @@ from swarmctl.control.leader import ModifiedLeader
 from swarmctl.control.methods import FormationController, make_controller
 from swarmctl.control.metrics import formation_status
 from swarmctl.control.obstacles import Ball, Obstacle
-from swarmctl.control.reference import smooth
+from swarmctl.control.reference import SmoothedTrajectory, smooth
 from swarmctl.control.setup import FormationSetup
 from swarmctl.control.tasks import Array
+
+#: Builds of a new route at most, to start its reference where the one flown is.
+ROUTE_FITS = 4
 
 
 @dataclass(frozen=True)
@@ -88,17 +91,50 @@ class FormationControl:
         self.held_since = None
 
     def set_route(
-        self, t: float, waypoints: Array | None, velocity: Array | None, speed: float
+        self,
+        t: float,
+        waypoints: Array | None,
+        velocity: Array | None,
+        speed: float,
+        moving: bool = True,
     ) -> None:
-        """A new route for the leader, starting where the formation centre is now."""
+        """A new route for the leader from time ``t``, taking over from the one flown.
+
+        While the formation flies a smoothed route (``moving``, released), the new one
+        starts where that route's nominal centre is and comes in at its velocity, so the
+        reference turns onto it within its acceleration and jerk limits, as at one of
+        the route's own corners (eq. R4), instead of stopping dead and starting from
+        rest; otherwise (held, paused, still forming) it starts from rest where the
+        formation centre is.
+        """
         from swarmctl.control.leader import ConstantVelocity, Waypoints
 
-        here = self.leader.position.copy()
-        if waypoints is not None:
-            trajectory = Waypoints(np.vstack([here, np.asarray(waypoints, float)]), speed)
+        def route(start: Array, entry: Array | None):
+            if waypoints is not None:
+                nominal = Waypoints(np.vstack([start, np.asarray(waypoints, float)]), speed)
+            else:
+                nominal = ConstantVelocity(start, np.asarray(velocity, float))
+            return smooth(nominal, self.sc.reference, entry)
+
+        old = self.leader.trajectory
+        released = self.released_at is not None and t >= self.released_at
+        if moving and released and isinstance(old, SmoothedTrajectory):
+            # The reference flown now, position and velocity. The new nominal runs ahead
+            # of its reference by the new windows' lag (eq. R4), and the windows depend
+            # a little on where the nominal starts: a few builds find the start.
+            tau = t - self.released_at
+            here, entry = np.asarray(old.position(tau), float), old.velocity_at(tau)
+            start = here
+            new = route(start, entry)
+            for _ in range(ROUTE_FITS):
+                miss = here - new.position(0.0)
+                if np.linalg.norm(miss) < 1e-6:
+                    break
+                start = start + miss
+                new = route(start, entry)
         else:
-            trajectory = ConstantVelocity(here, np.asarray(velocity, float))
-        self.leader.trajectory = smooth(trajectory, self.sc.reference)
+            new = route(self.leader.position.copy(), None)
+        self.leader.trajectory = new
         self.released_at = t
         self.held_since = None
 

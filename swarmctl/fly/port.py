@@ -232,7 +232,8 @@ class FlightPort:
                 waypoints = [list(w[:3]) if len(w) >= 3 else [*w[:2], up] for w in waypoints]
             if velocity is not None:
                 velocity = list(velocity[:3]) + [0.0] * (3 - len(velocity))
-        f.control.set_route(f.mission_time(), waypoints, velocity, speed or 0.0)
+        paused = f.supervisor.paused_at is not None
+        f.control.set_route(f.mission_time(), waypoints, velocity, speed or 0.0, not paused)
         f.status.route = route_of(f.control.leader.trajectory)  # all of it still ahead
         what = (
             f"{len(waypoints)} waypoint(s) at {speed:g} m/s"
