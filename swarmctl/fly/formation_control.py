@@ -100,11 +100,11 @@ class FormationControl:
     ) -> None:
         """A new route for the leader from time ``t``, taking over from the one flown.
 
-        While the formation flies a smoothed route (``moving``, released), the new one
-        starts where that route's nominal centre is and comes in at its velocity, so the
-        reference turns onto it within its acceleration and jerk limits, as at one of
-        the route's own corners (eq. R4), instead of stopping dead and starting from
-        rest; otherwise (held, paused, still forming) it starts from rest where the
+        While the formation flies a smoothed route (``moving``, released), the new
+        reference starts where the one flown is now, at its velocity, and turns onto the
+        new route within its acceleration and jerk limits, as at one of the route's own
+        corners (eq. R4), instead of stopping dead and starting from rest; otherwise
+        (paused, still forming, or no smoothing) the route starts from rest where the
         formation centre is.
         """
         from swarmctl.control.leader import ConstantVelocity, Waypoints
