@@ -113,6 +113,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="plant dynamics: first-order multicopter velocity response",
     )
     p.add_argument("--loss", type=float, default=0.0, help="packet loss on every link (%%)")
+    p.add_argument(
+        "--burst",
+        type=float,
+        default=0.0,
+        help="the loss comes in fades of this mean length (simulated s; 0: independent)",
+    )
     p.add_argument("--latency", type=float, default=0.0, help="one-way latency (ms)")
     p.add_argument("--jitter", type=float, default=0.0, help="latency jitter (ms)")
     p.add_argument(
@@ -205,6 +211,7 @@ async def serve(
     jitter: float = 0.0,
     faults_file: str | None = None,
     *,
+    burst: float = 0.0,
     networks: int = 1,
     stride: int | None = None,
     index: int | None = None,
@@ -226,6 +233,7 @@ async def serve(
             await sitl.start()
             for v in sitl.vehicles:
                 v.faults.loss = loss / 100
+                v.faults.burst = burst
                 v.faults.latency = latency / 1000
                 v.faults.jitter = jitter / 1000
             if schedule:
@@ -354,6 +362,7 @@ def main(argv: Sequence[str] | None = None, prog: str = "python -m swarmctl_sitl
             a.latency,
             a.jitter,
             a.faults,
+            burst=a.burst,
             networks=a.networks,
             stride=a.network_stride,
             index=a.network_index,

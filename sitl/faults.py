@@ -41,6 +41,9 @@ class Faults:
     """
 
     loss: float = 0.0
+    #: Mean length (simulated s) of a fade: with it, ``loss`` comes in bursts (below);
+    #: 0: every datagram is lost or not on its own.
+    burst: float = 0.0
     latency: float = 0.0
     #: Each datagram's delay is ``latency`` ± uniform(``jitter``), never below zero.
     jitter: float = 0.0
@@ -71,6 +74,9 @@ class Faults:
     prearm_fail: str = ""
     #: Pending changes ``(time, {field: value})`` in time order; see :meth:`at`.
     schedule: list[tuple[float, dict[str, Any]]] = field(default_factory=list)
+    #: The fade process (``burst``): in a fade now, and until when (simulated s).
+    _fading: bool = field(default=False, init=False, repr=False)
+    _fade_flip: float | None = field(default=None, init=False, repr=False)
 
     def __setattr__(self, name: str, value: Any) -> None:
         if name == "failure" and value not in FAILURES:
@@ -99,8 +105,30 @@ class Faults:
             pending, self.cuts_after_target = self.cuts_after_target, []
             self.cuts = [*self.cuts, *((t + a, t + b) for a, b in pending)]
 
-    def drops(self, rng: random.Random) -> bool:
-        return self.loss > 0 and rng.random() < self.loss
+    def drops(self, rng: random.Random, t: float) -> bool:
+        """Whether a datagram at simulated time ``t`` is lost (either direction)."""
+        if self.loss <= 0:
+            return False
+        if not self.burst:
+            return rng.random() < self.loss
+        return self._in_fade(rng, t)
+
+    def _in_fade(self, rng: random.Random, t: float) -> bool:
+        """Bursty loss, the simple Gilbert model in time: the vehicle's radio path is
+        either clear (everything passes) or in a fade (nothing does, either way), for
+        exponentially distributed spells, fades of mean ``burst`` and clear spells of
+        mean ``burst (1 - loss) / loss``, so that ``loss`` is the share of time in a
+        fade and so the long-run share of datagrams lost. Radio links lose frames in
+        runs (multipath fades, interference), not one at a time: at the same mean loss,
+        a fade of a second silences every stream of the vehicle at once."""
+        clear = self.burst * (1.0 - self.loss) / self.loss
+        if self._fade_flip is None:  # start in the stationary distribution
+            self._fading = rng.random() < self.loss
+            self._fade_flip = t + rng.expovariate(1.0 / (self.burst if self._fading else clear))
+        while t >= self._fade_flip:
+            self._fading = not self._fading
+            self._fade_flip += rng.expovariate(1.0 / (self.burst if self._fading else clear))
+        return self._fading
 
     def delay(self, rng: random.Random) -> float:
         """Simulated seconds this datagram is held back."""
@@ -168,12 +196,13 @@ class Faults:
         for k, v in _HEALTHY.items():
             setattr(self, k, list(v) if k in _WINDOWS else v)
         self.schedule.clear()
+        self._fade_flip = None
 
 
 _RATES = {"loss", "duplicate", "reorder"}
-_NON_NEGATIVE = {"latency", "jitter", "reorder_delay", "gps_noise", "gps_noise_tau"}
+_NON_NEGATIVE = {"latency", "jitter", "reorder_delay", "gps_noise", "gps_noise_tau", "burst"}
 _WINDOWS = {"cuts", "cuts_after_target"}
-_SETTABLE = {f.name for f in fields(Faults)} - {"schedule"}
+_SETTABLE = {f.name for f in fields(Faults) if not f.name.startswith("_")} - {"schedule"}
 _HEALTHY: dict[str, Any] = {
     f.name: ([] if f.name in _WINDOWS else f.default) for f in fields(Faults) if f.name in _SETTABLE
 }

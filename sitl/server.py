@@ -556,7 +556,7 @@ class Sitl:
         if fa.link_down(t):
             return
         for link in self.links_of[v.sysid]:
-            if fa.drops(self.rng):
+            if fa.drops(self.rng, t):
                 link.counters.dropped_by_faults += 1
                 continue
             buf = link.pack(v.sysid, msg)
@@ -593,7 +593,7 @@ class Sitl:
             return
         for v in recipients:
             fa = v.faults
-            if fa.link_down(self.sim_time) or fa.drops(self.rng):
+            if fa.link_down(self.sim_time) or fa.drops(self.rng, self.sim_time):
                 link.counters.dropped_by_faults += 1
                 continue
             if fa.latency or fa.jitter:

@@ -182,6 +182,54 @@ def test_loss_half_of_the_telemetry_arrives() -> None:
     asyncio.run(main())
 
 
+def _runs(lost: list[bool]) -> list[int]:
+    """Lengths of the runs of consecutive losses."""
+    return [len(list(g)) for k, g in itertools.groupby(lost) if k]
+
+
+@pytest.mark.parametrize("burst", [0.0, 0.5, 2.0])
+def test_bursty_loss_keeps_its_mean_and_comes_in_fades_of_the_burst_length(burst) -> None:
+    """The simple Gilbert model in time: loss 0.2 is the share lost, whatever the burst;
+    with ``burst`` the losses come in runs of ``burst`` seconds on average."""
+    import random
+
+    f, rng = Faults(loss=0.2, burst=burst), random.Random(7)
+    dt, n = 0.01, 400_000  # 100 datagrams a second for 4000 s
+    lost = [f.drops(rng, k * dt) for k in range(n)]
+    assert sum(lost) / n == pytest.approx(0.2, abs=0.02)
+    runs = _runs(lost)
+    if burst:
+        assert statistics.mean(runs) * dt == pytest.approx(burst, rel=0.15)
+    else:  # independent: geometric runs of mean 1 / (1 - loss)
+        assert statistics.mean(runs) == pytest.approx(1.25, rel=0.05)
+    f.clear()
+    assert not f.drops(rng, n * dt) and f.burst == 0.0
+
+
+@pytest.mark.integration
+def test_a_fade_silences_the_vehicle_both_ways_while_it_lasts() -> None:
+    """Over UDP at 20 % loss in fades of 1 s: a stream arrives in whole seconds with
+    second-long holes (white loss of the same mean leaves none over 0.3 s), and the
+    share that arrives is still about 0.8."""
+
+    async def main() -> None:
+        async with running(2) as (sitl, (g0, g1)):
+            sitl.vehicles[0].faults.loss = 0.2
+            sitl.vehicles[0].faults.burst = 1.0
+            t0 = sitl.sim_time + 0.05
+            await sim_wait(sitl, 40.0)
+            t1 = sitl.sim_time - 0.2
+            assert 0.6 < gpi_rate(g0, t0, t1) < 0.95
+            assert gpi_rate(g1, t0, t1) > 0.85
+            stamps = sorted(
+                m.time_boot_ms / 1000 for m in g0.of(GPI) if t0 <= m.time_boot_ms / 1000 < t1
+            )
+            holes = [b - a for a, b in itertools.pairwise(stamps) if b - a > 0.3]
+            assert len(holes) >= 3 and max(holes) > 0.8, holes
+
+    asyncio.run(main())
+
+
 @pytest.mark.integration
 def test_total_loss_nothing_arrives_and_commands_are_not_acted_on() -> None:
     async def main() -> None:

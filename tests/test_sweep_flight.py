@@ -80,6 +80,8 @@ def test_faults_parse_with_units_of_the_stand_in() -> None:
         ({"cut": {"vehicle": 2, "at": 1}}, "sitl.faults.cut.for"),
         ({"cut": {"vehicle": 2, "at": 1, "for": 0}}, "sitl.faults.cut.for"),
         ({"drop": 0.1}, "sitl.faults.drop"),
+        ({"burst": 1.0}, "set loss too"),
+        ({"loss": 0.1, "burst": -1}, "sitl.faults.burst"),
     ],
 )
 def test_bad_faults_are_refused_naming_the_field(faults: dict, says: str) -> None:
@@ -92,6 +94,7 @@ def test_faults_reach_every_vehicle_and_the_cut_its_one() -> None:
     m = parse_mission(
         rect4_with(
             loss=0.1,
+            burst=0.5,
             latency=0.1,
             jitter=0.05,
             gps_noise=0.5,
@@ -105,7 +108,7 @@ def test_faults_reach_every_vehicle_and_the_cut_its_one() -> None:
     sitl = Sitl(cfg)  # builds the vehicles; opens nothing
     for k, v in enumerate(sitl.vehicles):
         f = v.faults
-        assert (f.loss, f.latency, f.jitter, f.gps_noise) == (0.1, 0.1, 0.05, 0.5)
+        assert (f.loss, f.burst, f.latency, f.jitter, f.gps_noise) == (0.1, 0.5, 0.1, 0.05, 0.5)
         assert f.cuts == [] and f.cuts_after_target == ([(10.0, 14.0)] if k == 2 else [])
     # Several networks: the cut goes to the stand-in holding that vehicle, indexed in it.
     assert fault_schedule(m.sitl.faults, first=2, count=2)[-1]["vehicle"] == 0

@@ -5,7 +5,7 @@ random in the box with the mission's seed) about ``sitl.home``, which is then th
 shared frame's origin, so the mission's coordinates are the SITL's.
 
 ``sitl.faults`` (:mod:`swarmctl.mission.faults`) become the stand-in's fault schedule
-(:func:`fault_schedule`): loss, latency, jitter and GPS noise on every vehicle from its
+(:func:`fault_schedule`): loss (in bursts, with ``burst``), latency, jitter and GPS noise on every vehicle from its
 start, the cut on its one vehicle ``at`` seconds after formation control starts; the wind goes into the stand-in's
 dynamics. The stand-in itself knows nothing of missions.
 """
@@ -100,6 +100,8 @@ def fault_schedule(faults: SitlFaultsSpec, first: int = 0, count: int = 1) -> li
     link = {k: v for k, v in link.items() if v}
     if faults.gps_noise:
         link["gps_noise_tau"] = faults.gps_noise_tau
+    if faults.loss and faults.burst:
+        link["burst"] = faults.burst
     if link:
         events.append({"t": 0.0, "vehicle": "all", **link})
     cut = faults.cut

@@ -42,6 +42,10 @@ class SitlFaultsSpec(Section):
 
     #: Fraction of datagrams dropped, each direction drawing its own (0.1 is 10 %).
     loss: Annotated[float, Field(ge=0, lt=1)] = 0.0
+    #: Mean length (s) of a fade: the loss then comes in bursts, the whole link of a
+    #: vehicle silent both ways for spells of this mean, ``loss`` of the time (the
+    #: simple Gilbert model); 0: every datagram is lost or not on its own.
+    burst: Annotated[float, Field(ge=0, le=60)] = 0.0
     #: One-way delay of every datagram (s), each direction.
     latency: Annotated[float, Field(ge=0, le=MAX_LATENCY)] = 0.0
     #: Each datagram's delay is ``latency`` ± uniform(``jitter``) s, never below zero.
@@ -71,6 +75,8 @@ class SitlFaultsSpec(Section):
     def _sane(self) -> SitlFaultsSpec:
         if any(abs(w) > 30 for w in self.wind):
             raise ValueError("wind is [north, east] m/s; above 30 m/s no multicopter flies")
+        if self.burst and not self.loss:
+            raise ValueError("burst is the mean length of the fades of the loss: set loss too")
         return self
 
     @property
