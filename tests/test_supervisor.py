@@ -465,3 +465,42 @@ def test_the_telemetry_keeps_the_long_silences_of_a_link() -> None:
     assert list(t.silences) == [(wall, pytest.approx(2.1))]
     assert t.silence_since(wall - 1.0, wall + 0.1) == pytest.approx(2.1)
     assert t.silence_since(wall + 0.05, wall + 0.3) == pytest.approx(0.3)  # the open gap
+
+
+def test_two_silences_a_blip_apart_are_one_for_the_setpoint_timeout() -> None:
+    """The bursty-loss study's misread takeover: two fades of 0.6 s and 0.5 s with one
+    position between them. No setpoint need have passed in that blip, so the vehicle's
+    1 s timeout saw 1.2 s of silence; the longest single gap (0.6 s) said a pilot."""
+    from swarmctl.link.telemetry import Telemetry
+
+    t = Telemetry()
+    fix = (0, 473977420, 85455940, 488000, 10000, 0, 0, 0, 0)
+    wall = 100.0
+    for _ in range(50):  # 10 Hz
+        t.position_fields(fix, wall)
+        wall += 0.1
+    wall += 0.5  # a fade: the next position 0.6 s after the last
+    t.position_fields(fix, wall)
+    blip = wall
+    wall += 0.6  # and another, right after the one position of a blip
+    t.position_fields(fix, wall)
+    for _ in range(3):
+        wall += 0.1
+        t.position_fields(fix, wall)
+    assert t.silence_since(blip - 1.0, wall) == pytest.approx(0.6)  # one at a time
+    assert t.silence_since(blip - 1.0, wall, merge=0.1) == pytest.approx(1.2)
+    # Clear for 0.3 s between two fades: longer than the merge, so two silences.
+    u = Telemetry()
+    w = 100.0
+    for gap in [0.1] * 20 + [0.6] + [0.1] * 3 + [0.5, 0.1]:
+        u.position_fields(fix, w)
+        w += gap
+    u.position_fields(fix, w)
+    assert u.silence_since(0.0, w, merge=0.1) == pytest.approx(0.6)
+    # Still open: the open gap joins the last silence when it follows it closely.
+    wall += 0.1
+    t.position_fields(fix, wall)  # the clear spell ends ...
+    assert t.silence_since(blip - 1.0, wall + 0.5, merge=0.1) == pytest.approx(1.2)
+    assert t.silence_since(blip - 1.0, wall + 0.5, merge=0.5) == pytest.approx(
+        wall + 0.5 - (blip - 0.6)
+    )

@@ -89,6 +89,10 @@ NOT_YET = (M.MAV_RESULT_FAILED, M.MAV_RESULT_TEMPORARILY_REJECTED)
 #: Vehicle seconds of setpoint history the supervisor sees (a vehicle's HEARTBEAT
 #: showing it left the velocity mode arrives up to a second or two after the gap).
 GAP_LOOKBACK = 5.0
+#: Silences of a link fewer than this many setpoint periods apart are judged as one
+#: (``Telemetry.silence_since``): a fade that lets a position through in a blip may let
+#: no setpoint through (found by the bursty-loss study, docs/reliability.md).
+SILENCE_MERGE_PERIODS = 2.0
 
 
 @dataclass
@@ -889,6 +893,9 @@ class Flight:
         mode = tuple(t.mode for t in tels)
         lookback = wall - GAP_LOOKBACK / rate
         quiet_since = self._silence_since(lookback)
+        # Silences closer than two setpoint periods are one: no setpoint need have got
+        # through between them, so the autopilot's timeout saw them as one.
+        merge = SILENCE_MERGE_PERIODS * self.streamer.period / rate
         return Snapshot(
             t=self.mission_time(wall),
             since_last_tick=since_last_tick,
@@ -902,7 +909,7 @@ class Flight:
             mode=mode,
             relative_altitude=rows[:, 3].copy(),
             stream_gap=np.array([v.stream_gap(lookback, wall) * rate for v in self.vehicles]),
-            silence=np.array([t.silence_since(quiet_since, wall) for t in tels]) * rate,
+            silence=np.array([t.silence_since(quiet_since, wall, merge) for t in tels]) * rate,
             velocity=rows[:, 4:7].copy(),
         )
 

@@ -35,12 +35,34 @@ class GapLog:
             return True
         return False
 
-    def longest(self, since: float, open_gap: float = 0.0) -> float:
+    def longest(
+        self, since: float, open_gap: float = 0.0, now: float = 0.0, merge: float = 0.0
+    ) -> float:
         """The longest gap kept that ended after ``since`` (wall), or ``open_gap`` (the
-        one still open, wall s) if longer."""
+        one still open at ``now``, wall s) if longer.
+
+        With ``merge`` (wall s), gaps less than that apart count as one, from the start
+        of the first to the end of the last: a fade that lets one frame through in a
+        blip shorter than the other direction's period silences that direction for the
+        whole span, so for an autopilot's setpoint timeout it is one silence.
+        """
         if not self.gaps:  # the usual case
             return open_gap
-        return max(max((g for end, g in self.gaps if end >= since), default=0.0), open_gap)
+        if merge <= 0:
+            return max(max((g for end, g in self.gaps if end >= since), default=0.0), open_gap)
+        worst, run_start, run_end = 0.0, None, None
+        for end, g in self.gaps:
+            start = end - g
+            if run_end is None or start - run_end > merge:
+                run_start = start
+            run_end = end
+            if end >= since:
+                worst = max(worst, end - run_start)
+        if open_gap > 0:
+            start = now - open_gap
+            joined = run_end is not None and start - run_end <= merge
+            worst = max(worst, now - run_start if joined else open_gap)
+        return worst
 
     def __iter__(self):
         return iter(self.gaps)

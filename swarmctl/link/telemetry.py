@@ -115,12 +115,13 @@ class Telemetry:
         self.velocity = (vx / 100.0, vy / 100.0, vz / 100.0)
         self.heading = None if hdg == 65535 else hdg / 100.0  # UINT16_MAX: unknown
 
-    def silence_since(self, since: float, now: float) -> float:
+    def silence_since(self, since: float, now: float, merge: float = 0.0) -> float:
         """The longest wall-time gap between two positions that ended after ``since``
         (wall), counting the one still open ``now``: how long the vehicle's link was
-        silent, which explains it leaving the velocity mode as much as a pilot would."""
+        silent, which explains it leaving the velocity mode as much as a pilot would.
+        Silences less than ``merge`` wall s apart count as one (``GapLog.longest``)."""
         open_gap = 0.0 if self.position_at is None else now - self.position_at
-        return self.silences.longest(since, open_gap)
+        return self.silences.longest(since, open_gap, now, merge)
 
     def set_mode_names(self, mode_names: Callable[[int], str]) -> None:
         self.mode_names = mode_names
