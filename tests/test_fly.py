@@ -255,7 +255,10 @@ def test_link_loss_land_policy_lands_everyone(tmp_path) -> None:
     assert result.outcome == LAND_ALL
     assert [e.sysid for e in events(result, "vehicle-lost")] == [4]
     assert not truth["armed"][:3].any() and not truth["in_air"][:3].any()
-    # Vehicle 4 is still silent: the end does not call the flight landed.
+    # Vehicle 4 is still silent: the end waited for it (two link timeouts), then does
+    # not call the flight landed.
+    (listen,) = events(result, "end-listen")
+    assert "vehicles [4]" in listen.message and "up to 4 s" in listen.message
     assert not result.landed
     (up,) = events(result, "not-landed")
     assert up.sysid == 4 and up.data["where"] == "unknown" and up.level == "warning"

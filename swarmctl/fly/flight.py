@@ -93,6 +93,9 @@ GAP_LOOKBACK = 5.0
 #: (``Telemetry.silence_since``): a fade that lets a position through in a blip may let
 #: no setpoint through (found by the bursty-loss study, docs/reliability.md).
 SILENCE_MERGE_PERIODS = 2.0
+#: Link timeouts the end waits at most for a vehicle armed during the flight that is not
+#: heard, before judging it (``Flight._hear_the_silent``).
+END_LISTEN = 2.0
 
 
 @dataclass
@@ -984,8 +987,32 @@ class Flight:
         if late:
             await self._hold(late)
             await self._land_in_order(late)
+        await self._hear_the_silent()
         self._phase(Phase.DONE)
         return self._judge_end(outcome)
+
+    async def _hear_the_silent(self) -> None:
+        """Before the end is judged, wait up to END_LISTEN link timeouts (vehicle time)
+        for every vehicle armed during the flight that is not heard now: one in a radio
+        fade as the last vehicle lands would otherwise end "state unknown" although it
+        is down (the bursty-loss study, docs/reliability.md)."""
+        timeout = self.mission.failsafe.link_timeout
+        tels = [v.telemetry for v in self.vehicles]
+
+        def silent() -> list[int]:
+            heard = self.snapshot().heard_age < timeout
+            return [k for k, t in enumerate(tels) if t.ever_armed and not heard[k]]
+
+        waiting = silent()
+        if not waiting:
+            return
+        wait = END_LISTEN * timeout
+        ids = [self.vehicles[k].id for k in waiting]
+        self.emit("end-listen", f"waiting up to {wait:g} s to hear vehicles {ids} before the end")
+        loop = asyncio.get_running_loop()
+        until = loop.time() + self.clock.wall_seconds(wait)
+        while silent() and loop.time() < until:
+            await asyncio.sleep(0.05)
 
     def _reclaim_lost(self) -> list[int]:
         """Lost vehicles heard again: now "back" (reported), so the end brings them down."""
