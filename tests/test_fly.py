@@ -411,6 +411,32 @@ def test_a_stall_of_the_whole_process_is_waited_out_by_the_bundled_sitl(tmp_path
     assert "held the simulation up 1 time past 50 ms" in warning.message
 
 
+def test_a_land_unanswered_through_all_its_tries_is_sent_again(tmp_path) -> None:
+    """Vehicle 2's link is cut for 8 s as the landing begins: its LAND goes unanswered
+    through all 12 tries (6 s), as in a long radio fade. It used to be left hovering in
+    HOLD; the next round of tries lands it."""
+    m = mission(leader={**BASE["leader"], "waypoints": [[12, 0]]}, obstacles=[])
+    cut: list[float] = []
+
+    def on_event(event) -> None:  # synchronous: before the first LAND goes out
+        if event.kind == "phase" and event.message.endswith("→ landing") and not cut:
+            sitl = flight_box["flight"].sitl
+            cut.append(sitl.sim_time)
+            sitl.vehicles[1].faults.cuts.append((sitl.sim_time, sitl.sim_time + 8.0))
+
+    flight_box: dict = {}
+
+    async def listen(flight: Flight) -> None:
+        flight_box["flight"] = flight
+        flight.port.subscribe(on_event)
+
+    result, _flight, truth = fly(m, tmp_path, listen)
+    assert cut, kinds(result)
+    failed = [e for e in events(result, "command-failed") if e.sysid == 2]
+    assert failed and "land failed" in failed[0].message
+    assert result.landed and all_down(truth), [e.message for e in result.events[-6:]]
+
+
 def test_bad_mission_file_commands_nothing(tmp_path) -> None:
     import subprocess
     import sys

@@ -96,6 +96,9 @@ SILENCE_MERGE_PERIODS = 2.0
 #: Link timeouts the end waits at most for a vehicle armed during the flight that is not
 #: heard, before judging it (``Flight._hear_the_silent``).
 END_LISTEN = 2.0
+#: Rounds of a LAND or RTL command (each of COMMAND_TRIES tries) before a vehicle is left
+#: to its own failsafes at the end.
+BRING_DOWN_ROUNDS = 3
 
 
 @dataclass
@@ -1081,7 +1084,14 @@ class Flight:
         state = VehicleState.LANDING if action == "land" else VehicleState.RETURNING
         for k in ks:
             self.supervisor.set_state(k, state)
-        await self._each(ks, action, verb)
+        done = await self._each(ks, action, verb)
+        for _ in range(BRING_DOWN_ROUNDS - 1):
+            # A command that went unanswered through all its tries (a long radio fade)
+            # leaves an armed vehicle in the air: ask again, a few whole rounds.
+            again = [k for k, ok in done.items() if not ok and self.vehicles[k].armed]
+            if not again:
+                break
+            done |= await self._each(again, action, verb)
         for k in ks:
             await self.vehicles[k].stop_velocity_control()
         timeout = max(self.plan.altitudes.max() / 0.5 + 30.0, 60.0) if self.plan else 60.0
