@@ -985,12 +985,13 @@ class Flight:
             await self._land_in_order(flying)
         else:
             await self._bring_down(flying, action)
-        # Lost vehicles heard again meanwhile: hold, then land them too.
+        # Lost vehicles heard again meanwhile, or while the end listens for the silent
+        # ones: hold, then land them too.
+        await self._hear_the_silent()
         late = [k for k in self._reclaim_lost() if self.vehicles[k].armed]
         if late:
             await self._hold(late)
             await self._land_in_order(late)
-        await self._hear_the_silent()
         self._phase(Phase.DONE)
         return self._judge_end(outcome)
 
