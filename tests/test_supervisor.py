@@ -450,15 +450,26 @@ def test_end_a_lost_vehicle_heard_again_becomes_ours_to_land():
     assert s.heard_again(snap(t=9.1)) == ([], [])  # once
 
 
-def test_the_telemetry_keeps_the_long_silences_of_a_link() -> None:
+FIX = (0, 473977420, 85455940, 488000, 10000, 0, 0, 0, 0)  # a GLOBAL_POSITION_INT's fields
+
+
+def positions_at(gaps: list[float], wall: float = 100.0):
+    """A Telemetry that got a position at ``wall`` and then after each of ``gaps`` (wall
+    s); with the wall time of the last."""
     from swarmctl.link.telemetry import Telemetry
 
     t = Telemetry()
-    fix = (0, 473977420, 85455940, 488000, 10000, 0, 0, 0, 0)
-    wall = 100.0
-    for _ in range(50):  # 10 Hz
-        t.position_fields(fix, wall)
-        wall += 0.1
+    t.position_fields(FIX, wall)
+    for gap in gaps:
+        wall += gap
+        t.position_fields(FIX, wall)
+    return t, wall
+
+
+def test_the_telemetry_keeps_the_long_silences_of_a_link() -> None:
+    t, wall = positions_at([0.1] * 49)  # 10 Hz
+    fix = FIX
+    wall += 0.1
     assert t.silence_since(0.0, wall) == pytest.approx(0.1)  # none kept, 0.1 s open
     wall += 2.0  # a cut link
     t.position_fields(fix, wall)
@@ -471,15 +482,9 @@ def test_two_silences_a_blip_apart_are_one_for_the_setpoint_timeout() -> None:
     """The bursty-loss study's misread takeover: two fades of 0.6 s and 0.5 s with one
     position between them. No setpoint need have passed in that blip, so the vehicle's
     1 s timeout saw 1.2 s of silence; the longest single gap (0.6 s) said a pilot."""
-    from swarmctl.link.telemetry import Telemetry
-
-    t = Telemetry()
-    fix = (0, 473977420, 85455940, 488000, 10000, 0, 0, 0, 0)
-    wall = 100.0
-    for _ in range(50):  # 10 Hz
-        t.position_fields(fix, wall)
-        wall += 0.1
-    wall += 0.5  # a fade: the next position 0.6 s after the last
+    t, wall = positions_at([0.1] * 49)  # 10 Hz
+    fix = FIX
+    wall += 0.6  # a fade: the next position 0.6 s after the last
     t.position_fields(fix, wall)
     blip = wall
     wall += 0.6  # and another, right after the one position of a blip
@@ -490,12 +495,7 @@ def test_two_silences_a_blip_apart_are_one_for_the_setpoint_timeout() -> None:
     assert t.silence_since(blip - 1.0, wall) == pytest.approx(0.6)  # one at a time
     assert t.silence_since(blip - 1.0, wall, merge=0.1) == pytest.approx(1.2)
     # Clear for 0.3 s between two fades: longer than the merge, so two silences.
-    u = Telemetry()
-    w = 100.0
-    for gap in [0.1] * 20 + [0.6] + [0.1] * 3 + [0.5, 0.1]:
-        u.position_fields(fix, w)
-        w += gap
-    u.position_fields(fix, w)
+    u, w = positions_at([0.1] * 20 + [0.6] + [0.1] * 3 + [0.5, 0.1])
     assert u.silence_since(0.0, w, merge=0.1) == pytest.approx(0.6)
     # Still open: the open gap joins the last silence when it follows it closely.
     wall += 0.1
