@@ -254,8 +254,8 @@ async def serve(
                     _print_vehicles(sitl, indent="    ")
         await stop.wait()
         for sitl in sitls:
-            if sitl.host_stalls:
-                print(f"SITL: {sitl.host_stall_summary()}", flush=True)
+            if (stalls := sitl.host_stall_summary()) is not None:
+                print(f"SITL: {stalls}", flush=True)
         print("SITL: stopping", flush=True)
     finally:
         for sitl in sitls:

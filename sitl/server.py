@@ -286,11 +286,12 @@ class Sitl:
             self._wall0 += late - limit
             self.host_stalls.append(late - limit)
 
-    def host_stall_summary(self) -> str:
-        """One line on the host stalls the world waited out (for logs and the CLI)."""
+    def host_stall_summary(self) -> str | None:
+        """One line on the host stalls the world waited out (for logs and the CLI);
+        None when there were none."""
         held = self.host_stalls
         if not held:
-            return "no host stall held the simulation up"
+            return None
         limit_ms = self.cfg.max_host_stall * 1000
         return (
             f"the host held the simulation up {len(held)} time{'s' * (len(held) != 1)}"

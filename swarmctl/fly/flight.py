@@ -69,6 +69,7 @@ from swarmctl.fly.supervisor import (
     VehicleEnd,
     clear_to_land,
     end_report,
+    judged_at_end,
     takeoff_waves,
     to_bring_down,
 )
@@ -463,8 +464,8 @@ class Flight:
         with contextlib.suppress(Exception):
             self._refresh_status()  # the final states (landed) for every view
         for sitl in self.sitls:
-            if sitl.host_stalls:
-                self.emit("sitl", f"bundled SITL: {sitl.host_stall_summary()}", level="warning")
+            if (stalls := sitl.host_stall_summary()) is not None:
+                self.emit("sitl", f"bundled SITL: {stalls}", level="warning")
         for interface in self.interfaces:
             await interface.stop()
         await self.streamer.close()
@@ -1001,11 +1002,11 @@ class Flight:
         fade as the last vehicle lands would otherwise end "state unknown" although it
         is down (the bursty-loss study, docs/reliability.md)."""
         timeout = self.mission.failsafe.link_timeout
-        tels = [v.telemetry for v in self.vehicles]
+        ever_armed = np.array([v.telemetry.ever_armed for v in self.vehicles], dtype=bool)
+        judged = judged_at_end(self.supervisor.states, ever_armed)
 
         def silent() -> list[int]:
-            heard = self.snapshot().heard_age < timeout
-            return [k for k, t in enumerate(tels) if t.ever_armed and not heard[k]]
+            return np.flatnonzero(judged & (self.snapshot().heard_age >= timeout)).tolist()
 
         waiting = silent()
         if not waiting:

@@ -867,6 +867,11 @@ class VehicleEnd:
         }
 
 
+def judged_at_end(states: Sequence[VehicleState], ever_armed: np.ndarray) -> np.ndarray:
+    """The vehicles the end judges: every one armed during the flight or still ours."""
+    return np.array([bool(ever_armed[k]) or st in OURS for k, st in enumerate(states)])
+
+
 def end_report(
     sysids: Sequence[int | str],
     states: Sequence[VehicleState],
@@ -884,9 +889,10 @@ def end_report(
     """
     ends: list[VehicleEnd] = []
     notices: list[Notice] = []
+    judged = judged_at_end(states, ever_armed)
     for k, sid in enumerate(sysids):
         st = states[k]
-        if not (ever_armed[k] or st in OURS):
+        if not judged[k]:
             continue
         heard = bool(heard_age[k] < link_timeout)
         alt = None if np.isnan(relative_altitude[k]) else float(relative_altitude[k])

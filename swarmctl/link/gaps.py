@@ -48,20 +48,19 @@ class GapLog:
         """
         if not self.gaps:  # the usual case
             return open_gap
-        if merge <= 0:
-            return max(max((g for end, g in self.gaps if end >= since), default=0.0), open_gap)
-        worst, run_start, run_end = 0.0, None, None
+
+        def joins(start: float) -> bool:  # a gap from ``start`` on joins the run before
+            return merge > 0 and run_end is not None and start - run_end < merge
+
+        worst, run_start, run_end = 0.0, 0.0, None
         for end, g in self.gaps:
-            start = end - g
-            if run_end is None or start - run_end > merge:
-                run_start = start
+            if not joins(end - g):
+                run_start = end - g
             run_end = end
             if end >= since:
                 worst = max(worst, end - run_start)
         if open_gap > 0:
-            start = now - open_gap
-            joined = run_end is not None and start - run_end <= merge
-            worst = max(worst, now - run_start if joined else open_gap)
+            worst = max(worst, now - run_start if joins(now - open_gap) else open_gap)
         return worst
 
     def __iter__(self):
