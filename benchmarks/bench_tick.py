@@ -34,6 +34,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -387,9 +388,10 @@ def _script(b: Bench, k: int, snap: Snapshot) -> Snapshot:
 
 def run_record(scenarios: list[tuple[int, float, int]], min_sep: float, seed: int) -> dict:
     fake = FakeTime()
-    saved = (recording_mod.time, flightlog_mod.time)
+    saved = (recording_mod.time, flightlog_mod.time, recording_mod.timebase)
     recording_mod.time = fake  # type: ignore[assignment]
     flightlog_mod.time = fake  # type: ignore[assignment]
+    recording_mod.timebase = SimpleNamespace(now=fake.monotonic)  # type: ignore[assignment]
     out: dict[str, Any] = {}
     try:
         for n, rate, ticks in scenarios:
@@ -433,7 +435,7 @@ def run_record(scenarios: list[tuple[int, float, int]], min_sep: float, seed: in
                 "summary": summary,
             }
     finally:
-        recording_mod.time, flightlog_mod.time = saved
+        recording_mod.time, flightlog_mod.time, recording_mod.timebase = saved
     return out
 
 

@@ -9,8 +9,9 @@ vehicle is lost and another takes over.
 
 from __future__ import annotations
 
-import time
 from collections import deque
+
+from swarmctl import timebase
 
 #: Rate estimates use samples spanning at least this many wall seconds.
 MIN_SPAN = 0.5
@@ -21,14 +22,14 @@ class VehicleClock:
     def __init__(self, rate: float = 1.0) -> None:
         self.rate = rate
         self._samples: deque[tuple[float, float]] = deque()
-        self._anchor_wall = time.monotonic()
+        self._anchor_wall = timebase.now()
         self._anchor_t = 0.0
         #: Whether the rate has been measured (not just assumed).
         self.calibrated = False
 
     def now(self, wall: float | None = None) -> float:
         """Vehicle seconds since the clock started."""
-        wall = time.monotonic() if wall is None else wall
+        wall = timebase.now() if wall is None else wall
         return self._anchor_t + (wall - self._anchor_wall) * self.rate
 
     def observe(self, vehicle_time: float, wall: float) -> None:

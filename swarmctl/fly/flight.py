@@ -19,7 +19,6 @@ import asyncio
 import contextlib
 import dataclasses
 import functools
-import time
 import traceback
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
@@ -29,6 +28,7 @@ from typing import Any
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as M
 
+from swarmctl import timebase
 from swarmctl.control.tracking import VelocityLoop
 from swarmctl.fly.clock import VehicleClock
 from swarmctl.fly.errors import (
@@ -796,7 +796,7 @@ class Flight:
         return max(self.mission.failsafe.min_separation, 1.0)
 
     async def _start_control(self) -> None:
-        self._velocity_since = time.monotonic()
+        self._velocity_since = timebase.now()
         await _all(v.start_velocity_control() for v in self.vehicles)
         fs = self.mission.failsafe
         self.control = FormationControl(
@@ -841,7 +841,7 @@ class Flight:
 
     def tick(self) -> Outcome | None:
         """One control tick for the whole swarm; an outcome ends the loop."""
-        wall = time.monotonic()
+        wall = timebase.now()
         self._observe_clock()
         since = wall - self._last_tick_wall if self._last_tick_wall else 0.0
         self._last_tick_wall = wall
@@ -851,7 +851,7 @@ class Flight:
             self.streamer.remove(self.vehicles[k])
         if len(d.targets):
             self.streamer.send_many([self.vehicles[k] for k in d.targets], d.velocity)
-        sent = time.monotonic() if len(d.targets) else None
+        sent = timebase.now() if len(d.targets) else None
         self._report(d.notices)
         if d.phase is not None:
             self._phase(d.phase)
@@ -877,7 +877,7 @@ class Flight:
         One pass over the vehicles' typed telemetry into arrays (a thousand vehicles
         are read ten or twenty times a second); everything else is array arithmetic.
         """
-        wall = time.monotonic() if wall is None else wall
+        wall = timebase.now() if wall is None else wall
         rate = self.clock.rate
         tels = [v.telemetry for v in self.vehicles]
         n = len(tels)

@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from swarmctl import timebase
 from swarmctl.control.metrics import min_separation, nearest_slot_distance
 from swarmctl.fly.events import Event, FlightStatus
 from swarmctl.fly.states import Phase, VehicleState
@@ -90,7 +91,7 @@ class FlightRecorder:
         rate: float = 1.0,
     ) -> None:
         """Log one tick; ``sent``: when its last setpoint went out (for the latency)."""
-        latency = ((time.monotonic() if sent is None else sent) - wall) * 1000.0
+        latency = ((timebase.now() if sent is None else sent) - wall) * 1000.0
         self.ticks += 1
         n = len(vehicles)
         unknown = np.isnan(ned).any(axis=1)
@@ -218,7 +219,7 @@ class FlightRecorder:
             rows[k].target = (p[0], p[1], p[2] if len(p) > 2 else None)
 
     def _link_quality(self, vehicles: Sequence[Vehicle], rate: float) -> None:
-        wall = time.monotonic()
+        wall = timebase.now()
         fl = self.mission.flight
         expected = (fl.telemetry_rate or fl.rate) * QUALITY_WINDOW
         if self._counts_at is not None and wall - self._counts_at[0] < QUALITY_WINDOW:

@@ -16,10 +16,10 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import time
 from collections.abc import Callable
 from typing import Any
 
+from swarmctl import timebase
 from swarmctl.link.endpoint import Endpoint
 from swarmctl.link.transport import open_stream
 
@@ -89,7 +89,7 @@ class UdpPeer(Peer):
         if self.endpoint.kind == "udpin":
             if addr not in self.clients:
                 self.on_state(f"ground station at {addr[0]}:{addr[1]}")
-            self.clients[addr] = time.monotonic()
+            self.clients[addr] = timebase.now()
         self.on_bytes(data, addr)
 
     def send(self, data: bytes) -> None:
@@ -99,7 +99,7 @@ class UdpPeer(Peer):
         if self.endpoint.kind == "udpout":
             tr.sendto(data)
             return
-        now = time.monotonic()
+        now = timebase.now()
         live = [a for a, t in self.clients.items() if now - t <= PEER_TIMEOUT]
         if not live:
             self.unsent += len(data)

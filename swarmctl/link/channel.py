@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import asyncio
-import time
 from collections.abc import AsyncIterator, Callable
 from typing import TYPE_CHECKING
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from swarmctl import timebase
 from swarmctl.link import codec
 from swarmctl.link.telemetry import Telemetry
 
@@ -41,7 +41,7 @@ class Channel:
     def deliver(self, m: mavlink.MAVLink_message) -> None:
         kind = m.get_type()
         self.latest[kind] = m
-        self.telemetry.update(m, time.monotonic())
+        self.telemetry.update(m, timebase.now())
         self.counts[kind] = self.counts.get(kind, 0) + 1
         self._notify(kind, m)
 
@@ -59,7 +59,7 @@ class Channel:
         """A GLOBAL_POSITION_INT from the fast path: its fields (``fastpath.unpack_position``)
         go straight into the telemetry; a pymavlink message is built only for a waiter or
         a stream that asked for positions (and kept as ``latest``, as :meth:`deliver`)."""
-        self.telemetry.position_fields(fields, time.monotonic())
+        self.telemetry.position_fields(fields, timebase.now())
         self.counts[POSITION] = self.counts.get(POSITION, 0) + 1
         if self._position_wanted():  # the rare path: a full pymavlink decode
             m = self.connection.parser.decode(bytearray(frame))

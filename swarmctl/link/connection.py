@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from swarmctl import timebase
 from swarmctl.link import codec, fastpath
 from swarmctl.link.channel import Channel
 from swarmctl.link.endpoint import Endpoint
@@ -476,7 +477,7 @@ class Connection(asyncio.DatagramProtocol):
         sysid = m.get_srcSystem()
         ch = self.channels.get(sysid)
         if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == M.MAV_COMP_ID_AUTOPILOT1:
-            now = time.monotonic()
+            now = timebase.now()
             if ch is None:
                 ch = self.channels[sysid] = Channel(self, sysid, addr)
                 self._new_vehicle.set()

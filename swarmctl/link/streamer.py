@@ -17,12 +17,12 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import time
 from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
 import numpy as np
 
+from swarmctl import timebase
 from swarmctl.link import fastpath
 
 if TYPE_CHECKING:
@@ -62,7 +62,7 @@ class SetpointStreamer:
 
     def service(self, now: float | None = None) -> None:
         """Re-send what is due (and zero what is stale); called every period."""
-        now = time.monotonic() if now is None else now
+        now = timebase.now() if now is None else now
         max_age, period = self.max_age / self.rate, self.period / self.rate
         due = []
         for v in list(self.vehicles.values()):
@@ -79,7 +79,7 @@ class SetpointStreamer:
         m/s), as :meth:`Vehicle.send_velocity` for each but encoded in one pass per
         connection. Raises the first vehicle's :class:`DuplicateSystemId` after sending
         to the others."""
-        now = time.monotonic()
+        now = timebase.now()
         conflict = None
         ok = []
         for v, row in zip(vehicles, np.asarray(velocity, dtype=float).tolist(), strict=True):

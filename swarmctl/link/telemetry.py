@@ -6,7 +6,7 @@ means is decided here, in one place: a GLOBAL_POSITION_INT of all zeros is "no f
 "unknown", a HEARTBEAT counts only from the autopilot component (a camera or gimbal
 on the same system id sends HEARTBEATs of its own, with other modes and no armed flag).
 
-Times are wall (``time.monotonic``) seconds of arrival; the vehicle's own clock is
+Times are the flight clock's (``swarmctl.timebase.now``, the loop's) seconds of arrival; the vehicle's own clock is
 ``boot_time`` (``time_boot_ms``), which runs faster than the wall under a SITL speedup.
 """
 

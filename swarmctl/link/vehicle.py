@@ -11,11 +11,11 @@ from __future__ import annotations
 import asyncio
 import math
 import statistics
-import time
 from collections import deque
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from swarmctl import timebase
 from swarmctl.link.channel import Channel
 from swarmctl.link.dialects import Dialect, dialect_for
 from swarmctl.link.errors import CommandRejected, CommandTimeout, ModeTimeout, TakeoffFailed
@@ -116,7 +116,7 @@ class Vehicle:
         A gap longer than the autopilot's setpoint timeout means the vehicle may have
         left the velocity mode because of us, not because a pilot took it over.
         """
-        now = time.monotonic() if now is None else now
+        now = timebase.now() if now is None else now
         streaming = self.streaming and self.setpoint_sent_at
         return self._gaps.longest(since, now - self.setpoint_sent_at if streaming else 0.0)
 
@@ -282,7 +282,7 @@ class Vehicle:
     def send_velocity(self, north: float, east: float, down: float) -> None:
         """Command a velocity in LOCAL_NED (m/s); the stream re-sends it until changed."""
         self.velocity = (float(north), float(east), float(down))
-        self.velocity_set_at = time.monotonic()
+        self.velocity_set_at = timebase.now()
         self.send_setpoint()
 
     def note_sent(self, now: float) -> None:
@@ -302,7 +302,7 @@ class Vehicle:
 
     def send_setpoint(self) -> None:
         t = self.telemetry.boot_time or 0.0
-        self.note_sent(time.monotonic())
+        self.note_sent(timebase.now())
         n, e, d = self.velocity
         self.ch.send(
             M.MAVLink_set_position_target_local_ned_message(
