@@ -27,6 +27,15 @@ def _floats(text: str, n: int) -> tuple[float, ...]:
     return tuple(parts)
 
 
+def _float_list(text: str) -> list[float]:
+    try:
+        return [float(p) for p in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected comma-separated numbers, got {text!r}"
+        ) from None
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--count", "-n", type=int, default=4, help="number of vehicles")
     p.add_argument("--autopilot", choices=["px4", "ardupilot"], default="px4")
@@ -125,7 +134,43 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--coalesce", action="store_true", help="pack each turn's frames into one datagram"
     )
     p.add_argument(
+        "--arm-refused-for",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="every vehicle refuses arming for S simulated seconds from its first arm"
+        " attempt although it reports ready (the fault arm_refused_for)",
+    )
+    p.add_argument(
         "--faults", metavar="FILE", help="JSON or YAML fault schedule (see docs/sitl.md)"
+    )
+    p.add_argument(
+        "--power-on",
+        type=_float_list,
+        metavar="S,S,...",
+        help="simulated second each vehicle is powered on (one value: all); silent before,"
+        " its time_boot_ms and boot start there",
+    )
+    p.add_argument(
+        "--home-altitudes",
+        type=_float_list,
+        metavar="M,M,...",
+        help="metres added to each vehicle's home altitude (one value: all): uneven ground",
+    )
+    p.add_argument(
+        "--climb-spread",
+        type=float,
+        default=0.0,
+        metavar="FRACTION",
+        help="take-off climb rates differ by up to this fraction (seeded; default 0)",
+    )
+    p.add_argument(
+        "--px4-takeoff-race",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="PX4: a mode change accepted in AUTO_TAKEOFF applies S simulated seconds"
+        " later, lost to AUTO_LOITER if the take-off completes first (0: off)",
     )
     p.add_argument(
         "--px4-streams",
@@ -201,6 +246,10 @@ def config_from_args(a: argparse.Namespace) -> SitlConfig:
         dynamics_model=a.dynamics,
         coalesce=a.coalesce,
         px4_streams=a.px4_streams,
+        power_on=a.power_on,
+        home_altitudes=a.home_altitudes,
+        climb_spread=a.climb_spread,
+        px4_takeoff_race=a.px4_takeoff_race,
     )
 
 
@@ -212,6 +261,7 @@ async def serve(
     faults_file: str | None = None,
     *,
     burst: float = 0.0,
+    arm_refused_for: float = 0.0,
     networks: int = 1,
     stride: int | None = None,
     index: int | None = None,
@@ -228,6 +278,14 @@ async def serve(
         configs = [(index, network_configs(cfg, networks, stride)[index])]
     schedule = _read_schedule(faults_file) if faults_file else None
     sitls = [Sitl(c) for _j, c in configs]
+    for sitl in sitls:
+        for v in sitl.vehicles:
+            v.faults.arm_refused_for = arm_refused_for
+        if schedule:
+            try:  # before anything starts: an unknown vehicle is an error, not a traceback
+                apply_schedule(sitl.vehicles, schedule)
+            except ValueError as exc:
+                raise SystemExit(f"--faults {faults_file}: {exc}") from None
     try:
         for sitl in sitls:
             await sitl.start()
@@ -236,8 +294,6 @@ async def serve(
                 v.faults.burst = burst
                 v.faults.latency = latency / 1000
                 v.faults.jitter = jitter / 1000
-            if schedule:
-                apply_schedule(sitl.vehicles, schedule)
         head = f"{cfg.count} {cfg.autopilot} vehicles, speedup {cfg.speedup}"
         if networks == 1 and index is None:
             print(f"SITL: {head}", flush=True)
@@ -333,7 +389,7 @@ def _read_schedule(path: str) -> list:
     with open(path, encoding="utf-8") as f:
         data = yaml.safe_load(f)
     if not isinstance(data, list):
-        raise SystemExit(f"{path}: a fault schedule is a list of {{t, vehicle, ...changes}}")
+        raise SystemExit(f"{path}: a fault schedule is a list of {{t, sysid, ...changes}}")
     return data
 
 
@@ -345,7 +401,10 @@ def main(argv: Sequence[str] | None = None, prog: str = "python -m swarmctl_sitl
         p.error("--networks must be at least 1")
     if a.network_index is not None and not 0 <= a.network_index < a.networks:
         p.error("--network-index must be in 0 .. --networks - 1")
-    cfg = config_from_args(a)
+    try:
+        cfg = config_from_args(a)
+    except ValueError as exc:
+        p.error(str(exc))
     try:
         network_configs(cfg, a.networks, a.network_stride)
     except ValueError as exc:
@@ -363,6 +422,7 @@ def main(argv: Sequence[str] | None = None, prog: str = "python -m swarmctl_sitl
             a.jitter,
             a.faults,
             burst=a.burst,
+            arm_refused_for=a.arm_refused_for,
             networks=a.networks,
             stride=a.network_stride,
             index=a.network_index,

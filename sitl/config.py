@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 
 from swarmctl_sitl.fleet import DYNAMICS_MODELS, RESPONSES, Dynamics
@@ -75,9 +77,27 @@ class SitlConfig:
     #: LTI plant with an ideal inner loop (``dynamics`` F, G, F̂, ``multicopter``).
     dynamics_model: str = "calibrated"
     #: Faults applied when the stand-in is built: events as
-    #: :func:`swarmctl_sitl.faults.apply_schedule` takes them (``{"t": 0, "vehicle":
-    #: "all", "loss": 0.1}``); those due at t = 0 are in force from the first message.
+    #: :func:`swarmctl_sitl.faults.apply_schedule` takes them (``{"t": 0, "sysid":
+    #: "all", "loss": 0.1}``; ``sysid`` or the older 0-based ``vehicle`` index); those due at t = 0 are in force from the first message.
     faults: list[dict] = field(default_factory=list)
+    # --- vehicles that differ (docs/sitl.md, "Vehicles that differ"); all off by default
+    #: Simulated second at which each vehicle is powered on (one value: all of them):
+    #: silent before (it sends and answers nothing), its ``time_boot_ms`` and its boot
+    #: start there. None: every vehicle at 0.
+    power_on: float | Sequence[float] | None = None
+    #: Metres added to each vehicle's home altitude (one value: all of them), ground
+    #: that is not flat: its AMSL ``alt``, HOME_POSITION and ground are that much
+    #: higher; ``relative_alt`` stays above its own home. None: all at ``home``'s.
+    home_altitudes: float | Sequence[float] | None = None
+    #: Take-off climb rates differ by up to this fraction: vehicle i climbs at
+    #: (1 − climb_spread · u_i) of the model's rate, u_i uniform in [0, 1) from ``seed``.
+    climb_spread: float = 0.0
+    #: PX4: simulated seconds from the ACK of a mode change accepted in AUTO_TAKEOFF to
+    #: the commander's mode update; a take-off that completes (within NAV_MC_ALT_RAD,
+    #: 0.8 m) before then wins, AUTO_LOITER, and the mode asked for is lost (recorded:
+    #: px4-sih-offboard-after-takeoff). 0: off (a change applies at once, the take-off
+    #: ends 0.1 m short of its altitude as before).
+    px4_takeoff_race: float = 0.0
 
     def __post_init__(self) -> None:
         # The fleet's velocity response follows dynamics_model and the flavour.
@@ -87,6 +107,30 @@ class SitlConfig:
         if self.dynamics.response is not response:
             self.dynamics = replace(self.dynamics, response=response)
         self._resolve_boot()
+        self.power_on_times()  # validate now, not when the stand-in starts
+        self.home_altitude_offsets()
+        if not (math.isfinite(self.climb_spread) and 0.0 <= self.climb_spread <= 0.5):
+            raise ValueError(f"climb_spread is a fraction in [0, 0.5], not {self.climb_spread!r}")
+        if not (math.isfinite(self.px4_takeoff_race) and 0.0 <= self.px4_takeoff_race <= 10.0):
+            raise ValueError(
+                f"px4_takeoff_race is seconds in [0, 10], not {self.px4_takeoff_race!r}"
+            )
+
+    def power_on_times(self) -> list[float]:
+        """Each vehicle's power-on time (simulated s), from ``power_on``."""
+        times = per_vehicle("power_on", self.power_on, self.count)
+        bad = [x for x in times if x < 0]
+        if bad:
+            raise ValueError(f"power_on is simulated seconds >= 0, not {bad[0]!r}")
+        return times
+
+    def home_altitude_offsets(self) -> list[float]:
+        """Metres added to each vehicle's home altitude, from ``home_altitudes``."""
+        offsets = per_vehicle("home_altitudes", self.home_altitudes, self.count)
+        bad = [x for x in offsets if abs(x) > 1000]
+        if bad:
+            raise ValueError(f"home_altitudes are metres within ±1000, not {bad[0]!r}")
+        return offsets
 
     def _resolve_boot(self) -> None:
         """``boot`` from ``ready_after`` when unset; ``ready_after`` belongs to the fast boot."""
@@ -105,3 +149,22 @@ class SitlConfig:
 
     def sysid(self, i: int) -> int:
         return self.sysids[i] if self.sysids else i + 1
+
+
+def per_vehicle(name: str, value: float | Sequence[float] | None, n: int) -> list[float]:
+    """``value`` as one finite number per vehicle: None is 0 for all, one number (or a
+    list of one) is that for all, else a list of exactly ``n``."""
+    if value is None:
+        return [0.0] * n
+    items = [value] if isinstance(value, int | float) else list(value)
+    try:
+        out = [float(x) for x in items]
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} is a number or a list of numbers, not {value!r}") from None
+    if not all(math.isfinite(x) for x in out):
+        raise ValueError(f"{name} must be finite numbers, not {value!r}")
+    if len(out) == 1:
+        return out * n
+    if len(out) != n:
+        raise ValueError(f"{name} has {len(out)} values for {n} vehicles (give 1 or {n})")
+    return out

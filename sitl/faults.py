@@ -4,7 +4,7 @@ Set fields of ``sitl.vehicles[i].faults`` directly (they act from the next messa
 physics step), or script them over simulated time::
 
     sitl.vehicles[2].faults.at(10.0, loss=0.3).at(20.0, failure="silent").at(25.0, reset=True)
-    apply_schedule(sitl.vehicles, [{"t": 5, "vehicle": "all", "latency": 0.2}])
+    apply_schedule(sitl.vehicles, [{"t": 5, "sysid": "all", "latency": 0.2}])
     task = asyncio.create_task(drive(sitl))  # optional: apply them on the dot
 
 A scheduled change is applied by :meth:`Faults.advance`, which :meth:`Faults.link_down`
@@ -20,6 +20,7 @@ from __future__ import annotations
 import asyncio
 import bisect
 import math
+import numbers
 import random
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, fields
@@ -72,11 +73,20 @@ class Faults:
     #: "PreArm: " or "Arm: " is dropped): arming is refused with this reason for as long
     #: as it is set, and the SYS_STATUS pre-arm bit stays clear. "": healthy.
     prearm_fail: str = ""
+    #: Arming refused for this many seconds of the vehicle's clock although it reports
+    #: ready (the SYS_STATUS pre-arm bit stays set): counted from the first arm command
+    #: after the fault is set that nothing else refuses; every arm in that window is
+    #: refused as the firmware refuses one (ArduCopter: result 4 FAILED with the recorded
+    #: "Arm: Need Position Estimate"; PX4: result 1 TEMPORARILY_REJECTED and, as
+    #: recorded, no text), later ones are accepted. Setting it again restarts it. 0: off.
+    arm_refused_for: float = 0.0
     #: Pending changes ``(time, {field: value})`` in time order; see :meth:`at`.
     schedule: list[tuple[float, dict[str, Any]]] = field(default_factory=list)
     #: The fade process (``burst``): in a fade now, and until when (simulated s).
     _fading: bool = field(default=False, init=False, repr=False)
     _fade_flip: float | None = field(default=None, init=False, repr=False)
+    #: When (vehicle s) the ``arm_refused_for`` window began; None: not yet.
+    _arm_refused_since: float | None = field(default=None, init=False, repr=False)
 
     def __setattr__(self, name: str, value: Any) -> None:
         if name == "failure" and value not in FAILURES:
@@ -88,6 +98,17 @@ class Faults:
         if name in _NON_NEGATIVE and (float(value) < 0 or not math.isfinite(value)):
             raise ValueError(f"{name} is a non-negative number of seconds, not {value!r}")
         object.__setattr__(self, name, value)
+        if name == "arm_refused_for":
+            object.__setattr__(self, "_arm_refused_since", None)  # a new window
+
+    def arm_refused(self, t: float) -> bool:
+        """Whether ``arm_refused_for`` refuses an arm at vehicle time ``t`` (the first
+        such arm starts the window)."""
+        if self.arm_refused_for <= 0:
+            return False
+        if self._arm_refused_since is None:
+            self._arm_refused_since = t
+        return t < self._arm_refused_since + self.arm_refused_for
 
     # --- the link ---------------------------------------------------------------------
     def link_down(self, t: float) -> bool:
@@ -200,7 +221,15 @@ class Faults:
 
 
 _RATES = {"loss", "duplicate", "reorder"}
-_NON_NEGATIVE = {"latency", "jitter", "reorder_delay", "gps_noise", "gps_noise_tau", "burst"}
+_NON_NEGATIVE = {
+    "latency",
+    "jitter",
+    "reorder_delay",
+    "gps_noise",
+    "gps_noise_tau",
+    "burst",
+    "arm_refused_for",
+}
 _WINDOWS = {"cuts", "cuts_after_target"}
 _SETTABLE = {f.name for f in fields(Faults) if not f.name.startswith("_")} - {"schedule"}
 _HEALTHY: dict[str, Any] = {
@@ -244,27 +273,71 @@ def estimator_smoothing(reported: np.ndarray, error: np.ndarray, dt: float) -> n
     return reported + (error - reported) * (1.0 - math.exp(-dt / ESTIMATOR_LAG))
 
 
+class UnknownVehicle(ValueError):
+    """A fault schedule names a vehicle the stand-in does not have."""
+
+    def __init__(self, field: str, value: Any, known: str) -> None:
+        self.field, self.value = field, value
+        super().__init__(f"fault schedule: {field} {value!r}: no such vehicle ({known})")
+
+
+def _is_int(x: Any) -> bool:
+    return isinstance(x, numbers.Integral) and not isinstance(x, bool)
+
+
+def _targets(vehicles: Sequence[Any], ev: dict[str, Any]) -> list[Any]:
+    """The vehicles an event names (and removes the naming key from ``ev``)."""
+    if "sysid" in ev and "vehicle" in ev:
+        raise ValueError(f"fault event names its vehicles by sysid or by vehicle, not both: {ev}")
+    if "sysid" in ev:
+        who = ev.pop("sysid")
+        if who == "all":
+            return list(vehicles)
+        by_sysid = {v.sysid: v for v in vehicles}
+        known = f"sysids {', '.join(str(s) for s in sorted(by_sysid))}"
+        out = []
+        for s in who if isinstance(who, list | tuple) else [who]:
+            if not _is_int(s) or int(s) not in by_sysid:
+                raise UnknownVehicle("sysid", s, known)
+            out.append(by_sysid[int(s)])
+        return out
+    who = ev.pop("vehicle", "all")
+    if who == "all":
+        return list(vehicles)
+    known = f"indices 0..{len(vehicles) - 1}"
+    out = []
+    for k in who if isinstance(who, list | tuple) else [who]:
+        if not _is_int(k) or not 0 <= int(k) < len(vehicles):
+            raise UnknownVehicle("vehicle", k, known)
+        out.append(vehicles[int(k)])
+    return out
+
+
 def apply_schedule(vehicles: Sequence[Any], events: Iterable[Mapping[str, Any]]) -> None:
     """Schedule events given as data (e.g. from JSON or YAML) on ``vehicles``.
 
-    Each event is ``{"t": sim seconds, "vehicle": index | [indices] | "all", field: value,
-    ...}``, optionally with ``"reset": true``; e.g. ``{"t": 30, "vehicle": [0, 3],
-    "failure": "falls"}``. ``vehicle`` is the index into ``sitl.vehicles``, not the sysid.
+    Each event is ``{"t": sim seconds, "sysid": N | [N, ...] | "all", field: value,
+    ...}``, optionally with ``"reset": true``; e.g. ``{"t": 30, "sysid": [1, 4],
+    "failure": "falls"}``. ``sysid`` names vehicles by system id, as everything else
+    does; the older ``"vehicle": index | [indices] | "all"`` names them by their index
+    into ``sitl.vehicles`` (0-based), which ``swarmctl fly``'s own schedules use. Neither:
+    every vehicle. A sysid or index the stand-in does not have raises
+    :class:`UnknownVehicle` (a ValueError naming the field and the value); the whole
+    schedule is checked before any of it is applied.
     """
+    planned = []
     for ev in events:
+        if not isinstance(ev, Mapping):
+            raise ValueError(f"a fault event is a mapping {{t, sysid, field: value}}, not {ev!r}")
         ev = dict(ev)
         try:
             t = float(ev.pop("t"))
         except KeyError:
             raise ValueError(f"fault event without a time 't': {ev}") from None
-        who = ev.pop("vehicle", "all")
+        targets = _targets(vehicles, ev)
         reset = bool(ev.pop("reset", False))
-        if who == "all":
-            targets = list(vehicles)
-        elif isinstance(who, int):
-            targets = [vehicles[who]]
-        else:
-            targets = [vehicles[int(k)] for k in who]
+        planned.append((t, targets, reset, ev))
+    for t, targets, reset, ev in planned:
         for v in targets:
             v.faults.at(t, reset=reset, **ev)
 

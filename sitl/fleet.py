@@ -211,14 +211,18 @@ class Fleet:
         self.yaw_target = np.full(n, np.nan)  # NaN: no yaw setpoint
         self.yaw_rate = np.zeros(n)  # commanded yaw rate when there is no yaw setpoint
         self.yaw_to_course = np.zeros(n, dtype=bool)  # face the direction of travel
+        #: Each vehicle's take-off climb rate as a share of the model's (SitlConfig
+        #: ``climb_spread``); None: all climb alike.
+        self.climb_factor: np.ndarray | None = None
 
     # --- guidance -------------------------------------------------------------------
     def _position_control(self, target: np.ndarray) -> np.ndarray:
         v = self.dyn.position_gain * (target - self.pos)
         return v
 
-    def setpoints(self, t: float, guided_timeout: float | None) -> np.ndarray:
-        """Velocity setpoint of every vehicle from its mode (NED, m/s)."""
+    def setpoints(self, t: float | np.ndarray, guided_timeout: float | None) -> np.ndarray:
+        """Velocity setpoint of every vehicle from its mode (NED, m/s); ``t`` is the
+        vehicles' own time (one per vehicle when they were powered on apart)."""
         mode = self.mode
         v = self._position_control(self.hold_pos)  # hold by default
         ext = (mode == Mode.OFFBOARD) | (mode == Mode.GUIDED)
@@ -242,6 +246,9 @@ class Fleet:
             goal = self.hold_pos.copy()
             goal[:, 2] = -self.takeoff_alt
             v[climbing] = self._position_control(goal)[climbing]
+            if self.climb_factor is not None:
+                vz = np.maximum(v[climbing, 2], -self.dyn.max_climb)  # the model's rate
+                v[climbing, 2] = vz * self.climb_factor[climbing]
         land = mode == Mode.LAND
         if land.any():
             v[land, :2] = self._position_control(self.hold_pos)[land, :2]

@@ -51,6 +51,7 @@ def grid_homes(cfg: SitlConfig, rng: np.random.Generator) -> np.ndarray:
     north = north + rng.normal(0, cfg.home_noise, cfg.count) if cfg.home_noise else north
     east = east + rng.normal(0, cfg.home_noise, cfg.count) if cfg.home_noise else east
     lat, lon, alt = pymap3d.ned2geodetic(north, east, np.zeros(cfg.count), *cfg.home)
+    alt = alt + np.array(cfg.home_altitude_offsets())  # ground that is not flat
     return np.column_stack([lat, lon, alt])
 
 
@@ -89,6 +90,14 @@ class Sitl:
             for i in range(config.count)
         ]
         self.by_sysid = {v.sysid: v for v in self.vehicles}
+        #: Each vehicle's power-on time (simulated s; ``SitlConfig.power_on``).
+        self.power_on = np.array(config.power_on_times())
+        for v, t_on in zip(self.vehicles, self.power_on.tolist(), strict=True):
+            v.power_on = t_on
+            v.takeoff_race = config.px4_takeoff_race
+        if config.climb_spread:
+            u = np.random.default_rng([config.seed, 0x636C]).random(config.count)
+            self.fleet.climb_factor = 1.0 - config.climb_spread * u
         if config.faults:
             apply_schedule(self.vehicles, config.faults)
             for v in self.vehicles:
@@ -262,7 +271,8 @@ class Sitl:
                 if self.sim_time >= self._next_logic:
                     self._next_logic = self.sim_time + logic_dt
                     for v in self.vehicles:
-                        v.periodic(self.sim_time)
+                        if v.powered(self.sim_time):
+                            v.periodic(v.clock(self.sim_time))
             behind = self.sim_time + dt <= self._target_time(loop)
             if behind:
                 # asyncio reads one datagram per socket per turn, and this turn took the
@@ -303,7 +313,9 @@ class Sitl:
     def step(self, dt: float) -> None:
         """One physics step of the whole fleet (public so tests can run it without I/O)."""
         f = self.fleet
-        v_sp = f.setpoints(self.sim_time, self.autopilot.velocity_target_timeout)
+        # Each vehicle's own clock (they differ when powered on apart).
+        own = self.sim_time - self.power_on if self.power_on.any() else self.sim_time
+        v_sp = f.setpoints(own, self.autopilot.velocity_target_timeout)
         for v in self.vehicles:
             if v.faults.schedule:
                 v.faults.advance(self.sim_time)
@@ -313,7 +325,8 @@ class Sitl:
         self.sim_time += dt
         self.steps += 1
         for i in touched:
-            self.vehicles[i].on_touchdown(self.sim_time)
+            v = self.vehicles[i]
+            v.on_touchdown(v.clock(self.sim_time))
 
     # --- telemetry ------------------------------------------------------------------------
     #: Build the position streams (GLOBAL_POSITION_INT, LOCAL_POSITION_NED, ATTITUDE) of
@@ -353,8 +366,10 @@ class Sitl:
                 rows = self._send_fast(msg_id, rows, classes, t, lla)
             for i in rows.tolist():
                 v = self.vehicles[i]
+                if not v.powered(t):
+                    continue  # off: silent
                 try:
-                    msg = self._build(v, msg_id, t, lla)
+                    msg = self._build(v, msg_id, v.clock(t), lla)
                     if msg is not None:
                         self.send(v, msg)
                 except (ValueError, OverflowError) as exc:  # one broken vehicle: not the rest
@@ -376,8 +391,8 @@ class Sitl:
         need_position = self.realistic and not isinstance(self.autopilot, ArduCopter)
         for i, v in enumerate(self.vehicles):
             fa, boot = v.faults, v.boot
-            if fa.schedule or fa.gps_lost or fa.active or not boot.initialised(t):
-                continue
+            if v.power_on or fa.schedule or fa.gps_lost or fa.active or not boot.initialised(t):
+                continue  # (a clock of its own: the per-message path)
             quiet[i] = True
             fix[i] = boot.gps(t) and (boot.position(t) if need_position else True)
             local[i] = boot.local_position(t)
@@ -488,7 +503,7 @@ class Sitl:
         if msg_id == M.MAVLINK_MSG_ID_SYS_STATUS:
             return tm.sys_status(fix, v.ready(t), float(f.battery[i]))
         if msg_id == M.MAVLINK_MSG_ID_GPS_RAW_INT:
-            return tm.gps_raw(lla, i, f, int(t * 1e6), fix, self.rtk[i].fresh(t))
+            return tm.gps_raw(lla, i, f, int(t * 1e6), fix, self.rtk[i].fresh(self.sim_time))
         if msg_id == M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
             return tm.extended_sys_state(v.landed_state())
         if msg_id == M.MAVLINK_MSG_ID_HOME_POSITION:
@@ -554,8 +569,8 @@ class Sitl:
         """Send one message of vehicle ``v`` on each of its links, through its faults."""
         fa = v.faults
         t = self.sim_time
-        if fa.link_down(t):
-            return
+        if t < v.power_on or fa.link_down(t):
+            return  # not powered on yet, or its link is down
         for link in self.links_of[v.sysid]:
             if fa.drops(self.rng, t):
                 link.counters.dropped_by_faults += 1
@@ -593,6 +608,8 @@ class Sitl:
             link.counters.not_for_us += 1
             return
         for v in recipients:
+            if not v.powered(self.sim_time):
+                continue  # not powered on yet: nothing listens
             fa = v.faults
             if fa.link_down(self.sim_time) or fa.drops(self.rng, self.sim_time):
                 link.counters.dropped_by_faults += 1
@@ -605,7 +622,7 @@ class Sitl:
 
     def handle(self, v: Vehicle, m: mavlink.MAVLink_message) -> None:
         """Act on one message addressed to vehicle ``v``."""
-        t = self.sim_time
+        t = v.clock(self.sim_time)  # the vehicle's own time
         kind = m.get_type()
         if kind == "HEARTBEAT":
             if self._is_gcs(v, m):
@@ -613,11 +630,11 @@ class Sitl:
                 v.gcs_failsafe_fired = False
         elif kind == "SET_POSITION_TARGET_LOCAL_NED":
             if v.faults.cuts_after_target:  # a cut timed from offboard control's start
-                v.faults.on_target(t)
+                v.faults.on_target(self.sim_time)
             v.on_local_target(m, t)
         elif kind == "SET_POSITION_TARGET_GLOBAL_INT":
             if v.faults.cuts_after_target:
-                v.faults.on_target(t)
+                v.faults.on_target(self.sim_time)
             v.on_global_target(m, t)
         elif kind in ("COMMAND_LONG", "COMMAND_INT"):
             self._command(v, m, t)
@@ -645,7 +662,7 @@ class Sitl:
                 ),
             )
         elif kind == "GPS_RTCM_DATA":
-            self.rtk[v.index].on_message(m.flags, bytes(m.data[: m.len]), t)
+            self.rtk[v.index].on_message(m.flags, bytes(m.data[: m.len]), self.sim_time)
         elif kind == "TIMESYNC":
             if m.tc1 == 0:
                 self.send(v, M.MAVLink_timesync_message(max(1, int(t * 1e9)), m.ts1))
@@ -688,7 +705,8 @@ class Sitl:
         elif cmd == M.MAV_CMD_SET_MESSAGE_INTERVAL:
             result = self._set_interval(v, int(p[0]), p[1], t)
         elif cmd == M.MAV_CMD_REQUEST_MESSAGE:
-            after = self._build(v, int(p[0]), t, self.geo.update(self.fleet, t, self._gps_noise()))
+            lla = self.geo.update(self.fleet, self.sim_time, self._gps_noise())
+            after = self._build(v, int(p[0]), t, lla)
             result = ACCEPTED if after is not None else UNSUPPORTED
         elif cmd == M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
             after = self._build(v, M.MAVLINK_MSG_ID_AUTOPILOT_VERSION, t, self.geo.lla)

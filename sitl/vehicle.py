@@ -34,6 +34,16 @@ from swarmctl_sitl.modes import Mode
 M = mavlink
 Reply = Callable[[mavlink.MAVLink_message], None]
 
+#: PX4's NAV_MC_ALT_RAD default (m): its take-off is complete this close to the take-off
+#: altitude. The recording px4-sih-offboard-after-takeoff shows it: vehicle 1 reported
+#: AUTO_LOITER 0.6 m, vehicle 2 0.77 m below the altitude it was sent to, both still
+#: climbing the rest in AUTO_LOITER. Used with ``SitlConfig.px4_takeoff_race``.
+PX4_TAKEOFF_ALT_RADIUS = 0.8
+#: ArduCopter's refusal of an arm (``Faults.arm_refused_for``) as recorded
+#: (arducopter-boot-and-steps: "Arm: Need Position Estimate", severity 2, result 4 FAILED,
+#: the GUIDED arm refused while the STABILIZE pre-arm checks already passed).
+ARDUCOPTER_ARM_REFUSAL = "Arm: Need Position Estimate"
+
 # SET_POSITION_TARGET type_mask bits.
 IGNORE_POS = 0b111
 IGNORE_VEL = 0b111 << 3
@@ -94,6 +104,21 @@ class Vehicle:
         #: PX4: the last setpoint received outside OFFBOARD, flown when OFFBOARD starts.
         self.pending_target: tuple | None = None
         self.fleet.yaw_to_course[index] = isinstance(autopilot, ArduCopter)
+        #: Simulated second of the stand-in at which this vehicle is powered on: its own
+        #: clock (``time_boot_ms``, the ``t`` every method here takes) is sim time minus it.
+        self.power_on = 0.0
+        #: PX4 (``SitlConfig.px4_takeoff_race``): seconds from the ACK of a mode change in
+        #: AUTO_TAKEOFF to the commander's mode update (0: at once).
+        self.takeoff_race = 0.0
+        #: A mode change accepted in AUTO_TAKEOFF and when it applies (vehicle s).
+        self.pending_mode: tuple[Mode, float] | None = None
+
+    def clock(self, sim_time: float) -> float:
+        """This vehicle's own time (s since its power-on) at the stand-in's ``sim_time``."""
+        return sim_time - self.power_on
+
+    def powered(self, sim_time: float) -> bool:
+        return sim_time >= self.power_on
 
     # --- state ----------------------------------------------------------------------
     @property
@@ -182,6 +207,7 @@ class Vehicle:
         f.armed[i] = False
         f.takeoff_alt[i] = 0.0
         f.target_kind[i] = 0
+        self.pending_mode = None
         if isinstance(self.ap, Px4) and self.mode not in (Mode.MANUAL, Mode.POSCTL, Mode.ALTCTL):
             f.mode[i] = int(Mode.HOLD)  # PX4 falls back to hold when disarmed
         self.statustext("Disarmed")
@@ -212,6 +238,11 @@ class Vehicle:
             if not force and isinstance(self.ap, Px4) and self.mode == Mode.OFFBOARD:
                 # Real PX4 SIH refused arming straight into OFFBOARD on the ground.
                 self.statustext("Arming denied: offboard on the ground", M.MAV_SEVERITY_CRITICAL)
+                return refused
+            if not force and self.faults.arm_refused(t):
+                # Refused though ready (Faults.arm_refused_for): what each firmware says.
+                if isinstance(self.ap, ArduCopter):
+                    self.statustext(ARDUCOPTER_ARM_REFUSAL, M.MAV_SEVERITY_CRITICAL)
                 return refused
             self.arm(t)
             return ACCEPTED
@@ -292,8 +323,24 @@ class Vehicle:
             return ACCEPTED
         if mode == Mode.LAND and not self.armed and isinstance(self.ap, Px4):
             return self.ap.refused  # (ArduCopter switches to LAND on the ground too)
+        if self._in_takeoff_race():
+            # PX4 acknowledges it now and switches at its next mode update, unless the
+            # take-off completes first (periodic): then AUTO_LOITER wins.
+            self.pending_mode = (mode, t + self.takeoff_race)
+            return ACCEPTED
         self.set_mode(mode)
         return ACCEPTED
+
+    def _in_takeoff_race(self) -> bool:
+        """A mode change now races the take-off's end (``SitlConfig.px4_takeoff_race``)."""
+        f, i = self.fleet, self.index
+        return (
+            self.takeoff_race > 0
+            and isinstance(self.ap, Px4)
+            and self.mode == Mode.TAKEOFF
+            and self.armed
+            and f.takeoff_alt[i] > 0
+        )
 
     def _guided_allowed(self, t: float) -> bool:
         # ArduCopter skips a mode's position check while disarmed (the recording's
@@ -422,14 +469,25 @@ class Vehicle:
         self.boot_texts(t)
         if not self.armed:
             return
-        if f.takeoff_alt[i] > 0 and -f.pos[i, 2] >= f.takeoff_alt[i] - 0.1:
+        recorded_end = self.takeoff_race > 0 and self.mode == Mode.TAKEOFF
+        radius = PX4_TAKEOFF_ALT_RADIUS if recorded_end else 0.1
+        if f.takeoff_alt[i] > 0 and -f.pos[i, 2] >= f.takeoff_alt[i] - radius:
+            goal = float(f.takeoff_alt[i])
             f.takeoff_alt[i] = 0.0
             f.hold_pos[i] = f.pos[i]
             if self.mode == Mode.TAKEOFF:
                 f.mode[i] = int(Mode.HOLD)  # PX4: AUTO.TAKEOFF ends in AUTO.LOITER
+                if recorded_end:
+                    f.hold_pos[i, 2] = -goal  # it loiters at the take-off altitude
+                    self.pending_mode = None  # the accepted change is lost, as recorded
             else:
                 f.target_kind[i] = TARGET_POSITION
                 f.target_pos[i] = f.pos[i]
+        if self.pending_mode is not None and t >= self.pending_mode[1]:
+            mode, _ = self.pending_mode
+            self.pending_mode = None
+            if self.mode == Mode.TAKEOFF:
+                self.set_mode(mode)
         if not f.in_air[i] and f.takeoff_alt[i] == 0:
             on_ground_for = t - max(self.landed_at, self.armed_at)
             flown = self.landed_at > self.armed_at

@@ -274,3 +274,45 @@ class SitlSpec(Section):
     #: Link and sensor faults of the stand-in for the whole flight
     #: (:mod:`swarmctl.mission.faults`): what ``swarmctl sweep --flight`` sweeps.
     faults: SitlFaultsSpec = SitlFaultsSpec()
+    # Vehicles that differ, as a real swarm does (docs/sitl.md, "Vehicles that differ");
+    # each off by default. Lists are in the mission's vehicle order; one value: all.
+    #: Simulated second each vehicle is powered on: silent before, its ``time_boot_ms``
+    #: and its boot start there.
+    power_on: NonNegFloat | list[NonNegFloat] | None = None
+    #: Metres added to each vehicle's home altitude (ground that is not flat).
+    home_altitudes: (
+        Annotated[float, Field(ge=-1000, le=1000)]
+        | list[Annotated[float, Field(ge=-1000, le=1000)]]
+        | None
+    ) = None
+    #: Take-off climb rates differ by up to this fraction, seeded by ``seed``.
+    climb_spread: Annotated[float, Field(ge=0, le=0.5)] = 0.0
+    #: PX4: seconds from the ACK of a mode change in AUTO_TAKEOFF to the commander's mode
+    #: update; a take-off that completes first wins (AUTO_LOITER). 0: off.
+    px4_takeoff_race: Annotated[float, Field(ge=0, le=10)] = 0.0
+
+    def standin_options(self, first: int = 0, count: int | None = None) -> dict:
+        """The ``SitlConfig`` keywords of the fields above for the stand-in of vehicles
+        ``first`` .. ``first + count - 1`` (mission order; a list is sliced, one value
+        kept): ``SitlConfig(..., **spec.standin_options(first, n))``."""
+
+        def part(value: float | list[float] | None) -> float | list[float] | None:
+            if not isinstance(value, list) or len(value) == 1:
+                return value
+            return value[first:] if count is None else value[first : first + count]
+
+        return {
+            "power_on": part(self.power_on),
+            "home_altitudes": part(self.home_altitudes),
+            "climb_spread": self.climb_spread,
+            "px4_takeoff_race": self.px4_takeoff_race,
+        }
+
+    def vehicle_list_errors(self, n: int) -> list[tuple[str, str]]:
+        """The per-vehicle lists against the mission's ``n`` vehicles."""
+        errors = []
+        for name in ("power_on", "home_altitudes"):
+            value = getattr(self, name)
+            if isinstance(value, list) and len(value) not in (1, n):
+                errors.append((f"sitl.{name}", f"{len(value)} values for {n} vehicles"))
+        return errors

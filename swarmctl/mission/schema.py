@@ -382,6 +382,7 @@ def consistency_errors(mission: Mission) -> list[tuple[str, str]]:
     errors += flight_errors(mission, formation)
     if mission.sitl is not None:
         errors += cut_errors(mission.sitl.faults, formation.n)
+        errors += mission.sitl.vehicle_list_errors(formation.n)
     return errors
 
 
