@@ -10,11 +10,19 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import math
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 from sitl_client import Harness, px4_mode, run_sitl, velocity_ned
+from udp_ports import free_udp_base
 
 from swarmctl.mission.flight import SitlSpec
 from swarmctl_sitl.cli import add_arguments, config_from_args
@@ -32,6 +40,7 @@ OFFBOARD = px4_mode(6)
 GPI = "GLOBAL_POSITION_INT"
 
 integration = pytest.mark.integration
+ROOT = Path(__file__).resolve().parent.parent
 
 
 def run(coro) -> None:
@@ -367,3 +376,50 @@ def test_arm_refused_for_a_while_although_ready(autopilot):
             assert h.vehicle(1).armed
 
     run(go())
+
+
+# --- the same from the command line, in a process of its own -----------------------------------
+
+
+@integration
+def test_cli_power_on_and_home_altitudes_in_their_own_process():
+    """``swarmctl sitl --power-on 0,3 --home-altitudes 0,3``, judged by the vehicles' own
+    timestamps only: vehicle 2's first message carries a clock near 0 while vehicle 1's
+    reads 3 s or more, and its AMSL altitude is 3 m higher with relative_alt about 0."""
+    port = free_udp_base(1)
+    args = [sys.executable, "-m", "swarmctl", "sitl", "--count", "2", "--layout", "shared"]
+    args += ["--shared-port", str(port), "--speedup", "4", "--boot", "fast"]
+    args += ["--ready-after", "1", "--power-on", "0,3", "--home-altitudes", "0,3"]
+    parser = M.MAVLink(None)
+    parser.robust_parsing = True
+    latest: dict[int, int] = {}  # sysid → its latest time_boot_ms
+    first2: tuple[int, int] | None = None  # (vehicle 2's first time_boot_ms, vehicle 1's then)
+    alts: dict[int, tuple[int, int]] = {}
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.bind(("127.0.0.1", port))
+        sock.settimeout(0.2)
+        proc = subprocess.Popen(
+            args, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+        )
+        try:
+            end = time.monotonic() + 15
+            while time.monotonic() < end and not (first2 and len(alts) == 2):
+                with contextlib.suppress(TimeoutError):
+                    data, _ = sock.recvfrom(65536)
+                    for m in parser.parse_buffer(data) or []:
+                        if not hasattr(m, "time_boot_ms"):
+                            continue
+                        s = m.get_srcSystem()
+                        if s == 2 and first2 is None:
+                            first2 = (m.time_boot_ms, latest.get(1, 0))
+                        latest[s] = m.time_boot_ms
+                        if m.get_type() == GPI and m.time_boot_ms >= 1000:
+                            alts[s] = (m.alt, m.relative_alt)
+        finally:
+            proc.send_signal(signal.SIGTERM)
+            out, _ = proc.communicate(timeout=20)
+    assert first2 is not None, out
+    assert first2[0] <= 600 and first2[1] >= 2500, (first2, out)
+    assert len(alts) == 2, out
+    assert (alts[2][0] - alts[1][0]) / 1000 == pytest.approx(3.0, abs=0.05)
+    assert abs(alts[1][1]) <= 50 and abs(alts[2][1]) <= 50
