@@ -290,7 +290,7 @@ def test_px4_offboard_accepted_near_the_takeoff_end_is_lost_to_loiter():
 
 @integration
 def test_px4_offboard_accepted_early_in_the_takeoff_is_kept():
-    """As vehicles 3 and 4 of the recording: OFFBOARD asked for metres below the take-off
+    """As vehicles 3 and 4 of the recording: OFFBOARD asked for well below the take-off
     altitude enters OFFBOARD (after the commander's update) and the climb stops."""
 
     async def go() -> None:
