@@ -249,10 +249,44 @@ def with_command_line(mission: Mission, args: argparse.Namespace) -> Mission:
     return mission.model_copy(update=update) if update else mission
 
 
+def simulated_time_problems(mission: Mission, args: argparse.Namespace) -> list[tuple[str, str]]:
+    """Why ``--simulated-time`` cannot fly this mission (empty: it can).
+
+    Simulated time moves only when every task of this process waits, so everything the
+    flight talks to must be in the process: the bundled stand-in, and no outside peer
+    (a real vehicle, a ground station, a broker, a caster) that keeps the wall's time
+    and would see the flight race by."""
+    problems = []
+    if mission.sitl is None or args.no_sitl:
+        problems.append(
+            (
+                "sitl",
+                "--simulated-time flies the bundled stand-in: the mission needs a sitl: section (and no --no-sitl)",
+            )
+        )
+    if args.link:
+        problems.append(
+            (
+                "vehicles.links",
+                "--simulated-time cannot fly --link: a vehicle outside the process keeps the wall's time",
+            )
+        )
+    for section in ("gcs", "mqtt", "rtk"):
+        if getattr(mission, section, None) is not None:
+            problems.append(
+                (
+                    section,
+                    f"--simulated-time cannot serve {section}: its peers outside the process keep the wall's time",
+                )
+            )
+    return problems
+
+
 def cmd_fly(args: argparse.Namespace) -> int:
     import asyncio
     import signal
 
+    from swarmctl import simtime
     from swarmctl.fly.errors import FlightError, MissingVehicles, PreflightFailed
     from swarmctl.fly.flight import Flight, Outcome
     from swarmctl.fly.plan import prepare_flight
@@ -261,6 +295,8 @@ def cmd_fly(args: argparse.Namespace) -> int:
 
     mission = with_command_line(_load(args.mission), args)
     problems = prepare_flight(mission, Path(args.mission))
+    if args.simulated_time:
+        problems += simulated_time_problems(mission, args)
     if problems:
         raise MissionError(args.mission, problems)
     if args.out or mission.log.dir:
@@ -296,7 +332,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
         view = TerminalView(port.status, port.events)
     try:
         with view:
-            result = asyncio.run(main())
+            result = (simtime.run if args.simulated_time else asyncio.run)(main())
     except LinkOpenError as exc:
         print(f"swarmctl fly: link {exc}; nothing was commanded", file=sys.stderr)
         return EXIT_LINK
@@ -462,6 +498,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--json", action="store_true", help="print events as JSON lines instead of the live view"
     )
     f.add_argument("--no-plots", action="store_true")
+    f.add_argument(
+        "--simulated-time",
+        action="store_true",
+        help="a dry run on simulated time: the bundled stand-in and the bridge share one"
+        " clock that moves only when both wait, so a long mission takes only the CPU time"
+        " it needs (no outside peers: no --link, gcs, mqtt or rtk)",
+    )
     f.add_argument(
         "--gcs",
         action="append",

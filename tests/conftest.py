@@ -3,12 +3,14 @@ order of the tests: fast ones first, then those marked ``integration``."""
 
 from __future__ import annotations
 
+import asyncio
 from pathlib import Path
 
 import pytest
 
 from swarmctl.mission import load_mission
 from swarmctl.sim.scenario import Scenario, scenario_from_mission
+from swarmctl.simtime import SimulatedTimePolicy
 
 ROOT = Path(__file__).resolve().parent.parent
 CONFIGS = ROOT / "configs"
@@ -27,3 +29,23 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     the flights. The sort is stable: within each group the order stays the collected one
     (or the one an ordering plugin that ran before this hook chose)."""
     items[:] = sorted(items, key=lambda item: item.get_closest_marker("integration") is not None)
+
+
+@pytest.fixture(autouse=True)
+def _simulated_time(request: pytest.FixtureRequest):
+    """Every test's event loops run on simulated time (``swarmctl.simtime``), unless the
+    test is marked ``realtime``: a flight against the in-process stand-in then gives the
+    same answer on a fast or a slow, quiet or busy machine. ``simulated_time(pace=k)``
+    lets an idle wait take 1/k of the wall, for tests with a peer in another process
+    (a broker) that must see the flight at a bounded speed."""
+    if request.node.get_closest_marker("realtime") is not None:
+        yield
+        return
+    marker = request.node.get_closest_marker("simulated_time")
+    pace = None if marker is None else marker.kwargs.get("pace")
+    saved = asyncio.get_event_loop_policy()
+    asyncio.set_event_loop_policy(SimulatedTimePolicy(pace))
+    try:
+        yield
+    finally:
+        asyncio.set_event_loop_policy(saved)

@@ -38,6 +38,10 @@ from swarmctl.dashboard.cli import add_parser, cmd_dashboard, ws_url
 from swarmctl.dashboard.server import STATIC, DashboardConfig, DashboardServer, plan_from_mission
 from swarmctl.mission.load import parse_mission
 
+# The broker (and the browser) run in their own processes: loops here are paced to the
+# wall (the live-flight test runs on the wall itself).
+pytestmark = pytest.mark.simulated_time(pace=1.0)
+
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 CHROMEDRIVER = shutil.which("chromedriver") or "/usr/bin/chromedriver"
 PREFIX = "swarmctl/dash"
@@ -331,6 +335,7 @@ class FlightProcess:
 
 
 @pytest.mark.integration
+@pytest.mark.realtime  # a real browser keeps the wall's clock
 def test_the_page_shows_a_live_flight_and_its_operator_commands(browser, tmp_path):
     started = time.monotonic()
     with Broker(tmp_path / "broker", auth=True, websockets=True) as broker:

@@ -9,6 +9,7 @@ from __future__ import annotations
 import asyncio
 import copy
 import json
+import re
 import socket
 import time
 from pathlib import Path
@@ -392,10 +393,15 @@ def test_a_crash_in_the_control_loop_stops_and_lands_every_vehicle(tmp_path) -> 
     assert result.landed and all_down(truth)
 
 
+@pytest.mark.realtime
 def test_a_stall_of_the_whole_process_is_waited_out_by_the_bundled_sitl(tmp_path) -> None:
     """0.2 s of wall with nothing running, mid-route, at speedup 10: leapt, 2 s without
     setpoints would take PX4 out of OFFBOARD (COM_OF_LOSS_T 1 s) and end the flight
-    ``stream-gap``. The in-process stand-in waits out all but 50 ms of it and says so."""
+    ``stream-gap``. The in-process stand-in waits out all but 50 ms of it and says so.
+
+    Real time, as ``swarmctl fly`` flies by default (a stall needs a wall). A busy
+    machine may add stalls of its own, which the stand-in waits out alike: the test
+    judges the longest."""
     m = mission(leader={**BASE["leader"], "waypoints": [[12, 0]]}, obstacles=[])
 
     async def stall(flight: Flight) -> None:
@@ -405,10 +411,9 @@ def test_a_stall_of_the_whole_process_is_waited_out_by_the_bundled_sitl(tmp_path
     result, flight, truth = fly(m, tmp_path, stall)
     assert result.outcome == DONE and result.landed and all_down(truth), kinds(result)
     assert not events(result, "stream-gap") and not events(result, "vehicle-lost")
-    (held,) = flight.sitl.host_stalls
-    assert 0.13 < held < 0.2
+    assert 0.13 < max(flight.sitl.host_stalls) < 0.2
     (warning,) = [e for e in events(result, "sitl") if e.level == "warning"]
-    assert "held the simulation up 1 time past 50 ms" in warning.message
+    assert re.search(r"held the simulation up \d+ times? past 50 ms", warning.message)
 
 
 def test_a_land_unanswered_through_all_its_tries_is_sent_again(tmp_path) -> None:

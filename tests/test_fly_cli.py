@@ -14,7 +14,8 @@ from test_fly import BASE
 
 from swarmctl.record.flightlog import read_flight_log
 
-pytestmark = pytest.mark.integration
+# Real time: each flight is a `swarmctl fly` process of its own, on the wall's clock.
+pytestmark = [pytest.mark.integration, pytest.mark.realtime]
 
 
 def _start(tmp_path: Path, **flight) -> subprocess.Popen:

@@ -37,7 +37,8 @@ import yaml
 from standin_truth import StandinTruth, VehicleTruth, describe
 from udp_ports import free_udp_base
 
-pytestmark = pytest.mark.integration
+# Real time: an outside client or a process of its own keeps the wall's clock.
+pytestmark = [pytest.mark.integration, pytest.mark.realtime]
 
 ROOT = Path(__file__).resolve().parent.parent
 RECT4 = ROOT / "configs" / "rect4.yaml"

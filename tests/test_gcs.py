@@ -23,7 +23,8 @@ from pymavlink.dialects.v20 import ardupilotmega as M
 from test_fly import BASE, events, fly, mission, wait_phase
 from udp_ports import free_udp_base
 
-pytestmark = pytest.mark.integration
+# Real time: an outside client or a process of its own keeps the wall's clock.
+pytestmark = [pytest.mark.integration, pytest.mark.realtime]
 
 MAVPROXY = shutil.which("mavproxy.py") or str(Path(sys.executable).parent / "mavproxy.py")
 HAVE_MAVPROXY = Path(MAVPROXY).exists()

@@ -5,13 +5,13 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import os
-import time
 from collections.abc import AsyncIterator
 
 import numpy as np
 import pytest
 from udp_ports import free_udp_base
 
+from swarmctl import timebase
 from swarmctl.link.channel import Channel
 from swarmctl.link.connection import Connection
 from swarmctl.link.endpoint import Endpoint
@@ -173,13 +173,13 @@ def test_commands_time_out_clearly_when_the_vehicle_stops_answering() -> None:
     async def main() -> None:
         async with _one_px4() as (sitl, _ch, v):
             sitl.vehicles[0].faults.failure = "silent"
-            start = time.monotonic()
+            start = timebase.now()
             with pytest.raises(
                 CommandTimeout, match="no COMMAND_ACK from vehicle 1 after 12 tries"
             ):
                 await v.arm()
             # 12 tries of 0.5 s of vehicle time each: 6 s of the vehicle's clock, not the wall's.
-            assert time.monotonic() - start < 12 * max(0.5 / SPEEDUP, 0.05) + 1.0
+            assert timebase.now() - start < 12 * max(0.5 / SPEEDUP, 0.05) + 1.0
 
     asyncio.run(main())
 

@@ -215,6 +215,7 @@ async def _publish_synthetic(port: int, status: FlightStatus, schema: int, secon
 
 
 @pytest.mark.integration
+@pytest.mark.simulated_time(pace=1.0)  # a broker in its own process
 def test_schema2_publishes_one_swarm_message_per_interval_and_no_vehicle_topics(tmp_path):
     status = synthetic_status(300, networks=3, mission="many")
     with Broker(tmp_path / "broker") as broker:
@@ -240,6 +241,7 @@ def test_schema2_publishes_one_swarm_message_per_interval_and_no_vehicle_topics(
 
 
 @pytest.mark.integration
+@pytest.mark.simulated_time(pace=1.0)  # a broker in its own process
 def test_schema1_is_the_default_with_a_topic_per_vehicle_named_by_its_id(tmp_path):
     status = synthetic_status(6, networks=2, mission="two-nets")
     with Broker(tmp_path / "broker") as broker:
@@ -262,6 +264,7 @@ def test_schema1_is_the_default_with_a_topic_per_vehicle_named_by_its_id(tmp_pat
 
 
 @pytest.mark.integration
+@pytest.mark.simulated_time(pace=1.0)  # a broker in its own process
 def test_a_real_flight_under_schema2_and_the_monitor_reading_it(tmp_path):
     with Broker(tmp_path / "broker") as broker:
         # No obstacle: it only slows the leader (the suite's time).

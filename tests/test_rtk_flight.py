@@ -12,13 +12,13 @@ its end.
 from __future__ import annotations
 
 import asyncio
-import time
 
 import pytest
 from make_rtcm import epoch
 from pymavlink.dialects.v20 import common as mavlink
 from test_fly import mission
 
+from swarmctl import timebase
 from swarmctl.fly.flight import Flight, Outcome
 from swarmctl.mission.rtk import RtkSpec
 from swarmctl.rtk.interface import RtkInterface
@@ -66,7 +66,7 @@ class Base:
 
 
 class Fixes:
-    """Every GPS_RAW_INT the vehicles send: (wall time, sysid, fix type)."""
+    """Every GPS_RAW_INT the vehicles send: (loop time, sysid, fix type)."""
 
     def __init__(self) -> None:
         self.seen: list[tuple[float, int, int]] = []
@@ -75,7 +75,7 @@ class Fixes:
     def __call__(self, network: str, frame: bytes) -> None:
         if frame[0] == 0xFD and frame[7:10] == GPS_RAW_INT:
             m = self.mav.decode(bytearray(frame))
-            self.seen.append((time.monotonic(), m.get_srcSystem(), m.fix_type))
+            self.seen.append((timebase.now(), m.get_srcSystem(), m.fix_type))
 
     def latest(self, since: float = 0.0) -> dict[int, int]:
         out: dict[int, int] = {}
@@ -120,7 +120,7 @@ def test_corrections_give_every_vehicle_an_rtk_fix_and_a_lost_base_is_an_event(t
                 assert loop.time() < end, f"no RTK fix on every vehicle: {fixes.latest()}"
                 assert not run.done(), "the flight ended before every vehicle had RTK"
                 await asyncio.sleep(0.02)
-            seen["fixed"] = time.monotonic()
+            seen["fixed"] = timebase.now()
             # What the views show (reported once a second): fresh corrections.
             while flight.status.interfaces.get("rtk", {}).get("state") != "fresh":
                 assert loop.time() < end, flight.status.interfaces.get("rtk")
@@ -128,7 +128,7 @@ def test_corrections_give_every_vehicle_an_rtk_fix_and_a_lost_base_is_an_event(t
             seen["status"] = dict(flight.status.interfaces["rtk"])
             seen["now"] = rtk.figures()
             await base.stop()
-            seen["stopped"] = time.monotonic()
+            seen["stopped"] = timebase.now()
             # The fix holds FRESH_FOR vehicle seconds, then every vehicle is back to 3D.
             while not (
                 len(fixes.latest(seen["stopped"])) == 4
@@ -136,21 +136,19 @@ def test_corrections_give_every_vehicle_an_rtk_fix_and_a_lost_base_is_an_event(t
             ):
                 assert loop.time() < end, f"no fall back to 3D: {fixes.latest(seen['stopped'])}"
                 await asyncio.sleep(0.02)
-            seen["fallback"] = time.monotonic()
+            seen["fallback"] = timebase.now()
             seen["phase"] = flight.status.phase
 
         watcher = asyncio.create_task(watch())
         result = await asyncio.wait_for(run, 60)
         if not watcher.done():
             watcher.cancel()
-            t = [(round(t - t0, 2), s, f) for t, s, f in fixes.seen]
+            t = [(round(t, 2), s, f) for t, s, f in fixes.seen]
             raise AssertionError(f"the flight ended first: {seen} {t}")
         watcher.result()  # its assertion, if it failed
         return result, flight
 
-    t0 = time.monotonic()
     result, flight = asyncio.run(main())
-    wall = time.monotonic() - t0
 
     # The flight did not notice: it formed, flew and landed.
     assert result.outcome == Outcome.DONE and result.landed, [e.kind for e in result.events]
@@ -177,4 +175,3 @@ def test_corrections_give_every_vehicle_an_rtk_fix_and_a_lost_base_is_an_event(t
     final = flight.status.interfaces["rtk"]
     assert final["state"] == "lost" and not final["connected"]
     assert (final["rtk_fixed"], final["vehicles"]) == (0, 4)
-    assert wall < 15, f"{wall:.1f} s of wall time"

@@ -14,7 +14,8 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 from udp_ports import free_udp_base
 
-pytestmark = pytest.mark.integration
+# Real time: an outside client or a process of its own keeps the wall's clock.
+pytestmark = [pytest.mark.integration, pytest.mark.realtime]
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -13,7 +13,6 @@ import contextlib
 import itertools
 import math
 import statistics
-import time
 from collections.abc import AsyncIterator
 
 import numpy as np
@@ -23,6 +22,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from udp_ports import bind_consecutive
 from waiting import sim_wait, until
 
+from swarmctl import timebase
 from swarmctl_sitl.config import SitlConfig
 from swarmctl_sitl.faults import Faults, apply_schedule, drive, gauss_markov
 from swarmctl_sitl.fleet import GRAVITY
@@ -54,7 +54,7 @@ class Gcs(asyncio.DatagramProtocol):
         self.transport = transport  # type: ignore[assignment]
 
     def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
-        now = time.monotonic()
+        now = timebase.now()
         self.datagrams.append((now, data))
         for m in self.rx.parse_buffer(data) or []:
             if m.get_type() != "BAD_DATA":
@@ -84,8 +84,8 @@ class Gcs(asyncio.DatagramProtocol):
         p = [*params, *[0.0] * (7 - len(params))]
         start = len(self.msgs)
         self.send(M.MAVLink_command_long_message(self.sysid, 1, cmd, 0, *p))
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
+        deadline = timebase.now() + timeout
+        while timebase.now() < deadline:
             for m in self.of("COMMAND_ACK", start):
                 if m.command == cmd:
                     return m
@@ -267,13 +267,15 @@ def test_latency_delays_both_directions_and_jitter_spreads_it() -> None:
             sitl.vehicles[2].faults.jitter = 0.3
             start = [len(g.msgs) for g in gcs]
             t_set = sitl.sim_time + 0.02  # what was sent before arrives undelayed
-            # Round trip of a command and its ACK: 2 × latency / speedup in wall time.
+            # Round trip of a command and its ACK: 2 × latency / speedup on the loop's
+            # clock (the one the stand-in's time is speedup × of).
+            loop = asyncio.get_running_loop()
             rtt = []
             for g in gcs[:2]:
-                t = time.monotonic()
+                t = loop.time()
                 ack = await g.command(M.MAV_CMD_REQUEST_MESSAGE, 0, timeout=2.0)
                 assert ack is not None and ack.result == M.MAV_RESULT_ACCEPTED
-                rtt.append(time.monotonic() - t)
+                rtt.append(loop.time() - t)
             expected = 2 * latency / speedup  # 0.2 s wall
             assert rtt[0] < 0.5 * expected, rtt
             assert 0.8 * expected < rtt[1] < expected + 0.5, rtt

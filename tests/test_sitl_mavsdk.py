@@ -49,7 +49,8 @@ from swarmctl_sitl.config import SitlConfig
 from swarmctl_sitl.modes import Mode
 from swarmctl_sitl.server import Sitl
 
-pytestmark = pytest.mark.integration
+# Real time: an outside client or a process of its own keeps the wall's clock.
+pytestmark = [pytest.mark.integration, pytest.mark.realtime]
 
 COUNT = 3
 SPEEDUP = 5.0

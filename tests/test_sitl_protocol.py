@@ -9,7 +9,6 @@ from __future__ import annotations
 import asyncio
 import itertools
 import math
-import time
 
 import pymap3d
 import pytest
@@ -268,14 +267,15 @@ def test_time_boot_ms_is_simulated_time() -> None:
     async def scenario() -> None:
         async with run_sitl("px4", speedup=10.0) as h:
             await h.position()
-            wall0, sim0 = time.monotonic(), h.t
+            loop = asyncio.get_running_loop()  # the bridge's clock (simulated in tests)
+            wall0, sim0 = loop.time(), h.t
             k = h.mark()
             samples = []
             while len(samples) < 30:
                 gp = await h.wait("GLOBAL_POSITION_INT", since=k)
                 k = h.mark()
                 samples.append((gp.time_boot_ms / 1000, h.t))
-            wall, sim = time.monotonic() - wall0, h.t - sim0
+            wall, sim = loop.time() - wall0, h.t - sim0
             # Stamps are the vehicle's simulated clock (sent at most one telemetry tick
             # late), 100 ms apart on average at 10 Hz.
             for boot, now in samples:
@@ -285,9 +285,8 @@ def test_time_boot_ms_is_simulated_time() -> None:
             assert abs(sum(gaps) / len(gaps) - 0.1) < 0.01
             stamped = samples[-1][0] - samples[0][0]
             assert abs(stamped - (samples[-1][1] - samples[0][1])) < 0.2
-            # Simulated time runs at (at most) speedup × wall time: a loose sanity bound.
-            assert sim <= 10.0 * wall * 1.1 + 0.1
-            assert sim > 10.0 * wall * 0.3
+            # The stand-in's time runs at speedup × the loop's (to one physics step).
+            assert sim == pytest.approx(10.0 * wall, abs=0.01)
 
     run(scenario())
 

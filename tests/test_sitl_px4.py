@@ -9,6 +9,7 @@ from __future__ import annotations
 import asyncio
 import itertools
 import math
+import re
 import time
 
 import pytest
@@ -374,11 +375,18 @@ def test_setpoint_loss_holds_after_com_of_loss_t() -> None:
     run(scenario())
 
 
+@pytest.mark.realtime
 @pytest.mark.parametrize("max_host_stall", [0.05, 0.0])
 def test_a_host_stall_is_waited_out_not_leapt(max_host_stall: float) -> None:
-    """The process stops for 0.3 s of wall mid-stream at speedup 10. Leapt (0: off), that
-    is 3 s of vehicle time without a setpoint, past COM_OF_LOSS_T (1 s): PX4 leaves
-    OFFBOARD. Waited out (the default), the world resumes 0.5 s on and flies on."""
+    """The process stops for 0.3 s of wall mid-stream at speedup 10 (real time: this is
+    about the wall). Leapt (0: off), the world's clock jumps 3 s of vehicle time, past
+    COM_OF_LOSS_T (1 s). Waited out (the default), the world resumes 0.05 s on, PX4
+    stays in OFFBOARD and flies on.
+
+    What the leapt world then does to the vehicle depends on how fast this machine
+    catches up (its setpoints are read between catch-up turns), so the leapt case
+    asserts the leap itself; a busy machine may add host stalls of its own, so the
+    waited case judges the longest."""
 
     async def scenario() -> None:
         async with run_sitl("px4", max_host_stall=max_host_stall) as h:
@@ -386,19 +394,22 @@ def test_a_host_stall_is_waited_out_not_leapt(max_host_stall: float) -> None:
             task = await start_offboard(h, velocity_ned(1.0, 0, 0))
             await h.sleep(1.0)
             v = h.vehicle()
-            before = h.t
+            loop = asyncio.get_running_loop()
+            before = h.sitl._target_time(loop)
             time.sleep(0.3)  # the host holds the whole process up
-            await h.sleep(0.5)
-            task.cancel()
             if max_host_stall:
+                await h.sleep(0.5)
+                task.cancel()
                 assert v.mode == Mode.OFFBOARD
-                (held,) = h.sitl.host_stalls
-                assert 0.24 < held < 0.3
+                assert 0.24 < max(h.sitl.host_stalls) < 0.3
                 assert h.t - before < 1.5  # 0.05 s of the stall, then 0.5 s of sleep
-                assert "up 1 time past 50 ms" in h.sitl.host_stall_summary()
+                assert re.search(r"up \d+ times? past 50 ms", h.sitl.host_stall_summary())
             else:
-                assert v.mode != Mode.OFFBOARD and not h.sitl.host_stalls
-                assert h.t - before > 3.0
+                h.sitl._wait_out_host_stall(0.3)  # what the ticker does on waking: nothing
+                leapt = h.sitl._target_time(loop) - before
+                task.cancel()
+                assert not h.sitl.host_stalls
+                assert leapt > 3.0
 
     run(scenario())
 

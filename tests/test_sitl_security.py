@@ -13,7 +13,6 @@ import contextlib
 import math
 import random
 import socket
-import time
 from collections.abc import AsyncIterator
 
 import numpy as np
@@ -22,6 +21,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from udp_ports import bind_consecutive
 from waiting import sim_wait, until
 
+from swarmctl import timebase
 from swarmctl_sitl.config import SitlConfig
 from swarmctl_sitl.link import Link, signing_timestamp
 from swarmctl_sitl.server import Sitl
@@ -97,8 +97,8 @@ class Gcs(asyncio.DatagramProtocol):
         return [m for m in self.msgs[since:] if m.get_type() == kind]
 
     async def ack(self, cmd: int, since: int, timeout: float = 1.0):
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
+        deadline = timebase.now() + timeout
+        while timebase.now() < deadline:
             for m in self.of("COMMAND_ACK", since):
                 if m.command == cmd:
                     return m

@@ -3,17 +3,17 @@
 from __future__ import annotations
 
 import asyncio
-import time
 from collections.abc import Callable
 
+from swarmctl import timebase
 from swarmctl_sitl.server import Sitl
 
 
 async def until(pred: Callable[[], bool], timeout: float = 5.0, what: str = "") -> None:
     """Wait until ``pred()`` holds; fail the test after ``timeout`` wall seconds."""
-    deadline = time.monotonic() + timeout
+    deadline = timebase.now() + timeout
     while not pred():
-        if time.monotonic() > deadline:
+        if timebase.now() > deadline:
             raise AssertionError(f"timed out waiting for {what or pred}")
         await asyncio.sleep(0.003)
 

@@ -2,7 +2,10 @@
 in-process SITL stand-in, each a row; the cell's figures aggregate the rows.
 
 * **A flight** is :class:`swarmctl.fly.flight.Flight` on the cell's mission (its
-  ``sitl.faults`` as swept), in a fresh event loop (``asyncio.run``), with its own
+  ``sitl.faults`` as swept), in a fresh event loop on simulated time
+  (:func:`swarmctl.simtime.run`: the flight and its stand-in share one clock that
+  moves only when both wait, so a cell's figures do not depend on how busy the
+  workers are), with its own
   ``sitl.seed`` (:func:`flight_seed`: the stand-in's loss and delay draws), its log in
   ``<out>/flight-<k>/`` (``flight.jsonl``; no tlog, no figures).
 * **Its row** (:func:`flight_row`, pure): success is ``formed and outcome == done and
@@ -17,7 +20,6 @@ in-process SITL stand-in, each a row; the cell's figures aggregate the rows.
 
 from __future__ import annotations
 
-import asyncio
 import json
 import time
 from collections import Counter
@@ -27,6 +29,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from swarmctl import simtime
 
 #: Event kinds that are a failsafe or a safety finding (swarmctl/fly/supervisor.py and
 #: flight.py): the row lists the ones that fired, in the order they first did.
@@ -275,7 +279,7 @@ def fly_once(data: Mapping[str, Any], source: str, out_dir: Path) -> dict:
         raise ValueError(f"{source}: " + "; ".join(f"{k}: {m}" for k, m in problems))
     t0 = time.perf_counter()
     try:
-        facts = asyncio.run(_fly(mission, source, out_dir))
+        facts = simtime.run(_fly(mission, source, out_dir))
     except Exception as exc:  # the flight's own errors (MissingVehicles, PreflightFailed)
         facts = FlightFacts(
             outcome="error",
