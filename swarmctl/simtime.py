@@ -100,13 +100,14 @@ class SimulatedTimeLoop(asyncio.SelectorEventLoop):
     """
 
     def __init__(self, pace: float | None = None) -> None:
-        if pace is not None and not pace > 0:
-            raise ValueError(f"simulated time: pace must be > 0 or None, not {pace!r}")
         self.pace = pace
         self._now = EPOCH
         #: Simulated seconds the clock has jumped (idle time skipped), for reports.
         self.skipped = 0.0
         super().__init__(_SimulatedSelector(selectors.DefaultSelector(), self))
+        if pace is not None and not pace > 0:
+            self.close()
+            raise ValueError(f"simulated time: pace must be > 0 or None, not {pace!r}")
 
     def time(self) -> float:
         return self._now
