@@ -44,6 +44,9 @@ ROOT = Path(__file__).resolve().parent.parent
 RECT4 = ROOT / "configs" / "rect4.yaml"
 SYSIDS = [1, 2, 3, 4]
 SPEEDUP = 10
+#: The unstalled flight's speedup: a 100 ms hiccup of either process is 0.4 s of
+#: vehicle time, under PX4's COM_OF_LOSS_T (1 s).
+QUIET_SPEEDUP = 4
 #: The phases of formation control (``swarmctl fly``'s gather / form / trajectory).
 CONTROL_PHASES = {"gather", "form", "trajectory"}
 STALL = 0.4  # wall seconds per SIGSTOP: 4 s of vehicle time at speedup 10
@@ -151,12 +154,14 @@ def _stop(proc: subprocess.Popen, timeout: float = 10.0) -> None:
         proc.wait(5.0)
 
 
-def fly_against_standin(tmp_path: Path, stalls: int, route: list | None = None) -> Flown:
+def fly_against_standin(
+    tmp_path: Path, stalls: int, route: list | None = None, speedup: float = SPEEDUP
+) -> Flown:
     """Fly rect4 on a stand-in process; stop the fly process ``stalls`` times in control."""
     port = free_udp_base(1)
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     standin_cmd = [sys.executable, "-m", "swarmctl", "sitl", "--count", "4"]
-    standin_cmd += ["--autopilot", "px4", "--speedup", str(SPEEDUP)]
+    standin_cmd += ["--autopilot", "px4", "--speedup", f"{speedup:g}"]
     standin_cmd += ["--boot", "fast", "--ready-after", "2.0"]
     # rect4's plant (F = 0, G = I) and start square (vehicles 6 m apart).
     standin_cmd += ["--F", "0,0", "--G", "1", "--spacing", "6"]
@@ -294,8 +299,10 @@ def test_stalled_bridge_lands_every_vehicle_and_reports_the_truth(tmp_path: Path
 
 def test_unstalled_flight_on_the_standin_lands_and_exits_0(tmp_path: Path) -> None:
     """The control case for the harness: the same setup, no stall, a clean flight (on a
-    20 m route: the stalls need rect4's whole route, a clean landing does not)."""
-    flown = fly_against_standin(tmp_path, stalls=0, route=[[20, 0]])
+    20 m route: the stalls need rect4's whole route, a clean landing does not), at a
+    speedup where a 100 ms stall of a busy machine is harmless (0.4 s of vehicle time,
+    under COM_OF_LOSS_T): this flight must not depend on the machine's load."""
+    flown = fly_against_standin(tmp_path, stalls=0, route=[[20, 0]], speedup=QUIET_SPEEDUP)
     flew = {s: a for s, a in flown.max_alt.items() if a > 5.0}
     assert sorted(flew) == SYSIDS, f"not every vehicle flew: {flown.max_alt}; {flown.report()}"
     assert flown.returncode == 0, flown.report()

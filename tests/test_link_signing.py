@@ -10,13 +10,13 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import socket
-import time
 
 import pytest
 from pymavlink.dialects.v20 import common
 from udp_ports import free_udp_base
 from waiting import until
 
+from swarmctl import timebase
 from swarmctl.link import codec
 from swarmctl.link.codec import signing_timestamp
 from swarmctl.link.connection import Connection
@@ -183,10 +183,10 @@ def test_forged_future_heartbeats_do_not_lock_the_bridge_out_over_tcp() -> None:
                         buf = (buf + data)[used:]
                         for frame, _ in frames:
                             bridge_w.write(frame)
-                            if time.monotonic() - last >= 0.1:
+                            if timebase.now() - last >= 0.1:
                                 bridge_w.write(_forged_heartbeat(forger))
                                 forged[0] += 1
-                                last = time.monotonic()
+                                last = timebase.now()
                 finally:
                     up.cancel()
                     sitl_w.close()

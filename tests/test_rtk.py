@@ -422,6 +422,7 @@ def test_a_tcp_source_that_cannot_connect_says_why_and_keeps_trying() -> None:
     asyncio.run(main())
 
 
+@pytest.mark.realtime  # the source reads in a thread of its own, on the wall's clock
 def test_a_serial_source_reads_a_pseudo_terminal() -> None:
     master, slave = pty.openpty()
     tty.setraw(slave)
@@ -448,6 +449,7 @@ def test_a_serial_source_reads_a_pseudo_terminal() -> None:
         os.close(slave)
 
 
+@pytest.mark.realtime  # the source reads in a thread of its own, on the wall's clock
 def test_a_serial_source_that_is_not_there_keeps_trying() -> None:
     src = SerialSource(parse_source("serial:/dev/swarmctl-no-such-tty"), 0.02, 0.05, idle=5.0)
     _, states = asyncio.run(_collect(src, lambda b, s: len(s) >= 2))
@@ -482,6 +484,7 @@ class Caster:
         writer.close()
 
 
+@pytest.mark.realtime  # the source reads in a thread of its own, on the wall's clock
 def test_an_ntrip_source_logs_in_to_the_mountpoint_and_streams() -> None:
     data = b"".join(epoch(0))
 
@@ -505,6 +508,7 @@ def test_an_ntrip_source_logs_in_to_the_mountpoint_and_streams() -> None:
     asyncio.run(main())
 
 
+@pytest.mark.realtime  # the source reads in a thread of its own, on the wall's clock
 def test_an_ntrip_caster_that_refuses_the_password_is_a_lost_source_with_the_reason() -> None:
     async def main() -> None:
         caster = Caster("MP1", "bob", "s3cret", b"")
