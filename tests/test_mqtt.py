@@ -25,10 +25,10 @@ from swarmctl.mqtt.payloads import VEHICLE_FIELDS
 
 DONE, LAND_ALL, RTL_ALL = Outcome.DONE, Outcome.LAND_ALL, Outcome.RTL_ALL
 
-# A broker in its own process: simulated time paced to the wall (an idle wait takes its
-# own length of wall), so the broker sees the flight at the speed it always did, while
-# a stall of this process still never leaps the flight's clock.
-pytestmark = [pytest.mark.integration, pytest.mark.simulated_time(pace=1.0)]
+# A broker in its own process: simulated time paced to the wall (an idle wait takes a
+# quarter of its length of wall), so the broker sees the flight at most 4 x faster than
+# on the loop's clock, while a stall of this process never leaps the flight's clock.
+pytestmark = [pytest.mark.integration, pytest.mark.simulated_time(pace=4.0)]
 
 PREFIX = "swarmctl/test"
 LONG_ROUTE = {"waypoints": [[300, 0]], "speed": 2.0}

@@ -11,7 +11,6 @@ import asyncio
 import io
 import json
 import math
-import time
 
 import pytest
 from mqtt_broker import Broker
@@ -19,6 +18,7 @@ from rich.console import Console
 from test_fly import mission
 from test_mqtt import PREFIX, Collector, fly_with, mqtt_section, start_monitor
 
+from swarmctl import timebase
 from swarmctl.fly.events import FlightStatus, VehicleStatus
 from swarmctl.fly.flight import Outcome
 from swarmctl.mission.load import MissionError
@@ -201,10 +201,10 @@ async def _publish_synthetic(port: int, status: FlightStatus, schema: int, secon
     spec = MqttSpec(port=port, prefix=PREFIX, telemetry_rate=10.0, schema=schema)
     mi = MqttInterface(SyntheticPort(status), spec)
     mi.start()
-    t0 = time.monotonic()
+    t0 = timebase.now()  # the loop's clock, the one the interface paces its rate by
     try:
-        while time.monotonic() < t0 + seconds:
-            advance(status, time.monotonic() - t0)
+        while timebase.now() < t0 + seconds:
+            advance(status, timebase.now() - t0)
             await asyncio.sleep(0.05)
         await mi.stop()
         await asyncio.sleep(0.3)  # the last messages reach the subscribers
@@ -215,7 +215,7 @@ async def _publish_synthetic(port: int, status: FlightStatus, schema: int, secon
 
 
 @pytest.mark.integration
-@pytest.mark.simulated_time(pace=1.0)  # a broker in its own process
+@pytest.mark.simulated_time(pace=4.0)  # a broker in its own process
 def test_schema2_publishes_one_swarm_message_per_interval_and_no_vehicle_topics(tmp_path):
     status = synthetic_status(300, networks=3, mission="many")
     with Broker(tmp_path / "broker") as broker:
@@ -241,7 +241,7 @@ def test_schema2_publishes_one_swarm_message_per_interval_and_no_vehicle_topics(
 
 
 @pytest.mark.integration
-@pytest.mark.simulated_time(pace=1.0)  # a broker in its own process
+@pytest.mark.simulated_time(pace=4.0)  # a broker in its own process
 def test_schema1_is_the_default_with_a_topic_per_vehicle_named_by_its_id(tmp_path):
     status = synthetic_status(6, networks=2, mission="two-nets")
     with Broker(tmp_path / "broker") as broker:
@@ -264,7 +264,7 @@ def test_schema1_is_the_default_with_a_topic_per_vehicle_named_by_its_id(tmp_pat
 
 
 @pytest.mark.integration
-@pytest.mark.simulated_time(pace=1.0)  # a broker in its own process
+@pytest.mark.simulated_time(pace=4.0)  # a broker in its own process
 def test_a_real_flight_under_schema2_and_the_monitor_reading_it(tmp_path):
     with Broker(tmp_path / "broker") as broker:
         # No obstacle: it only slows the leader (the suite's time).
