@@ -5,11 +5,19 @@ controller on wall time would then integrate its leader and its gains too slowly
 clock estimates the rate of vehicle time against the wall from the reference
 vehicle's timestamps and integrates it, so it stays continuous when the reference
 vehicle is lost and another takes over.
+
+Vehicles are powered on at different times, so their ``time_boot_ms`` differ by their
+boot offsets (minutes, in the field). A rate is therefore only ever measured between
+two timestamps of one vehicle: a change of reference (``observe(..., source=k)`` with
+another ``k``), or a vehicle's clock going back (a reboot), restarts the samples, and the
+clock runs on at the rate it had until the new reference has given a span of
+:data:`MIN_SPAN` wall seconds. Mission time neither leaps nor changes pace at a change.
 """
 
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Hashable
 
 from swarmctl import timebase
 
@@ -26,17 +34,27 @@ class VehicleClock:
         self._anchor_t = 0.0
         #: Whether the rate has been measured (not just assumed).
         self.calibrated = False
+        #: The vehicle the samples are of (None: not named by the caller).
+        self.source: Hashable | None = None
+        #: How many times the samples were restarted (a new reference, or a reboot).
+        self.restarts = 0
 
     def now(self, wall: float | None = None) -> float:
         """Vehicle seconds since the clock started."""
         wall = timebase.now() if wall is None else wall
         return self._anchor_t + (wall - self._anchor_wall) * self.rate
 
-    def observe(self, vehicle_time: float, wall: float) -> None:
-        """A timestamp from the reference vehicle and the wall time it arrived."""
+    def observe(self, vehicle_time: float, wall: float, source: Hashable | None = None) -> None:
+        """A timestamp from the reference vehicle ``source`` and the wall time it arrived.
+
+        Samples of one vehicle only are compared: another ``source`` than the last one's,
+        or a vehicle time before the last one (a reboot), restarts them, keeping the
+        current rate and the time reached."""
         s = self._samples
-        if s and vehicle_time < s[-1][1]:
-            s.clear()  # the vehicle rebooted or the reference changed
+        if s and (source != self.source or vehicle_time < s[-1][1]):
+            s.clear()
+            self.restarts += 1
+        self.source = source
         s.append((wall, vehicle_time))
         while s and wall - s[0][0] > WINDOW:
             s.popleft()

@@ -304,7 +304,7 @@ class Flight:
                 continue
             if self._ref != (k, tel.positions):
                 self._ref = (k, tel.positions)
-                self.clock.observe(tel.boot_time, tel.position_at)
+                self.clock.observe(tel.boot_time, tel.position_at, source=k)
             return
 
     async def _guard(self, awaitable: Awaitable):

@@ -6,8 +6,10 @@ shared frame's origin, so the mission's coordinates are the SITL's.
 
 ``sitl.faults`` (:mod:`swarmctl.mission.faults`) become the stand-in's fault schedule
 (:func:`fault_schedule`): loss (in bursts, with ``burst``), latency, jitter and GPS noise on every vehicle from its
-start, the cut on its one vehicle ``at`` seconds after formation control starts; the wind goes into the stand-in's
-dynamics. The stand-in itself knows nothing of missions.
+start, the cut on its one vehicle ``at`` seconds after formation control starts, the refused arming
+(``arm_refused``) on its one vehicle from its first arm command; the wind goes into the stand-in's
+dynamics. The vehicles that differ (``sitl.power_on``, ``home_altitudes``, ``climb_spread``,
+``px4_takeoff_race``) are passed on as ``SitlSpec.standin_options`` gives them. The stand-in itself knows nothing of missions.
 """
 
 from __future__ import annotations
@@ -82,6 +84,7 @@ def sitl_config(
         dynamics=dynamics,
         dynamics_model=s.dynamics,
         faults=fault_schedule(s.faults, first, n),
+        **s.standin_options(first, n),
     )
 
 
@@ -110,4 +113,8 @@ def fault_schedule(faults: SitlFaultsSpec, first: int = 0, count: int = 1) -> li
         window = [cut.at, cut.at + cut.duration]
         k = cut.vehicle - 1 - first
         events.append({"t": 0.0, "vehicle": k, "cuts_after_target": [window]})
+    refused = faults.arm_refused
+    if refused is not None and first <= refused.vehicle - 1 < first + count:
+        k = refused.vehicle - 1 - first
+        events.append({"t": 0.0, "vehicle": k, "arm_refused_for": refused.duration})
     return events

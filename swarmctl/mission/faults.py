@@ -37,6 +37,15 @@ class CutSpec(Section):
     duration: PositiveFloat = Field(alias="for")
 
 
+class ArmRefusedSpec(Section):
+    """One vehicle refuses arming for a while although it reports ready (the stand-in's
+    ``arm_refused_for`` fault, docs/sitl.md): ``vehicle`` is its place in the mission's
+    vehicle order, 1-based; ``for`` is vehicle seconds from its first arm command."""
+
+    vehicle: Annotated[int, Field(ge=1)]
+    duration: PositiveFloat = Field(alias="for")
+
+
 class SitlFaultsSpec(Section):
     """Link and sensor faults of every stand-in vehicle (sitl/faults.py ``Faults``)."""
 
@@ -62,6 +71,8 @@ class SitlFaultsSpec(Section):
     #: does not know it: it shows up as drift the formation control has to cancel).
     wind: Annotated[list[float], Field(min_length=2, max_length=2)] = [0.0, 0.0]
     cut: CutSpec | None = None
+    #: One vehicle's arming refused for a while (the window an abort during arming hits).
+    arm_refused: ArmRefusedSpec | None = None
 
     @model_validator(mode="before")
     @classmethod
@@ -82,9 +93,14 @@ class SitlFaultsSpec(Section):
     @property
     def any(self) -> bool:
         """Whether any fault is set (a healthy stand-in is left alone)."""
-        return bool(self.loss or self.latency or self.jitter or self.gps_noise or self.cut) or any(
-            self.wind
-        )
+        return bool(
+            self.loss
+            or self.latency
+            or self.jitter
+            or self.gps_noise
+            or self.cut
+            or self.arm_refused
+        ) or any(self.wind)
 
 
 def relative_jitter(text: str, latency: Any) -> float:
@@ -103,6 +119,11 @@ def relative_jitter(text: str, latency: Any) -> float:
 
 def cut_errors(faults: SitlFaultsSpec, n: int) -> list[tuple[str, str]]:
     """The cut against the mission's ``n`` vehicles: ``(field, problem)`` pairs."""
+    errors = []
     if faults.cut is not None and faults.cut.vehicle > n:
-        return [("sitl.faults.cut.vehicle", f"vehicle {faults.cut.vehicle} of {n}")]
-    return []
+        errors.append(("sitl.faults.cut.vehicle", f"vehicle {faults.cut.vehicle} of {n}"))
+    if faults.arm_refused is not None and faults.arm_refused.vehicle > n:
+        errors.append(
+            ("sitl.faults.arm_refused.vehicle", f"vehicle {faults.arm_refused.vehicle} of {n}")
+        )
+    return errors
