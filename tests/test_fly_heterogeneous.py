@@ -5,12 +5,18 @@ reproduces it (``sitl.power_on``, ``home_altitudes``, ``px4_takeoff_race``, the
 
 from __future__ import annotations
 
+import asyncio
 import json
 from pathlib import Path
 
 import numpy as np
 import pytest
-from test_fly import DONE, events, fly, kinds, mission
+from test_fly import ABORT, DONE, events, fly, kinds, mission, wait_phase
+
+from swarmctl.fly.errors import PreflightFailed
+from swarmctl.fly.flight import Flight
+from swarmctl.link.errors import CommandTimeout
+from swarmctl.link.vehicle import Vehicle
 
 pytestmark = pytest.mark.integration
 
@@ -64,3 +70,72 @@ def test_a_change_of_reference_vehicle_never_leaps_mission_time(tmp_path) -> Non
     assert len(errors) > 3 * 10 * 5  # three vehicles, at least 5 s of route after the loss
     p95 = float(np.percentile(errors, 95))
     assert p95 <= 1.0, f"trajectory p95 after the loss {p95:.2f} m"
+
+
+def _arming_mission(autopilot: str = "px4"):
+    """rect4, one vehicle (3) refusing to arm for 60 vehicle seconds though ready."""
+    return mission(
+        vehicles={"ready_timeout": 20.0},
+        sitl={
+            "autopilot": autopilot,
+            "speedup": 5.0,
+            "faults": {"arm_refused": {"vehicle": 3, "for": 60.0}},
+        },
+    )
+
+
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
+def test_an_abort_while_one_vehicle_refuses_to_arm_disarms_the_armed_ones(
+    autopilot, tmp_path
+) -> None:
+    """The others arm, vehicle 3 is refused, the operator aborts in that window: every
+    vehicle ends disarmed (read from the stand-in) and the end says what was armed."""
+    m = _arming_mission(autopilot)
+
+    async def abort(flight: Flight) -> None:
+        await wait_phase(flight, "arming", timeout=60.0)
+        loop = asyncio.get_running_loop()
+        end = loop.time() + 10.0
+        # The window as the operator sees it: three armed, vehicle 3 refused.
+        while sum(v.armed for v in flight.vehicles) < 3:
+            assert loop.time() < end, "the three others never armed"
+            await asyncio.sleep(0.01)
+        assert not flight.sitl.fleet.armed[2] and flight.sitl.fleet.armed.sum() == 3
+        flight.request_abort()
+
+    result, _flight, truth = fly(m, tmp_path, abort)
+    assert result.outcome == ABORT
+    assert not truth["armed"].any() and not truth["in_air"].any()
+    texts = [e.message for e in result.events]
+    assert not any("nothing was armed" in t for t in texts), texts
+    end = events(result, "end")[-1]
+    assert "3 of 3 armed vehicles down and disarmed" in end.message, end.message
+    assert result.landed
+    assert not [e for e in result.events if "traceback" in e.data]
+    assert sorted(e.sysid for e in events(result, "disarm")) == [1, 2, 4]
+
+
+def test_an_arm_that_times_out_disarms_the_armed_ones_and_names_it(tmp_path, monkeypatch):
+    """A CommandTimeout from one vehicle's arm (its ACKs lost) is a named pre-flight
+    failure, not a traceback, and the vehicles that armed meanwhile are disarmed."""
+    m = mission(sitl={"speedup": 5.0})
+    real_arm = Vehicle.arm
+
+    async def arm(self, *args, **kwargs):
+        if self.sysid == 3:
+            await asyncio.sleep(0.5)  # the others arm meanwhile
+            raise CommandTimeout(f"arm: no COMMAND_ACK from vehicle {self.id} after 12 tries")
+        return await real_arm(self, *args, **kwargs)
+
+    monkeypatch.setattr(Vehicle, "arm", arm)
+    out: dict = {}
+    with pytest.raises(PreflightFailed, match=r"vehicle 3: arm failed: arm: no COMMAND_ACK"):
+        fly(m, tmp_path, truth_out=out)
+    truth = out["truth"]
+    assert not truth["armed"].any()
+    history = truth["flight"].bus.history
+    assert sorted(e.sysid for e in history if e.kind == "disarm") == [1, 2, 4]
+    end = [e for e in history if e.kind == "end"][-1]
+    assert "nothing was armed" not in end.message
+    assert "3 of 3 armed vehicles down and disarmed" in end.message, end.message
+    assert not [e for e in history if "traceback" in e.data]

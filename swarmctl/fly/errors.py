@@ -16,7 +16,10 @@ class WrongAutopilot(FlightError):
 
 
 class PreflightFailed(FlightError):
-    """Pre-flight checks failed; ``problems`` lists ``(sysid, what)``. Nothing was armed."""
+    """Pre-flight checks or arming failed; ``problems`` lists ``(sysid, what)``.
+
+    Raised before anything was armed, or by arming after the vehicles that armed were
+    disarmed on the ground (a vehicle that would not disarm is one of the problems)."""
 
     def __init__(self, problems: list[tuple[int, str]]) -> None:
         self.problems = problems or [(0, "unknown (no check named a reason)")]

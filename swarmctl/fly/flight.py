@@ -76,7 +76,7 @@ from swarmctl.fly.supervisor import (
 from swarmctl.fly.tracking_figures import TrackingFigures
 from swarmctl.link.connection import Connection
 from swarmctl.link.endpoint import Endpoint
-from swarmctl.link.errors import CommandRejected, ModeTimeout
+from swarmctl.link.errors import CommandRejected, CommandTimeout, ModeTimeout
 from swarmctl.link.frames import SharedFrame
 from swarmctl.link.streamer import SetpointStreamer
 from swarmctl.link.telemetry import USED_MESSAGES
@@ -204,6 +204,8 @@ class Flight:
         self._abort_count = 0
         self._last_tick_wall = 0.0
         self._ready_by = 0.0  # loop time by which every vehicle must be armable
+        #: Vehicles an arm command was sent to while arming (disarmed if it stops early).
+        self._arm_sent: set[int] = set()
         self._ref: tuple[int, int] | None = None  # (vehicle, position count) of the clock
         self._clock_task: asyncio.Task | None = None
         self._velocity_modes = np.array([], dtype=object)
@@ -331,26 +333,33 @@ class Flight:
             await self._open()
             await self._guard(self._connect())
             await self._guard(self._preflight())
+            aborted_arming = False
             try:
+                # _arm_all arms every vehicle or none: whatever stops it (a refusal, an
+                # error, the operator) disarms on the ground those that armed.
                 await self._guard(self._arm_all())
-            except PreflightFailed:
+            except Aborted:
+                aborted_arming = True
+                landed, ends = self._judge_end(Outcome.ABORT)
+            except BaseException:
                 landed, ends = self._judge_end(Outcome.ABORT)
                 raise
-            try:
-                await self._guard(self._take_off())
-                await self._guard(self._start_control())
-                outcome = await self._control_loop()
-            except Aborted:
-                outcome = Outcome.ABORT
-            except Exception as exc:  # anything airborne must be brought down
-                self.emit(
-                    "error",
-                    f"flight error: {exc!r}",
-                    level="error",
-                    traceback=traceback.format_exc(),
-                )
-                outcome = Outcome.ABORT
-            landed, ends = await self._end(outcome)
+            if not aborted_arming:
+                try:
+                    await self._guard(self._take_off())
+                    await self._guard(self._start_control())
+                    outcome = await self._control_loop()
+                except Aborted:
+                    outcome = Outcome.ABORT
+                except Exception as exc:  # anything airborne must be brought down
+                    self.emit(
+                        "error",
+                        f"flight error: {exc!r}",
+                        level="error",
+                        traceback=traceback.format_exc(),
+                    )
+                    outcome = Outcome.ABORT
+                landed, ends = await self._end(outcome)
         except Aborted:
             self.emit("end", "aborted before take-off: nothing was armed", level="warning")
         finally:
@@ -677,15 +686,36 @@ class Flight:
         """Arm every vehicle, or none: a refused arm is "not yet" until ready_timeout.
 
         Retried every ARM_RETRY s while the autopilot refuses (result FAILED or
-        TEMPORARILY_REJECTED: its checks are not done); past the deadline, the vehicles
-        already armed are disarmed on the ground and the flight ends naming each refusal.
+        TEMPORARILY_REJECTED: its checks are not done). Past the deadline, or when one
+        vehicle's arm fails otherwise (a CommandTimeout, a ModeTimeout: the others stop
+        trying), the flight ends naming each vehicle's problem (PreflightFailed). Whatever
+        ends the arming early (that, the operator's abort, which cancels it, or an error)
+        disarms on the ground every vehicle an arm was sent to first
+        (:meth:`_disarm_on_the_ground`).
         """
         self._phase(Phase.ARMING)
+        try:
+            problems = await self._arm_each()
+        except BaseException:
+            # Cancelled (the operator aborted) or an error: none may stay armed.
+            with contextlib.suppress(Exception):
+                await self._disarm_on_the_ground()
+            raise
+        if not problems:
+            return
+        problems += await self._disarm_on_the_ground()
+        raise PreflightFailed(problems)
+
+    async def _arm_each(self) -> list[tuple[int | str, str]]:
+        """Try to arm each vehicle until armed, refused for good, or another one failed;
+        the problems, one per vehicle not armed."""
         loop = asyncio.get_running_loop()
         reasons: dict[int, str | None] = {}
+        failed: list[int | str] = []
 
         async def one(k: int, v: Vehicle) -> str | None:
             while True:
+                self._arm_sent.add(k)
                 try:
                     await v.arm()
                     reasons[k] = None
@@ -696,30 +726,57 @@ class Flight:
                     reasons[k] = why
                     self._show_waiting(reasons)
                     if exc.result not in NOT_YET or loop.time() > self._ready_by:
-                        return why
+                        return f"arm refused: {why}"
+                except (CommandTimeout, ModeTimeout) as exc:
+                    failed.append(v.id)
+                    return f"arm failed: {exc}"
                 await asyncio.sleep(ARM_RETRY)
+                if failed:
+                    return f"not armed: arming stopped (vehicle {failed[0]}'s arm failed)"
 
-        refused = await asyncio.gather(*(one(k, v) for k, v in enumerate(self.vehicles)))
-        problems = [
-            (v.id, f"arm refused: {why}")
-            for v, why in zip(self.vehicles, refused, strict=True)
-            if why
-        ]
-        if not problems:
-            return
-        armed = [v for v in self.vehicles if v.armed]
-        for v in armed:
-            self.emit(
-                "disarm",
-                f"vehicle {v.id}: disarmed on the ground (no partial swarm)",
-                v.id,
-                "warning",
+        results = await asyncio.gather(*(one(k, v) for k, v in enumerate(self.vehicles)))
+        return [(v.id, why) for v, why in zip(self.vehicles, results, strict=True) if why]
+
+    async def _disarm_on_the_ground(self) -> list[tuple[int | str, str]]:
+        """Disarm every vehicle an arm was sent to, and look again: an arm still on its
+        way when the arming stopped arms a vehicle after the look that found it
+        disarmed (both autopilots accept a disarm of a disarmed vehicle, and one link
+        keeps the order of our commands). The problems: each vehicle still armed."""
+        problems: list[tuple[int | str, str]] = []
+        told: set[int] = set()
+        ks = sorted(self._arm_sent | {k for k, v in enumerate(self.vehicles) if v.armed})
+        for _ in range(3):
+            if not ks:
+                break
+            for k in ks:
+                v = self.vehicles[k]
+                if v.armed and k not in told:
+                    told.add(k)
+                    self.emit(
+                        "disarm",
+                        f"vehicle {v.id}: disarmed on the ground (no partial swarm)",
+                        v.id,
+                        "warning",
+                    )
+            results = await asyncio.gather(
+                *(self.vehicles[k].disarm() for k in ks), return_exceptions=True
             )
-        results = await asyncio.gather(*(v.disarm() for v in armed), return_exceptions=True)
-        for v, r in zip(armed, results, strict=True):
-            if isinstance(r, BaseException):
-                problems.append((v.id, f"disarm failed: {r}; it is still armed"))
-        raise PreflightFailed(problems)
+            problems = [
+                (self.vehicles[k].id, f"disarm failed: {r}; it is still armed")
+                for k, r in zip(ks, results, strict=True)
+                if isinstance(r, BaseException)
+            ]
+            # One command wait more for an arm that was on its way.
+            await asyncio.sleep(max(v.ack_wait() for v in self.vehicles))
+            ks = [k for k, v in enumerate(self.vehicles) if v.armed]
+        self._arm_sent.clear()
+        named = {sid for sid, _ in problems}
+        problems += [
+            (self.vehicles[k].id, "disarmed, but armed again: it is still armed")
+            for k in ks
+            if self.vehicles[k].id not in named
+        ]
+        return problems
 
     def _log_header(self, frame: SharedFrame) -> dict[str, Any]:
         m = self.mission
@@ -1113,7 +1170,12 @@ class Flight:
         landed, ends, notices = end_report(
             self.supervisor.policy.sysids,
             self.supervisor.states,
-            np.array([t.ever_armed for t in tels], dtype=bool),
+            # Armed during the flight: as its HEARTBEAT showed, or as its arm's ACK said
+            # (an abort can fall between the two).
+            np.array(
+                [t.ever_armed or v.arm_accepted for t, v in zip(tels, self.vehicles, strict=True)],
+                dtype=bool,
+            ),
             snap.armed,
             snap.relative_altitude,
             snap.heard_age,

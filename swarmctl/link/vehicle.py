@@ -92,6 +92,8 @@ class Vehicle:
         self._rtts: deque[float] = deque(maxlen=9)
         #: COMMAND_ACKs this vehicle has sent us (answered commands, at any try).
         self.acks = 0
+        #: An arm of ours was ACCEPTED (it may have armed before its HEARTBEAT shows it).
+        self.arm_accepted = False
 
     @property
     def sysid(self) -> int:
@@ -237,6 +239,7 @@ class Vehicle:
 
     async def arm(self, force: bool = False, timeout: float = 5.0) -> None:
         await self.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1, FORCE if force else 0, what="arm")
+        self.arm_accepted = True
         await self._until(
             lambda: self.armed, timeout, ModeTimeout(f"vehicle {self.id} never showed armed")
         )
