@@ -139,3 +139,18 @@ def test_an_arm_that_times_out_disarms_the_armed_ones_and_names_it(tmp_path, mon
     assert "nothing was armed" not in end.message
     assert "3 of 3 armed vehicles down and disarmed" in end.message, end.message
     assert not [e for e in history if "traceback" in e.data]
+
+
+def test_px4_offboard_asked_for_as_the_take_off_ends_is_not_lost(tmp_path) -> None:
+    """PX4 acknowledges a mode change in AUTO_TAKEOFF and loses it to AUTO_LOITER when
+    the take-off completes first (``px4_takeoff_race``: 1 s makes the race certain for a
+    vehicle still finishing its climb). The flight must fly on and end done."""
+    m = mission(
+        flight={"altitude": 8.0, "layer_step": 3.0},
+        failsafe={"min_separation": 1.0},
+        sitl={"speedup": 5.0, "px4_takeoff_race": 1.0, "climb_spread": 0.2},
+    )
+    result, _flight, truth = fly(m, tmp_path)
+    assert result.outcome == DONE and result.formed and result.landed, kinds(result)
+    assert not [e for e in result.events if e.kind == "error"]
+    assert not truth["armed"].any() and not truth["in_air"].any()

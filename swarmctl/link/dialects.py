@@ -93,6 +93,10 @@ class Dialect(ABC):
 
     #: Whether take-off needs the velocity mode first (ArduCopter: GUIDED).
     takeoff_in_velocity_mode: ClassVar[bool] = False
+    #: The mode the autopilot climbs in after NAV_TAKEOFF and leaves by itself once the
+    #: take-off has completed (PX4: AUTO_TAKEOFF, then AUTO_LOITER); None: it stays in
+    #: the mode it took off in (ArduCopter: GUIDED).
+    takeoff_mode: ClassVar[str | None] = None
     #: Whether setpoints must already stream before the velocity mode is accepted (PX4).
     stream_before_velocity_mode: ClassVar[bool] = False
 
@@ -112,6 +116,7 @@ class Px4(Dialect):
     }
     velocity_mode = "OFFBOARD"
     hold_mode = "HOLD"
+    takeoff_mode = "TAKEOFF"
     setpoint_timeout = 1.0  # COM_OF_LOSS_T default
     # PX4 SIH's horizontal steps (python benchmarks/fit_velocity_loop.py: medians of the
     # recorded steps). max_accel: MPC_ACC_HOR's default.

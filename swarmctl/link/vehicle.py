@@ -52,6 +52,13 @@ TAKEOFF_TRIES = 3
 #: Tries of the velocity mode (PX4 OFFBOARD) while the autopilot answers "not yet",
 #: COMMAND_TIMEOUT vehicle seconds apart.
 VELOCITY_MODE_TRIES = 5
+#: Vehicle seconds a mode change waits for the HEARTBEAT to show it before it is asked
+#: for again (within the same timeout): an autopilot can accept a change and lose it
+#: (PX4's take-off ending in AUTO_LOITER over a change accepted during AUTO_TAKEOFF).
+MODE_REREQUEST = 1.5
+#: Metres below its target altitude within which PX4 judges a take-off complete
+#: (its acceptance radius; the recording: AUTO_LOITER 0.6 and 0.77 m below).
+TAKEOFF_ALT_RADIUS = 0.8
 
 
 class Vehicle:
@@ -205,13 +212,25 @@ class Vehicle:
                     raise
 
     async def set_mode(self, name: str, timeout: float = 5.0) -> None:
-        params = self.dialect.set_mode_params(name, self.armed)
-        await self.command(M.MAV_CMD_DO_SET_MODE, *params, what=f"mode {name}")
-        await self._until(
-            lambda: self.mode == name,
-            timeout,
-            ModeTimeout(f"vehicle {self.id} never showed {name}"),
-        )
+        """DO_SET_MODE until the HEARTBEAT shows ``name``; ``timeout`` is wall seconds.
+
+        An ACCEPTED change can still be lost (PX4 accepts one during AUTO_TAKEOFF and
+        then finishes its take-off in AUTO_LOITER): while the HEARTBEAT shows another
+        mode it is asked for again every :data:`MODE_REREQUEST` vehicle seconds, within
+        the same timeout."""
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + timeout
+        while True:
+            params = self.dialect.set_mode_params(name, self.armed)
+            await self.command(M.MAV_CMD_DO_SET_MODE, *params, what=f"mode {name}")
+            again = min(deadline, loop.time() + self.ack_wait(MODE_REREQUEST))
+            while self.mode != name and loop.time() < again:
+                self.ch.check()
+                await asyncio.sleep(self.poll)
+            if self.mode == name:
+                return
+            if loop.time() >= deadline:
+                raise ModeTimeout(f"vehicle {self.id} never showed {name}")
 
     @property
     def ready(self) -> bool:
@@ -248,7 +267,9 @@ class Vehicle:
         """Arm if needed and climb to ``altitude`` metres above home; returns once there.
 
         A vehicle that disarms on the ground meanwhile is armed and sent the take-off
-        again, up to :data:`TAKEOFF_TRIES` times; ``timeout`` (wall s) is per try.
+        again, up to :data:`TAKEOFF_TRIES` times; ``timeout`` (wall s) is per try. Once
+        there it also waits until the autopilot's own take-off is over
+        (:meth:`takeoff_finished`): PX4 loses a mode change asked for before.
         """
         if self.dialect.takeoff_in_velocity_mode and self.mode != self.dialect.velocity_mode:
             await self.set_mode(self.dialect.velocity_mode)
@@ -272,11 +293,28 @@ class Vehicle:
                 TakeoffFailed(f"vehicle {self.id} did not reach {altitude} m"),
             )
             if there():
+                await self._until(
+                    lambda: self.takeoff_finished(altitude),
+                    timeout,
+                    TakeoffFailed(f"vehicle {self.id} never finished its take-off"),
+                )
                 return
         raise TakeoffFailed(
             f"vehicle {self.id} disarmed on the ground {TAKEOFF_TRIES} times before it "
             f"reached {altitude} m"
         )
+
+    def takeoff_finished(self, altitude: float) -> bool:
+        """Whether the autopilot's own take-off is over, so that a mode change now is not
+        lost to its end: PX4 out of AUTO_TAKEOFF (its HEARTBEAT), or EXTENDED_SYS_STATE
+        in the air with the target altitude reached (within TAKEOFF_ALT_RADIUS);
+        autopilots that stay in the take-off's mode (ArduCopter) are done when there."""
+        mode = self.dialect.takeoff_mode
+        if mode is None or self.mode != mode:
+            return True
+        alt = self.relative_altitude or 0.0
+        in_air = self.telemetry.landed_state == M.MAV_LANDED_STATE_IN_AIR
+        return in_air and alt >= altitude - TAKEOFF_ALT_RADIUS
 
     @property
     def streaming(self) -> bool:
