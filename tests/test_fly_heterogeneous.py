@@ -154,3 +154,23 @@ def test_px4_offboard_asked_for_as_the_take_off_ends_is_not_lost(tmp_path) -> No
     assert result.outcome == DONE and result.formed and result.landed, kinds(result)
     assert not [e for e in result.events if e.kind == "error"]
     assert not truth["armed"].any() and not truth["in_air"].any()
+
+
+def test_layers_hold_their_order_over_uneven_ground(tmp_path) -> None:
+    """ArduCopter ×4 with homes 0, +3, −3 and +1.5 m off the origin: take-off climbs each
+    to its layer above the origin (not above its own home), so from the first control
+    tick to the landing the heights above the origin keep the layers' order, neighbours
+    at least 1 m apart."""
+    m = mission(
+        flight={"altitude": 10.0, "layer_step": 2.0},  # rect4's layers
+        geofence={"max_altitude": 40},
+        sitl={"autopilot": "ardupilot", "home_altitudes": [0, 3, -3, 1.5]},
+    )
+    result, _flight, _truth = fly(m, tmp_path)
+    assert result.outcome == DONE and result.formed and result.landed, kinds(result)
+    ticks = [r for r in _ticks(tmp_path / "flight.jsonl") if r["phase"] != "landing"]
+    assert len(ticks) > 100
+    up = np.array([[x[2] for x in r["x"]] for r in ticks])  # (T, 4), above the origin
+    gaps = np.diff(up, axis=1)  # layer k+1 above layer k
+    worst = float(gaps.min())
+    assert worst >= 1.0, f"neighbouring layers {worst:.2f} m apart at tick {gaps.min(1).argmin()}"

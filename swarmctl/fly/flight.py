@@ -50,7 +50,7 @@ from swarmctl.fly.formation_control import FormationControl
 from swarmctl.fly.plan import FlightPlan, build_plan, signing_keys
 from swarmctl.fly.plan_view import geofence_of, obstacles_of, route_of
 from swarmctl.fly.port import FlightPort, Interface
-from swarmctl.fly.preflight import preflight_problems
+from swarmctl.fly.preflight import home_height, preflight_problems
 from swarmctl.fly.recording import FlightRecorder
 from swarmctl.fly.states import (
     CONTROL_PHASES,
@@ -97,6 +97,9 @@ SILENCE_MERGE_PERIODS = 2.0
 #: Link timeouts the end waits at most for a vehicle armed during the flight that is not
 #: heard, before judging it (``Flight._hear_the_silent``).
 END_LISTEN = 2.0
+#: Metres below its target a take-off may stop for the vehicle to count as there (at
+#: most 10 % of the climb): a quarter of a 1.5 m layer step with some margin.
+TAKEOFF_WITHIN = 0.3
 #: Rounds of a LAND or RTL command (each of COMMAND_TRIES tries) before a vehicle is left
 #: to its own failsafes at the end.
 BRING_DOWN_ROUNDS = 3
@@ -825,7 +828,12 @@ class Flight:
     # --- take-off and control start -----------------------------------------------------
     async def _take_off(self) -> None:
         """Vertical climbs over the launch spots to the layers, in waves that never climb
-        through an occupied layer (:func:`~swarmctl.fly.supervisor.takeoff_waves`)."""
+        through an occupied layer (:func:`~swarmctl.fly.supervisor.takeoff_waves`).
+
+        One altitude reference: a layer is above the origin, for the take-off as for the
+        altitude hold, so each vehicle climbs its layer's height less its home's height
+        above the origin (ground that is not flat), and is there within
+        TAKEOFF_WITHIN m (so neighbouring layers never start control mixed up)."""
         self._phase(Phase.TAKEOFF)
         alts = self.plan.altitudes
         timeout = self.mission.flight.takeoff_timeout
@@ -839,10 +847,20 @@ class Flight:
                 waves=[[self.vehicles[k].id for k in w] for w in waves],
             )
 
+        frame = self.plan.frame
+
         async def one(k: int, v: Vehicle) -> None:
-            await v.takeoff(float(alts[k]), timeout)
+            # Straight to its layer in the shared frame: the take-off's altitude is above
+            # the vehicle's own home, which stands home_height above the origin.
+            climb = float(alts[k]) - home_height(v.telemetry.home, frame)
+            await v.takeoff(climb, timeout, within=min(0.1 * climb, TAKEOFF_WITHIN))
             self.supervisor.set_state(k, VehicleState.AIRBORNE)
-            self.emit("airborne", f"vehicle {v.id} at {alts[k]:.1f} m", sysid=v.id)
+            self.emit(
+                "airborne",
+                f"vehicle {v.id} at {alts[k]:.1f} m (climbed {climb:.1f} m)",
+                sysid=v.id,
+                climb=climb,
+            )
 
         for wave in waves:
             await _all(one(k, self.vehicles[k]) for k in wave)

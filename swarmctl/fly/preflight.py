@@ -9,11 +9,24 @@ from swarmctl.link.frames import SharedFrame
 from swarmctl.link.vehicle import Vehicle
 from swarmctl.mission.flight import FailsafeSpec
 
+#: The shortest take-off climb (m) to a layer from a vehicle's home.
+MIN_CLIMB = 2.0
+
+
+def home_height(home, frame: SharedFrame) -> float:
+    """How far (m) a vehicle's home (lat, lon, alt AMSL) stands above the origin (0
+    without a home): what its take-off climb is shorter by to reach a layer above the
+    origin."""
+    if home is None:
+        return 0.0
+    return float(home[2]) - float(frame.alt)
+
 
 def preflight_problems(
     vehicles: list[Vehicle], ned: np.ndarray, frame: SharedFrame, plan: FlightPlan, fs: FailsafeSpec
 ) -> list[tuple[int, str]]:
-    """``(sysid, what)`` for every check a vehicle fails: battery, home, armed, geofence."""
+    """``(sysid, what)`` for every check a vehicle fails: battery, home, armed, a layer
+    too close above its home, geofence."""
     problems: list[tuple[int, str]] = []
     for k, v in enumerate(vehicles):
         tel = v.telemetry
@@ -24,6 +37,18 @@ def preflight_problems(
             problems.append((v.id, f"more than {fs.max_home_distance:g} m from its home"))
         if tel.armed:
             problems.append((v.id, "already armed (someone else is flying it?)"))
+        # One altitude reference (issue 20): the layer is above the origin; the climb to
+        # it is from the vehicle's own home, which may stand higher or lower.
+        climb = float(plan.altitudes[k]) - home_height(tel.home, frame)
+        if climb < MIN_CLIMB:
+            problems.append(
+                (
+                    v.id,
+                    f"its layer ({plan.altitudes[k]:.1f} m above the origin) is {climb:.1f} m "
+                    f"above its home ({home_height(tel.home, frame):+.1f} m): less than a "
+                    f"{MIN_CLIMB:g} m climb",
+                )
+            )
     if plan.geofence is not None:
         # On the ground only the horizontal limits apply (it is below min_altitude).
         flat = plan.geofence.violations(ned[:, :2], np.full(len(vehicles), np.nan))

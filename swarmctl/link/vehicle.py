@@ -263,8 +263,11 @@ class Vehicle:
             lambda: self.armed, timeout, ModeTimeout(f"vehicle {self.id} never showed armed")
         )
 
-    async def takeoff(self, altitude: float, timeout: float = 30.0) -> None:
-        """Arm if needed and climb to ``altitude`` metres above home; returns once there.
+    async def takeoff(
+        self, altitude: float, timeout: float = 30.0, within: float | None = None
+    ) -> None:
+        """Arm if needed and climb to ``altitude`` metres above home; returns once there
+        (within ``within`` m of it; default 10 % of it).
 
         A vehicle that disarms on the ground meanwhile is armed and sent the take-off
         again, up to :data:`TAKEOFF_TRIES` times; ``timeout`` (wall s) is per try. Once
@@ -276,8 +279,10 @@ class Vehicle:
         home = self.telemetry.home
         home_amsl = None if home is None else home[2]
 
+        short = 0.1 * altitude if within is None else within
+
         def there() -> bool:
-            return (self.relative_altitude or 0.0) >= 0.9 * altitude
+            return (self.relative_altitude or 0.0) >= altitude - short
 
         for _ in range(TAKEOFF_TRIES):
             if not self.armed:
