@@ -17,6 +17,7 @@ from swarmctl.fly.errors import PreflightFailed
 from swarmctl.fly.flight import Flight
 from swarmctl.link.errors import CommandTimeout
 from swarmctl.link.vehicle import Vehicle
+from swarmctl_sitl.modes import Mode
 
 pytestmark = pytest.mark.integration
 
@@ -174,3 +175,50 @@ def test_layers_hold_their_order_over_uneven_ground(tmp_path) -> None:
     gaps = np.diff(up, axis=1)  # layer k+1 above layer k
     worst = float(gaps.min())
     assert worst >= 1.0, f"neighbouring layers {worst:.2f} m apart at tick {gaps.min(1).argmin()}"
+
+
+def test_a_second_abort_never_interrupts_a_landing_under_way(tmp_path) -> None:
+    """Ctrl-C mid-route (hold, then landing), Ctrl-C again once every vehicle shows LAND:
+    no vehicle is sent a hold, every one lands (issue 20: all four were left hovering
+    in HOLD)."""
+    m = mission(sitl={"speedup": 5.0})
+    seen: dict = {}
+
+    async def abort_twice(flight: Flight) -> None:
+        await wait_phase(flight, "trajectory", timeout=60.0)
+        flight.request_abort()
+        await wait_phase(flight, "landing")
+        loop = asyncio.get_running_loop()
+        end = loop.time() + 10.0
+        while not all(v.mode == Mode.LAND for v in flight.sitl.vehicles):
+            assert loop.time() < end
+            await asyncio.sleep(0.01)
+        flight.request_abort()
+        seen["modes"] = set()
+        while True:  # what the stand-in's vehicles do from then on
+            seen["modes"] |= {v.mode for v in flight.sitl.vehicles if v.armed}
+            await asyncio.sleep(0.01)
+
+    result, _flight, truth = fly(m, tmp_path, abort_twice)
+    second = events(result, "abort")[-1]
+    assert second.data["landing"] == [1, 2, 3, 4] and not second.data["hold"], second.message
+    assert seen["modes"] <= {Mode.LAND}, seen["modes"]
+    assert not truth["armed"].any() and not truth["in_air"].any()
+
+
+def test_a_second_abort_while_hovering_lands_each_vehicle_where_it_is(tmp_path) -> None:
+    """Ctrl-C, and Ctrl-C again while the swarm holds: side by side, nothing below any
+    of them, so each is sent LAND where it is (none left hovering for want of a bridge)."""
+    m = mission(sitl={"speedup": 5.0})
+
+    async def abort_twice(flight: Flight) -> None:
+        await wait_phase(flight, "trajectory", timeout=60.0)
+        flight.request_abort()
+        await wait_phase(flight, "abort-hold")
+        flight.request_abort()
+
+    result, _flight, truth = fly(m, tmp_path, abort_twice)
+    second = events(result, "abort")[-1]
+    assert sorted(second.data["land"] + second.data["landing"]) == [1, 2, 3, 4], second.message
+    assert not second.data["hold"]
+    assert not truth["armed"].any() and not truth["in_air"].any()

@@ -223,18 +223,60 @@ class Flight:
         return self._abort.is_set()
 
     def request_abort(self) -> int:
-        """First call: hold every vehicle, then land. Later calls: send every vehicle a
-        hold at once (without waiting for anything) for a caller that exits now.
-        Returns how many aborts were asked for."""
+        """First call: hold every vehicle, then land. Later calls are for a caller that
+        exits now (a second Ctrl-C): one command each, without waiting for anything
+        (:meth:`_leave_now`): a landing under way is never interrupted, the others land
+        where they are, or hold if a vehicle is below them. Returns how many aborts
+        were asked for."""
         self._abort_count += 1
         if self._abort_count == 1:
             self.emit("abort", "operator abort: holding, then landing", level="warning")
             self._abort.set()
         else:
-            self.emit("abort", "second abort: hold sent, exiting now", level="error")
-            for v in self.vehicles:
-                v.hold_now()
+            landing, land, hold = self._leave_now()
+            self.emit(
+                "abort",
+                "second abort, exiting now: "
+                f"landing on: {_ids(self.vehicles, landing)}; "
+                f"LAND sent: {_ids(self.vehicles, land)}; "
+                f"held (a vehicle below): {_ids(self.vehicles, hold)}",
+                level="error",
+                landing=[self.vehicles[k].id for k in landing],
+                land=[self.vehicles[k].id for k in land],
+                hold=[self.vehicles[k].id for k in hold],
+            )
         return self._abort_count
+
+    def _leave_now(self) -> tuple[list[int], list[int], list[int]]:
+        """What a second abort does, one command per vehicle and no wait: a vehicle
+        already landing or returning (its HEARTBEAT shows LAND or RTL, or we sent it
+        one) is left to it; every other armed vehicle is sent LAND where it is, unless
+        a vehicle is below it within the column radius (it would descend onto it):
+        that one is sent a hold. Disarmed vehicles get nothing. Returns (landing on,
+        LAND sent, hold sent), as vehicle indices."""
+        down_states = (VehicleState.LANDING, VehicleState.RETURNING)
+        armed = [k for k, v in enumerate(self.vehicles) if v.armed]
+        landing = [
+            k
+            for k in armed
+            if self.vehicles[k].mode in ("LAND", "RTL") or self.supervisor.states[k] in down_states
+        ]
+        rest = [k for k in armed if k not in landing]
+        land, hold = rest, []
+        if rest and self.plan is not None:
+            try:
+                ned = self.positions()[0]
+                land, blocked = clear_to_land(ned, rest, self._column_radius)
+                hold = list(blocked)
+            except Exception:  # best effort on the way out: hold what cannot be judged
+                land, hold = [], rest
+        for k in land:
+            self.vehicles[k].land_now()
+        for k in hold:
+            self.vehicles[k].hold_now()
+        for k in landing:
+            self.streamer.remove(self.vehicles[k])
+        return landing, land, hold
 
     @property
     def leader_speed_cap(self) -> float:
@@ -1230,6 +1272,11 @@ class Flight:
 
 _NAN = float("nan")
 _NAN3 = (_NAN, _NAN, _NAN)
+
+
+def _ids(vehicles: list[Vehicle], ks: list[int]) -> str:
+    """ "1, 3" (or "none"): the names of the vehicles ``ks``."""
+    return ", ".join(str(vehicles[k].id) for k in ks) or "none"
 
 
 def _vehicle_list(vehicles: list[Vehicle], most: int = 40) -> str:

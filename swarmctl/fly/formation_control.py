@@ -29,7 +29,7 @@ ROUTE_FITS = 4
 
 @dataclass(frozen=True)
 class Step:
-    v: Array  # (m, 2) commanded horizontal velocities of the commanded vehicles
+    v: Array  # (m, d) commanded velocities of the commanded vehicles: (m, 2) horizontal in a planar flight, (m, 3) in 3D
     errors: Array  # (m,) distance of each to its (nearest) slot
     formation_error: float
     reached: bool

@@ -10,7 +10,7 @@ leaves every vehicle stopped, not flying on.
 
 Setpoints go out in batches: :meth:`SetpointStreamer.send_many` (a control tick) and
 each re-send round encode every vehicle's setpoint of one connection in one pass
-(:meth:`~swarmctl.link.connection.Connection.send_setpoints`).
+(:meth:`~swarmctl.link.connection.Connection.send_frames`, frames encoded by :mod:`swarmctl.link.fastpath`).
 """
 
 from __future__ import annotations

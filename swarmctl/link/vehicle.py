@@ -425,6 +425,21 @@ class Vehicle:
             pass
         self.streamer.remove(self)
 
+    def land_now(self) -> None:
+        """Zero velocity and one LAND command, without waiting for anything (a second
+        Ctrl-C): the vehicle descends where it is even if the ACK is never read."""
+        try:
+            if self.streaming:
+                self.send_velocity(0.0, 0.0, 0.0)
+            self.ch.send(
+                M.MAVLink_command_long_message(
+                    self.sysid, 1, M.MAV_CMD_NAV_LAND, 0, 0, 0, 0, *[math.nan] * 4
+                )
+            )
+        except Exception:  # best effort on the way out
+            pass
+        self.streamer.remove(self)
+
     async def land(self) -> None:
         await self.command(
             M.MAV_CMD_NAV_LAND, 0, 0, 0, math.nan, math.nan, math.nan, math.nan, what="land"

@@ -3,7 +3,8 @@
 The simulator ignores these; ``swarmctl fly`` needs them (each has defaults, so a
 simulator mission is flyable as it is against the standard ports). Every length is in
 metres in the shared NED frame (north, east) about the mission origin, altitudes are
-metres above the origin, times are vehicle seconds.
+metres above the origin, times are vehicle seconds except the waits before control
+(``connect_timeout``, ``ready_timeout``, ``takeoff_timeout``: wall seconds).
 """
 
 from __future__ import annotations
@@ -129,8 +130,10 @@ class VehiclesSpec(_Network):
 
     #: Several MAVLink networks, each with its own links, ids, autopilot and key.
     networks: Annotated[list[NetworkSpec], Field(min_length=1)] | None = None
+    #: Wall seconds to hear every vehicle.
     connect_timeout: PositiveFloat = 30.0
-    #: How long pre-flight waits for every vehicle to be ready (GPS, home, pre-arm checks).
+    #: Wall seconds pre-flight waits for every vehicle to be ready (GPS, home, pre-arm
+    #: checks) and to arm (a refused arm is retried until then).
     ready_timeout: PositiveFloat = 90.0
 
     @model_validator(mode="after")
@@ -180,6 +183,7 @@ class FlightSpec(Section):
     #: Proportional gain (1/s) of the altitude hold and its speed limit (m/s).
     altitude_gain: PositiveFloat = 1.0
     max_climb: PositiveFloat = 1.5
+    #: Wall seconds each vehicle's take-off may take (per try).
     takeoff_timeout: PositiveFloat = 60.0
     #: Longest the formation control may run (vehicle seconds) before the end action.
     max_time: PositiveFloat = 600.0
@@ -220,7 +224,8 @@ class GeofenceSpec(Section):
 class FailsafeSpec(Section):
     """What the bridge does when something goes wrong."""
 
-    #: A vehicle is lost after this long without a HEARTBEAT or a position.
+    #: A vehicle is lost after this long (vehicle seconds) without a position (its
+    #: HEARTBEATs alone do not keep it: a link that passes only those is lost too).
     link_timeout: PositiveFloat = 3.0
     #: Lost vehicle: fly on without it (slots reassigned), hold everyone, or land everyone.
     on_link_loss: Literal["continue", "hold", "land"] = "continue"
