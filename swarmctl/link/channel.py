@@ -37,12 +37,17 @@ class Channel:
         self.last_heartbeat_wall = 0.0
         self._waiters: list[tuple[str, Predicate, asyncio.Future]] = []
         self._streams: list[tuple[str, asyncio.Queue]] = []
+        #: Called with every COMMAND_ACK before any waiter sees it; True: it is not ours
+        #: to act on (a late duplicate, :meth:`Vehicle._stale_ack`), no waiter gets it.
+        self.ack_filter: Predicate | None = None
 
     def deliver(self, m: mavlink.MAVLink_message) -> None:
         kind = m.get_type()
         self.latest[kind] = m
         self.telemetry.update(m, timebase.now())
         self.counts[kind] = self.counts.get(kind, 0) + 1
+        if kind == "COMMAND_ACK" and self.ack_filter is not None and self.ack_filter(m):
+            return
         self._notify(kind, m)
 
     def _notify(self, kind: str, m: mavlink.MAVLink_message) -> None:

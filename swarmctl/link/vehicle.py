@@ -17,6 +17,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from swarmctl import timebase
 from swarmctl.link.channel import Channel
+from swarmctl.link.connection import GCS_COMPID, GCS_SYSID
 from swarmctl.link.dialects import Dialect, dialect_for
 from swarmctl.link.errors import CommandRejected, CommandTimeout, ModeTimeout, TakeoffFailed
 from swarmctl.link.gaps import GapLog
@@ -52,6 +53,9 @@ TAKEOFF_TRIES = 3
 #: Tries of the velocity mode (PX4 OFFBOARD) while the autopilot answers "not yet",
 #: COMMAND_TIMEOUT vehicle seconds apart.
 VELOCITY_MODE_TRIES = 5
+#: Command waits (``ack_wait``) after a command answered at a retry during which the
+#: ACKs of its earlier tries are taken for late duplicates, not for answers.
+LATE_ACK_WAITS = 2.0
 #: Vehicle seconds a mode change waits for the HEARTBEAT to show it before it is asked
 #: for again (within the same timeout): an autopilot can accept a change and lose it
 #: (PX4's take-off ending in AUTO_LOITER over a change accepted during AUTO_TAKEOFF).
@@ -101,6 +105,10 @@ class Vehicle:
         self.acks = 0
         #: An arm of ours was ACCEPTED (it may have armed before its HEARTBEAT shows it).
         self.arm_accepted = False
+        #: Per command id: ACKs still expected for the earlier tries of the last command
+        #: of that id answered after a retry (late duplicates), and until when (wall).
+        self._late_acks: dict[int, tuple[int, float]] = {}
+        channel.ack_filter = self._stale_ack
 
     @property
     def sysid(self) -> int:
@@ -151,13 +159,18 @@ class Vehicle:
             self.ch.send(M.MAVLink_command_long_message(self.sysid, 1, cmd, attempt, *p))
             try:
                 ack = await self.ch.wait_for(
-                    "COMMAND_ACK", lambda m: m.command == cmd, self.ack_wait(timeout)
+                    "COMMAND_ACK", lambda m: self._answers(m, cmd), self.ack_wait(timeout)
                 )
             except TimeoutError:
                 continue
             if ack.result == M.MAV_RESULT_IN_PROGRESS:
                 continue
             self.acks += 1
+            if attempt:
+                # The other tries may be answered too, later: those ACKs are not the
+                # answer to the next command of this id.
+                until = timebase.now() + LATE_ACK_WAITS * self.ack_wait(timeout)
+                self._late_acks[cmd] = (attempt, until)
             if attempt == 0:
                 # Karn's rule: only an answer to the one try sent is a round trip. One
                 # that came after a retry would count the waits (sample > wait, so the
@@ -167,6 +180,34 @@ class Vehicle:
                 raise CommandRejected(cmd, ack.result, what)
             return ack
         raise CommandTimeout(f"{what}: no COMMAND_ACK from vehicle {self.id} after {retries} tries")
+
+    @staticmethod
+    def _answers(m: mavlink.MAVLink_message, cmd: int) -> bool:
+        """Whether COMMAND_ACK ``m`` answers our command ``cmd``: the same command, and
+        addressed to us (our system and component; 0 where a firmware leaves the
+        target out, as MAVLink 1 and older ones do), not to another ground station
+        whose command was forwarded to the vehicle."""
+        if m.command != cmd:
+            return False
+        system = getattr(m, "target_system", 0) or 0
+        component = getattr(m, "target_component", 0) or 0
+        return system in (0, GCS_SYSID) and component in (0, GCS_COMPID)
+
+    def _stale_ack(self, m: mavlink.MAVLink_message) -> bool:
+        """A late duplicate: the answer to an earlier try of a command already answered
+        (its expected count runs down, and out after LATE_ACK_WAITS waits)."""
+        late = self._late_acks.get(m.command)
+        if late is None or not self._answers(m, m.command):
+            return False
+        left, until = late
+        if timebase.now() > until:
+            del self._late_acks[m.command]
+            return False
+        if left <= 1:
+            del self._late_acks[m.command]
+        else:
+            self._late_acks[m.command] = (left - 1, until)
+        return True
 
     def ack_wait(self, timeout: float = COMMAND_TIMEOUT) -> float:
         """Wall seconds one try waits: ``timeout`` vehicle seconds at the vehicles' clock
