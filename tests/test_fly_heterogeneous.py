@@ -222,3 +222,17 @@ def test_a_second_abort_while_hovering_lands_each_vehicle_where_it_is(tmp_path) 
     assert sorted(second.data["land"] + second.data["landing"]) == [1, 2, 3, 4], second.message
     assert not second.data["hold"]
     assert not truth["armed"].any() and not truth["in_air"].any()
+
+
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
+def test_an_rtl_end_comes_down_in_order_and_is_waited_for_until_down(autopilot, tmp_path):
+    """``flight.end: rtl``: every vehicle sent home in the landing's safe order (here
+    side by side: one wave), the end waiting as long as they come nearer the ground or
+    home (a real RTL climbs to its return altitude first), done when each is down."""
+    m = mission(flight={"end": "rtl"}, sitl={"autopilot": autopilot, "speedup": 10.0})
+    result, _flight, truth = fly(m, tmp_path)
+    assert result.outcome == DONE and result.landed, kinds(result)
+    phases = [e.data.get("phase") for e in events(result, "phase")]
+    assert "rtl" in phases and "landing" not in phases
+    assert not events(result, "command-failed")
+    assert not truth["armed"].any() and not truth["in_air"].any()

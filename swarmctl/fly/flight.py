@@ -19,6 +19,7 @@ import asyncio
 import contextlib
 import dataclasses
 import functools
+import math
 import traceback
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
@@ -100,6 +101,13 @@ END_LISTEN = 2.0
 #: Metres below its target a take-off may stop for the vehicle to count as there (at
 #: most 10 % of the climb): a quarter of a 1.5 m layer step with some margin.
 TAKEOFF_WITHIN = 0.3
+#: The end's wait for a vehicle to come down follows it: it gives up only after this
+#: many vehicle seconds in which it moved by less than END_PROGRESS metres (an RTL
+#: climbs first, then flies home, then descends, for as long as that takes; a vehicle
+#: on the ground disarms a few seconds after it touches down; a radio fade of up to
+#: this long is waited out, as the fixed 60 s wait did).
+END_NO_PROGRESS = 60.0
+END_PROGRESS = 0.5
 #: Rounds of a LAND or RTL command (each of COMMAND_TRIES tries) before a vehicle is left
 #: to its own failsafes at the end.
 BRING_DOWN_ROUNDS = 3
@@ -1099,10 +1107,9 @@ class Flight:
         if outcome == Outcome.RTL_ALL:
             action = "rtl"
         self._phase(Phase.LANDING if action == "land" else Phase.RTL)
-        if action == "land":
-            await self._land_in_order(flying)
-        else:
-            await self._bring_down(flying, action)
+        # LAND and RTL alike in the safe order: a vehicle comes down only when no
+        # vehicle is below it within the column radius.
+        await self._land_in_order(flying, action)
         # Lost vehicles heard again meanwhile, or while the end listens for the silent
         # ones: hold, then land them too.
         await self._hear_the_silent()
@@ -1152,8 +1159,8 @@ class Flight:
             self.supervisor.set_state(k, VehicleState.HOLDING)
         await self._each(ks, "hold", lambda v: v.hold())
 
-    async def _land_in_order(self, ks: list[int]) -> None:
-        """LAND ``ks`` in waves: a vehicle lands only when no vehicle is below it within
+    async def _land_in_order(self, ks: list[int], action: str = "land") -> None:
+        """LAND (or RTL, ``action``) ``ks`` in waves: a vehicle lands only when no vehicle is below it within
         the column radius (:func:`~swarmctl.fly.supervisor.clear_to_land`), so no descent
         passes through an occupied layer or ends on a vehicle already down. One whose
         column stays occupied (by a vehicle landed there, a pilot's, or one not heard)
@@ -1194,7 +1201,7 @@ class Flight:
                     )
                 await self._hold([k for k in blocked if self.vehicles[k].armed])
                 return
-            await self._bring_down(clear, "land")
+            await self._bring_down(clear, action)
             remaining = [k for k in remaining if k not in clear]
 
     async def _bring_down(self, ks: list[int], action: str) -> None:
@@ -1213,11 +1220,30 @@ class Flight:
             done |= await self._each(again, action, verb)
         for k in ks:
             await self.vehicles[k].stop_velocity_control()
-        timeout = max(self.plan.altitudes.max() / 0.5 + 30.0, 60.0) if self.plan else 60.0
-        down = await self._each(ks, "wait-disarmed", lambda v: v.wait_disarmed(timeout))
+        down = await self._each(ks, "wait-disarmed", self._until_down)
         for k in ks:
             if down.get(k):
                 self.supervisor.set_state(k, VehicleState.LANDED)
+
+    async def _until_down(self, v: Vehicle) -> None:
+        """Wait until ``v`` is disarmed, for as long as it is on its way: a landing, or an
+        RTL's climb, return and descent, of any length. It is given up on (TimeoutError)
+        after END_NO_PROGRESS vehicle seconds in which it moved (height and horizontal
+        distance together) by less than END_PROGRESS metres."""
+        tel = v.telemetry
+        ref_alt, ref_at = tel.relative_altitude or 0.0, tel.geodetic
+        last = self.clock.now()
+        while v.armed:
+            alt = tel.relative_altitude or 0.0
+            moved = abs(alt - ref_alt) + _home_distance(tel.geodetic, ref_at)
+            if moved >= END_PROGRESS or (ref_at is None and tel.geodetic is not None):
+                ref_alt, ref_at, last = alt, tel.geodetic, self.clock.now()
+            if self.clock.now() - last > END_NO_PROGRESS:
+                raise TimeoutError(
+                    f"vehicle {v.id} still armed, and has not moved for {END_NO_PROGRESS:g} s"
+                )
+            v.ch.check()
+            await asyncio.sleep(v.poll)
 
     def _judge_end(self, outcome: Outcome) -> tuple[bool, list[VehicleEnd]]:
         """The truth about every vehicle armed during the flight, from its telemetry.
@@ -1272,6 +1298,16 @@ class Flight:
 
 _NAN = float("nan")
 _NAN3 = (_NAN, _NAN, _NAN)
+
+
+def _home_distance(geodetic, home) -> float:
+    """Horizontal metres from ``home`` (lat, lon, ...) to ``geodetic`` (0 where either is
+    unknown): a flat-earth figure, enough to see a vehicle move."""
+    if geodetic is None or home is None or math.isnan(geodetic[0]):
+        return 0.0
+    dn = (geodetic[0] - home[0]) * 111_320.0
+    de = (geodetic[1] - home[1]) * 111_320.0 * math.cos(math.radians(home[0]))
+    return math.hypot(dn, de)
 
 
 def _ids(vehicles: list[Vehicle], ks: list[int]) -> str:
