@@ -236,3 +236,25 @@ def test_an_rtl_end_comes_down_in_order_and_is_waited_for_until_down(autopilot, 
     assert "rtl" in phases and "landing" not in phases
     assert not events(result, "command-failed")
     assert not truth["armed"].any() and not truth["in_air"].any()
+
+
+def test_a_launch_spot_near_the_fence_does_not_end_the_flight_in_a_failsafe(tmp_path):
+    """Issue 20 (cube8-fly on real ArduCopter): on the way to the landing layout the
+    look-ahead (position + command × 2 s) of the vehicle flying to a launch spot 1.5 m
+    inside the fence's south edge left the polygon, and a perfect flight ended in a
+    failsafe hold. It brakes onto its spot: judged there, the flight ends done."""
+    from test_fly_3d import COLUMN
+    from test_fly_3d import mission as mission_3d
+
+    m = mission_3d(
+        COLUMN,
+        geofence={
+            "polygon": [[-5.5, -20], [-5.5, 20], [30, 20], [30, -20]],
+            "min_altitude": 3.0,
+            "max_altitude": 30.0,
+        },
+    )
+    result, _flight, truth = fly(m, tmp_path)
+    assert not events(result, "geofence"), [e.message for e in events(result, "geofence")]
+    assert result.outcome == DONE and result.landed, kinds(result)
+    assert not truth["armed"].any() and not truth["in_air"].any()

@@ -92,3 +92,28 @@ def test_breach_is_hashable_and_frozen() -> None:
     assert {b, Breach(BreachKind.BELOW, 2.0)} == {b}
     with pytest.raises(AttributeError):
         b.limit = 3.0  # type: ignore[misc]
+
+
+def test_a_vehicle_braking_onto_a_target_inside_the_fence_is_judged_inside() -> None:
+    """Issue 20 (cube8-fly, eight real ArduCopters): a launch spot 2 m inside the east
+    edge, the vehicle flying to it at 2 m/s: position + command × 2 s is 2 m outside,
+    but it stops on its target, which is inside."""
+    from swarmctl.fly.geofence import Geofence, braking_lookahead
+
+    fence = Geofence(polygon=np.array([[-20.0, -20.0], [-20.0, 20.0], [20.0, 20.0], [20.0, -20.0]]))
+    ne = np.array([[0.0, 16.0], [0.0, 0.0]])
+    v = np.array([[0.0, 2.0], [0.0, 2.0]])
+    goal = np.array([[0.0, 18.0], [0.0, 30.0]])  # the second's target is outside
+    alt = np.array([10.0, 10.0])
+    plain = fence.predicted(ne, alt, v, np.zeros(2))
+    assert plain[0]  # today's look-ahead: outside
+    braking = fence.predicted(ne, alt, v, np.zeros(2), goal)
+    assert not braking[0]  # braking onto 18 m east: inside
+    assert not braking[1]  # 4 m east of 0, short of its goal: inside either way
+    assert np.allclose(braking_lookahead(ne, v, goal, 2.0), [[0.0, 18.0], [0.0, 4.0]])
+    # Flying away from the goal is looked ahead in full.
+    away = braking_lookahead(ne, -v, goal, 2.0)
+    assert np.allclose(away, [[0.0, 12.0], [0.0, -4.0]])
+    # A vehicle whose target is outside is still caught once the look-ahead leaves.
+    late = fence.predicted(np.array([[0.0, 19.0]]), alt[:1], v[:1], np.zeros(1), goal[1:])
+    assert late[0]

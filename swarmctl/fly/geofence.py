@@ -92,9 +92,32 @@ class Geofence:
                 out[i].append(breach)
         return out
 
-    def predicted(self, ne: Array, altitude: Array, v_ne: Array, v_up: Array) -> list[list[Breach]]:
-        """Violations of where each vehicle will be after ``lookahead`` at its command."""
+    def predicted(
+        self, ne: Array, altitude: Array, v_ne: Array, v_up: Array, goal_ne: Array | None = None
+    ) -> list[list[Breach]]:
+        """Violations of where each vehicle will be after ``lookahead`` at its command;
+        with ``goal_ne`` (each vehicle's target, as on the way to the landing layout) a
+        vehicle flying to its target brakes onto it: it is judged at most there
+        (:func:`braking_lookahead`)."""
         h = self.lookahead
-        return self.violations(
-            np.asarray(ne) + h * np.asarray(v_ne), np.asarray(altitude) + h * np.asarray(v_up)
-        )
+        if goal_ne is None:
+            point = np.asarray(ne) + h * np.asarray(v_ne)
+        else:
+            point = braking_lookahead(ne, v_ne, goal_ne, h)
+        return self.violations(point, np.asarray(altitude) + h * np.asarray(v_up))
+
+
+def braking_lookahead(ne: Array, v_ne: Array, goal_ne: Array, h: float) -> np.ndarray:
+    """The look-ahead points ``ne + h · v_ne`` of vehicles flying to ``goal_ne``, but never
+    past the goal: a vehicle commanded toward its target stops on it, so a target inside
+    the fence, near its edge, is not a predicted breach (issue 20: launch spots 2 m
+    inside the fence ended a perfect flight in a failsafe). A command away from the
+    goal is looked ahead in full."""
+    ne = np.atleast_2d(np.asarray(ne, dtype=float))
+    step = h * np.atleast_2d(np.asarray(v_ne, dtype=float))
+    to_goal = np.atleast_2d(np.asarray(goal_ne, dtype=float)) - ne
+    dist = np.linalg.norm(to_goal, axis=-1)
+    length = np.linalg.norm(step, axis=-1)
+    toward = (step * to_goal).sum(axis=-1) > 0
+    scale = np.where(toward & (length > dist), dist / np.maximum(length, 1e-12), 1.0)
+    return ne + step * scale[:, None]

@@ -351,7 +351,12 @@ class Supervisor:
                 v_ne = v
 
         if p.geofence is not None:
-            breach = p.geofence.predicted(ne[idx], up[idx], v_ne, v_up)
+            goal = None
+            if self.layout is not None:  # flying to its launch spot: it brakes there
+                row = {int(k): j for j, k in enumerate(self.layout.vehicles)}
+                if all(int(k) in row for k in idx):
+                    goal = self.layout.goal[[row[int(k)] for k in idx], :2]
+            breach = p.geofence.predicted(ne[idx], up[idx], v_ne, v_up, goal)
             bad = [(p.sysids[k], w) for k, w in zip(idx, breach, strict=True) if w]
             if bad:
                 text = "; ".join(
