@@ -19,6 +19,7 @@ import asyncio
 import contextlib
 import dataclasses
 import functools
+import math
 import traceback
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
@@ -50,7 +51,7 @@ from swarmctl.fly.formation_control import FormationControl
 from swarmctl.fly.plan import FlightPlan, build_plan, signing_keys
 from swarmctl.fly.plan_view import geofence_of, obstacles_of, route_of
 from swarmctl.fly.port import FlightPort, Interface
-from swarmctl.fly.preflight import preflight_problems
+from swarmctl.fly.preflight import home_height, preflight_problems
 from swarmctl.fly.recording import FlightRecorder
 from swarmctl.fly.states import (
     CONTROL_PHASES,
@@ -76,7 +77,7 @@ from swarmctl.fly.supervisor import (
 from swarmctl.fly.tracking_figures import TrackingFigures
 from swarmctl.link.connection import Connection
 from swarmctl.link.endpoint import Endpoint
-from swarmctl.link.errors import CommandRejected, ModeTimeout
+from swarmctl.link.errors import CommandRejected, CommandTimeout, ModeTimeout
 from swarmctl.link.frames import SharedFrame
 from swarmctl.link.streamer import SetpointStreamer
 from swarmctl.link.telemetry import USED_MESSAGES
@@ -97,6 +98,16 @@ SILENCE_MERGE_PERIODS = 2.0
 #: Link timeouts the end waits at most for a vehicle armed during the flight that is not
 #: heard, before judging it (``Flight._hear_the_silent``).
 END_LISTEN = 2.0
+#: Metres below its target a take-off may stop for the vehicle to count as there (at
+#: most 10 % of the climb): a quarter of a 1.5 m layer step with some margin.
+TAKEOFF_WITHIN = 0.3
+#: The end's wait for a vehicle to come down follows it: it gives up only after this
+#: many vehicle seconds in which it moved by less than END_PROGRESS metres (an RTL
+#: climbs first, then flies home, then descends, for as long as that takes; a vehicle
+#: on the ground disarms a few seconds after it touches down; a radio fade of up to
+#: this long is waited out, as the fixed 60 s wait did).
+END_NO_PROGRESS = 60.0
+END_PROGRESS = 0.5
 #: Rounds of a LAND or RTL command (each of COMMAND_TRIES tries) before a vehicle is left
 #: to its own failsafes at the end.
 BRING_DOWN_ROUNDS = 3
@@ -204,6 +215,8 @@ class Flight:
         self._abort_count = 0
         self._last_tick_wall = 0.0
         self._ready_by = 0.0  # loop time by which every vehicle must be armable
+        #: Vehicles an arm command was sent to while arming (disarmed if it stops early).
+        self._arm_sent: set[int] = set()
         self._ref: tuple[int, int] | None = None  # (vehicle, position count) of the clock
         self._clock_task: asyncio.Task | None = None
         self._velocity_modes = np.array([], dtype=object)
@@ -218,18 +231,60 @@ class Flight:
         return self._abort.is_set()
 
     def request_abort(self) -> int:
-        """First call: hold every vehicle, then land. Later calls: send every vehicle a
-        hold at once (without waiting for anything) for a caller that exits now.
-        Returns how many aborts were asked for."""
+        """First call: hold every vehicle, then land. Later calls are for a caller that
+        exits now (a second Ctrl-C): one command each, without waiting for anything
+        (:meth:`_leave_now`): a landing under way is never interrupted, the others land
+        where they are, or hold if a vehicle is below them. Returns how many aborts
+        were asked for."""
         self._abort_count += 1
         if self._abort_count == 1:
             self.emit("abort", "operator abort: holding, then landing", level="warning")
             self._abort.set()
         else:
-            self.emit("abort", "second abort: hold sent, exiting now", level="error")
-            for v in self.vehicles:
-                v.hold_now()
+            landing, land, hold = self._leave_now()
+            self.emit(
+                "abort",
+                "second abort, exiting now: "
+                f"landing on: {_ids(self.vehicles, landing)}; "
+                f"LAND sent: {_ids(self.vehicles, land)}; "
+                f"held (a vehicle below): {_ids(self.vehicles, hold)}",
+                level="error",
+                landing=[self.vehicles[k].id for k in landing],
+                land=[self.vehicles[k].id for k in land],
+                hold=[self.vehicles[k].id for k in hold],
+            )
         return self._abort_count
+
+    def _leave_now(self) -> tuple[list[int], list[int], list[int]]:
+        """What a second abort does, one command per vehicle and no wait: a vehicle
+        already landing or returning (its HEARTBEAT shows LAND or RTL, or we sent it
+        one) is left to it; every other armed vehicle is sent LAND where it is, unless
+        a vehicle is below it within the column radius (it would descend onto it):
+        that one is sent a hold. Disarmed vehicles get nothing. Returns (landing on,
+        LAND sent, hold sent), as vehicle indices."""
+        down_states = (VehicleState.LANDING, VehicleState.RETURNING)
+        armed = [k for k, v in enumerate(self.vehicles) if v.armed]
+        landing = [
+            k
+            for k in armed
+            if self.vehicles[k].mode in ("LAND", "RTL") or self.supervisor.states[k] in down_states
+        ]
+        rest = [k for k in armed if k not in landing]
+        land, hold = rest, []
+        if rest and self.plan is not None:
+            try:
+                ned = self.positions()[0]
+                land, blocked = clear_to_land(ned, rest, self._column_radius)
+                hold = list(blocked)
+            except Exception:  # best effort on the way out: hold what cannot be judged
+                land, hold = [], rest
+        for k in land:
+            self.vehicles[k].land_now()
+        for k in hold:
+            self.vehicles[k].hold_now()
+        for k in landing:
+            self.streamer.remove(self.vehicles[k])
+        return landing, land, hold
 
     @property
     def leader_speed_cap(self) -> float:
@@ -304,7 +359,7 @@ class Flight:
                 continue
             if self._ref != (k, tel.positions):
                 self._ref = (k, tel.positions)
-                self.clock.observe(tel.boot_time, tel.position_at)
+                self.clock.observe(tel.boot_time, tel.position_at, source=k)
             return
 
     async def _guard(self, awaitable: Awaitable):
@@ -331,26 +386,33 @@ class Flight:
             await self._open()
             await self._guard(self._connect())
             await self._guard(self._preflight())
+            aborted_arming = False
             try:
+                # _arm_all arms every vehicle or none: whatever stops it (a refusal, an
+                # error, the operator) disarms on the ground those that armed.
                 await self._guard(self._arm_all())
-            except PreflightFailed:
+            except Aborted:
+                aborted_arming = True
+                landed, ends = self._judge_end(Outcome.ABORT)
+            except BaseException:
                 landed, ends = self._judge_end(Outcome.ABORT)
                 raise
-            try:
-                await self._guard(self._take_off())
-                await self._guard(self._start_control())
-                outcome = await self._control_loop()
-            except Aborted:
-                outcome = Outcome.ABORT
-            except Exception as exc:  # anything airborne must be brought down
-                self.emit(
-                    "error",
-                    f"flight error: {exc!r}",
-                    level="error",
-                    traceback=traceback.format_exc(),
-                )
-                outcome = Outcome.ABORT
-            landed, ends = await self._end(outcome)
+            if not aborted_arming:
+                try:
+                    await self._guard(self._take_off())
+                    await self._guard(self._start_control())
+                    outcome = await self._control_loop()
+                except Aborted:
+                    outcome = Outcome.ABORT
+                except Exception as exc:  # anything airborne must be brought down
+                    self.emit(
+                        "error",
+                        f"flight error: {exc!r}",
+                        level="error",
+                        traceback=traceback.format_exc(),
+                    )
+                    outcome = Outcome.ABORT
+                landed, ends = await self._end(outcome)
         except Aborted:
             self.emit("end", "aborted before take-off: nothing was armed", level="warning")
         finally:
@@ -677,15 +739,36 @@ class Flight:
         """Arm every vehicle, or none: a refused arm is "not yet" until ready_timeout.
 
         Retried every ARM_RETRY s while the autopilot refuses (result FAILED or
-        TEMPORARILY_REJECTED: its checks are not done); past the deadline, the vehicles
-        already armed are disarmed on the ground and the flight ends naming each refusal.
+        TEMPORARILY_REJECTED: its checks are not done). Past the deadline, or when one
+        vehicle's arm fails otherwise (a CommandTimeout, a ModeTimeout: the others stop
+        trying), the flight ends naming each vehicle's problem (PreflightFailed). Whatever
+        ends the arming early (that, the operator's abort, which cancels it, or an error)
+        disarms on the ground every vehicle an arm was sent to first
+        (:meth:`_disarm_on_the_ground`).
         """
         self._phase(Phase.ARMING)
+        try:
+            problems = await self._arm_each()
+        except BaseException:
+            # Cancelled (the operator aborted) or an error: none may stay armed.
+            with contextlib.suppress(Exception):
+                await self._disarm_on_the_ground()
+            raise
+        if not problems:
+            return
+        problems += await self._disarm_on_the_ground()
+        raise PreflightFailed(problems)
+
+    async def _arm_each(self) -> list[tuple[int | str, str]]:
+        """Try to arm each vehicle until armed, refused for good, or another one failed;
+        the problems, one per vehicle not armed."""
         loop = asyncio.get_running_loop()
         reasons: dict[int, str | None] = {}
+        failed: list[int | str] = []
 
         async def one(k: int, v: Vehicle) -> str | None:
             while True:
+                self._arm_sent.add(k)
                 try:
                     await v.arm()
                     reasons[k] = None
@@ -696,30 +779,57 @@ class Flight:
                     reasons[k] = why
                     self._show_waiting(reasons)
                     if exc.result not in NOT_YET or loop.time() > self._ready_by:
-                        return why
+                        return f"arm refused: {why}"
+                except (CommandTimeout, ModeTimeout) as exc:
+                    failed.append(v.id)
+                    return f"arm failed: {exc}"
                 await asyncio.sleep(ARM_RETRY)
+                if failed:
+                    return f"not armed: arming stopped (vehicle {failed[0]}'s arm failed)"
 
-        refused = await asyncio.gather(*(one(k, v) for k, v in enumerate(self.vehicles)))
-        problems = [
-            (v.id, f"arm refused: {why}")
-            for v, why in zip(self.vehicles, refused, strict=True)
-            if why
-        ]
-        if not problems:
-            return
-        armed = [v for v in self.vehicles if v.armed]
-        for v in armed:
-            self.emit(
-                "disarm",
-                f"vehicle {v.id}: disarmed on the ground (no partial swarm)",
-                v.id,
-                "warning",
+        results = await asyncio.gather(*(one(k, v) for k, v in enumerate(self.vehicles)))
+        return [(v.id, why) for v, why in zip(self.vehicles, results, strict=True) if why]
+
+    async def _disarm_on_the_ground(self) -> list[tuple[int | str, str]]:
+        """Disarm every vehicle an arm was sent to, and look again: an arm still on its
+        way when the arming stopped arms a vehicle after the look that found it
+        disarmed (both autopilots accept a disarm of a disarmed vehicle, and one link
+        keeps the order of our commands). The problems: each vehicle still armed."""
+        problems: list[tuple[int | str, str]] = []
+        told: set[int] = set()
+        ks = sorted(self._arm_sent | {k for k, v in enumerate(self.vehicles) if v.armed})
+        for _ in range(3):
+            if not ks:
+                break
+            for k in ks:
+                v = self.vehicles[k]
+                if v.armed and k not in told:
+                    told.add(k)
+                    self.emit(
+                        "disarm",
+                        f"vehicle {v.id}: disarmed on the ground (no partial swarm)",
+                        v.id,
+                        "warning",
+                    )
+            results = await asyncio.gather(
+                *(self.vehicles[k].disarm() for k in ks), return_exceptions=True
             )
-        results = await asyncio.gather(*(v.disarm() for v in armed), return_exceptions=True)
-        for v, r in zip(armed, results, strict=True):
-            if isinstance(r, BaseException):
-                problems.append((v.id, f"disarm failed: {r}; it is still armed"))
-        raise PreflightFailed(problems)
+            problems = [
+                (self.vehicles[k].id, f"disarm failed: {r}; it is still armed")
+                for k, r in zip(ks, results, strict=True)
+                if isinstance(r, BaseException)
+            ]
+            # One command wait more for an arm that was on its way.
+            await asyncio.sleep(max(v.ack_wait() for v in self.vehicles))
+            ks = [k for k, v in enumerate(self.vehicles) if v.armed]
+        self._arm_sent.clear()
+        named = {sid for sid, _ in problems}
+        problems += [
+            (self.vehicles[k].id, "disarmed, but armed again: it is still armed")
+            for k in ks
+            if self.vehicles[k].id not in named
+        ]
+        return problems
 
     def _log_header(self, frame: SharedFrame) -> dict[str, Any]:
         m = self.mission
@@ -768,7 +878,12 @@ class Flight:
     # --- take-off and control start -----------------------------------------------------
     async def _take_off(self) -> None:
         """Vertical climbs over the launch spots to the layers, in waves that never climb
-        through an occupied layer (:func:`~swarmctl.fly.supervisor.takeoff_waves`)."""
+        through an occupied layer (:func:`~swarmctl.fly.supervisor.takeoff_waves`).
+
+        One altitude reference: a layer is above the origin, for the take-off as for the
+        altitude hold, so each vehicle climbs its layer's height less its home's height
+        above the origin (ground that is not flat), and is there within
+        TAKEOFF_WITHIN m (so neighbouring layers never start control mixed up)."""
         self._phase(Phase.TAKEOFF)
         alts = self.plan.altitudes
         timeout = self.mission.flight.takeoff_timeout
@@ -782,10 +897,20 @@ class Flight:
                 waves=[[self.vehicles[k].id for k in w] for w in waves],
             )
 
+        frame = self.plan.frame
+
         async def one(k: int, v: Vehicle) -> None:
-            await v.takeoff(float(alts[k]), timeout)
+            # Straight to its layer in the shared frame: the take-off's altitude is above
+            # the vehicle's own home, which stands home_height above the origin.
+            climb = float(alts[k]) - home_height(v.telemetry.home, frame)
+            await v.takeoff(climb, timeout, within=min(0.1 * climb, TAKEOFF_WITHIN))
             self.supervisor.set_state(k, VehicleState.AIRBORNE)
-            self.emit("airborne", f"vehicle {v.id} at {alts[k]:.1f} m", sysid=v.id)
+            self.emit(
+                "airborne",
+                f"vehicle {v.id} at {alts[k]:.1f} m (climbed {climb:.1f} m)",
+                sysid=v.id,
+                climb=climb,
+            )
 
         for wave in waves:
             await _all(one(k, self.vehicles[k]) for k in wave)
@@ -982,10 +1107,9 @@ class Flight:
         if outcome == Outcome.RTL_ALL:
             action = "rtl"
         self._phase(Phase.LANDING if action == "land" else Phase.RTL)
-        if action == "land":
-            await self._land_in_order(flying)
-        else:
-            await self._bring_down(flying, action)
+        # LAND and RTL alike in the safe order: a vehicle comes down only when no
+        # vehicle is below it within the column radius.
+        await self._land_in_order(flying, action)
         # Lost vehicles heard again meanwhile, or while the end listens for the silent
         # ones: hold, then land them too.
         await self._hear_the_silent()
@@ -1035,8 +1159,8 @@ class Flight:
             self.supervisor.set_state(k, VehicleState.HOLDING)
         await self._each(ks, "hold", lambda v: v.hold())
 
-    async def _land_in_order(self, ks: list[int]) -> None:
-        """LAND ``ks`` in waves: a vehicle lands only when no vehicle is below it within
+    async def _land_in_order(self, ks: list[int], action: str = "land") -> None:
+        """LAND (or RTL, ``action``) ``ks`` in waves: a vehicle lands only when no vehicle is below it within
         the column radius (:func:`~swarmctl.fly.supervisor.clear_to_land`), so no descent
         passes through an occupied layer or ends on a vehicle already down. One whose
         column stays occupied (by a vehicle landed there, a pilot's, or one not heard)
@@ -1077,7 +1201,7 @@ class Flight:
                     )
                 await self._hold([k for k in blocked if self.vehicles[k].armed])
                 return
-            await self._bring_down(clear, "land")
+            await self._bring_down(clear, action)
             remaining = [k for k in remaining if k not in clear]
 
     async def _bring_down(self, ks: list[int], action: str) -> None:
@@ -1096,11 +1220,30 @@ class Flight:
             done |= await self._each(again, action, verb)
         for k in ks:
             await self.vehicles[k].stop_velocity_control()
-        timeout = max(self.plan.altitudes.max() / 0.5 + 30.0, 60.0) if self.plan else 60.0
-        down = await self._each(ks, "wait-disarmed", lambda v: v.wait_disarmed(timeout))
+        down = await self._each(ks, "wait-disarmed", self._until_down)
         for k in ks:
             if down.get(k):
                 self.supervisor.set_state(k, VehicleState.LANDED)
+
+    async def _until_down(self, v: Vehicle) -> None:
+        """Wait until ``v`` is disarmed, for as long as it is on its way: a landing, or an
+        RTL's climb, return and descent, of any length. It is given up on (TimeoutError)
+        after END_NO_PROGRESS vehicle seconds in which it moved (height and horizontal
+        distance together) by less than END_PROGRESS metres."""
+        tel = v.telemetry
+        ref_alt, ref_at = tel.relative_altitude or 0.0, tel.geodetic
+        last = self.clock.now()
+        while v.armed:
+            alt = tel.relative_altitude or 0.0
+            moved = abs(alt - ref_alt) + _home_distance(tel.geodetic, ref_at)
+            if moved >= END_PROGRESS or (ref_at is None and tel.geodetic is not None):
+                ref_alt, ref_at, last = alt, tel.geodetic, self.clock.now()
+            if self.clock.now() - last > END_NO_PROGRESS:
+                raise TimeoutError(
+                    f"vehicle {v.id} still armed, and has not moved for {END_NO_PROGRESS:g} s"
+                )
+            v.ch.check()
+            await asyncio.sleep(v.poll)
 
     def _judge_end(self, outcome: Outcome) -> tuple[bool, list[VehicleEnd]]:
         """The truth about every vehicle armed during the flight, from its telemetry.
@@ -1113,7 +1256,12 @@ class Flight:
         landed, ends, notices = end_report(
             self.supervisor.policy.sysids,
             self.supervisor.states,
-            np.array([t.ever_armed for t in tels], dtype=bool),
+            # Armed during the flight: as its HEARTBEAT showed, or as its arm's ACK said
+            # (an abort can fall between the two).
+            np.array(
+                [t.ever_armed or v.arm_accepted for t, v in zip(tels, self.vehicles, strict=True)],
+                dtype=bool,
+            ),
             snap.armed,
             snap.relative_altitude,
             snap.heard_age,
@@ -1150,6 +1298,21 @@ class Flight:
 
 _NAN = float("nan")
 _NAN3 = (_NAN, _NAN, _NAN)
+
+
+def _home_distance(geodetic, home) -> float:
+    """Horizontal metres from ``home`` (lat, lon, ...) to ``geodetic`` (0 where either is
+    unknown): a flat-earth figure, enough to see a vehicle move."""
+    if geodetic is None or home is None or math.isnan(geodetic[0]):
+        return 0.0
+    dn = (geodetic[0] - home[0]) * 111_320.0
+    de = (geodetic[1] - home[1]) * 111_320.0 * math.cos(math.radians(home[0]))
+    return math.hypot(dn, de)
+
+
+def _ids(vehicles: list[Vehicle], ks: list[int]) -> str:
+    """ "1, 3" (or "none"): the names of the vehicles ``ks``."""
+    return ", ".join(str(vehicles[k].id) for k in ks) or "none"
 
 
 def _vehicle_list(vehicles: list[Vehicle], most: int = 40) -> str:

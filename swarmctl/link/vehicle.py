@@ -17,6 +17,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from swarmctl import timebase
 from swarmctl.link.channel import Channel
+from swarmctl.link.connection import GCS_COMPID, GCS_SYSID
 from swarmctl.link.dialects import Dialect, dialect_for
 from swarmctl.link.errors import CommandRejected, CommandTimeout, ModeTimeout, TakeoffFailed
 from swarmctl.link.gaps import GapLog
@@ -52,6 +53,16 @@ TAKEOFF_TRIES = 3
 #: Tries of the velocity mode (PX4 OFFBOARD) while the autopilot answers "not yet",
 #: COMMAND_TIMEOUT vehicle seconds apart.
 VELOCITY_MODE_TRIES = 5
+#: Command waits (``ack_wait``) after a command answered at a retry during which the
+#: ACKs of its earlier tries are taken for late duplicates, not for answers.
+LATE_ACK_WAITS = 2.0
+#: Vehicle seconds a mode change waits for the HEARTBEAT to show it before it is asked
+#: for again (within the same timeout): an autopilot can accept a change and lose it
+#: (PX4's take-off ending in AUTO_LOITER over a change accepted during AUTO_TAKEOFF).
+MODE_REREQUEST = 1.5
+#: Metres below its target altitude within which PX4 judges a take-off complete
+#: (its acceptance radius; the recording: AUTO_LOITER 0.6 and 0.77 m below).
+TAKEOFF_ALT_RADIUS = 0.8
 
 
 class Vehicle:
@@ -92,6 +103,12 @@ class Vehicle:
         self._rtts: deque[float] = deque(maxlen=9)
         #: COMMAND_ACKs this vehicle has sent us (answered commands, at any try).
         self.acks = 0
+        #: An arm of ours was ACCEPTED (it may have armed before its HEARTBEAT shows it).
+        self.arm_accepted = False
+        #: Per command id: ACKs still expected for the earlier tries of the last command
+        #: of that id answered after a retry (late duplicates), and until when (wall).
+        self._late_acks: dict[int, tuple[int, float]] = {}
+        channel.ack_filter = self._stale_ack
 
     @property
     def sysid(self) -> int:
@@ -142,13 +159,18 @@ class Vehicle:
             self.ch.send(M.MAVLink_command_long_message(self.sysid, 1, cmd, attempt, *p))
             try:
                 ack = await self.ch.wait_for(
-                    "COMMAND_ACK", lambda m: m.command == cmd, self.ack_wait(timeout)
+                    "COMMAND_ACK", lambda m: self._answers(m, cmd), self.ack_wait(timeout)
                 )
             except TimeoutError:
                 continue
             if ack.result == M.MAV_RESULT_IN_PROGRESS:
                 continue
             self.acks += 1
+            if attempt:
+                # The other tries may be answered too, later: those ACKs are not the
+                # answer to the next command of this id.
+                until = timebase.now() + LATE_ACK_WAITS * self.ack_wait(timeout)
+                self._late_acks[cmd] = (attempt, until)
             if attempt == 0:
                 # Karn's rule: only an answer to the one try sent is a round trip. One
                 # that came after a retry would count the waits (sample > wait, so the
@@ -158,6 +180,34 @@ class Vehicle:
                 raise CommandRejected(cmd, ack.result, what)
             return ack
         raise CommandTimeout(f"{what}: no COMMAND_ACK from vehicle {self.id} after {retries} tries")
+
+    @staticmethod
+    def _answers(m: mavlink.MAVLink_message, cmd: int) -> bool:
+        """Whether COMMAND_ACK ``m`` answers our command ``cmd``: the same command, and
+        addressed to us (our system and component; 0 where a firmware leaves the
+        target out, as MAVLink 1 and older ones do), not to another ground station
+        whose command was forwarded to the vehicle."""
+        if m.command != cmd:
+            return False
+        system = getattr(m, "target_system", 0) or 0
+        component = getattr(m, "target_component", 0) or 0
+        return system in (0, GCS_SYSID) and component in (0, GCS_COMPID)
+
+    def _stale_ack(self, m: mavlink.MAVLink_message) -> bool:
+        """A late duplicate: the answer to an earlier try of a command already answered
+        (its expected count runs down, and out after LATE_ACK_WAITS waits)."""
+        late = self._late_acks.get(m.command)
+        if late is None or not self._answers(m, m.command):
+            return False
+        left, until = late
+        if timebase.now() > until:
+            del self._late_acks[m.command]
+            return False
+        if left <= 1:
+            del self._late_acks[m.command]
+        else:
+            self._late_acks[m.command] = (left - 1, until)
+        return True
 
     def ack_wait(self, timeout: float = COMMAND_TIMEOUT) -> float:
         """Wall seconds one try waits: ``timeout`` vehicle seconds at the vehicles' clock
@@ -203,13 +253,25 @@ class Vehicle:
                     raise
 
     async def set_mode(self, name: str, timeout: float = 5.0) -> None:
-        params = self.dialect.set_mode_params(name, self.armed)
-        await self.command(M.MAV_CMD_DO_SET_MODE, *params, what=f"mode {name}")
-        await self._until(
-            lambda: self.mode == name,
-            timeout,
-            ModeTimeout(f"vehicle {self.id} never showed {name}"),
-        )
+        """DO_SET_MODE until the HEARTBEAT shows ``name``; ``timeout`` is wall seconds.
+
+        An ACCEPTED change can still be lost (PX4 accepts one during AUTO_TAKEOFF and
+        then finishes its take-off in AUTO_LOITER): while the HEARTBEAT shows another
+        mode it is asked for again every :data:`MODE_REREQUEST` vehicle seconds, within
+        the same timeout."""
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + timeout
+        while True:
+            params = self.dialect.set_mode_params(name, self.armed)
+            await self.command(M.MAV_CMD_DO_SET_MODE, *params, what=f"mode {name}")
+            again = min(deadline, loop.time() + self.ack_wait(MODE_REREQUEST))
+            while self.mode != name and loop.time() < again:
+                self.ch.check()
+                await asyncio.sleep(self.poll)
+            if self.mode == name:
+                return
+            if loop.time() >= deadline:
+                raise ModeTimeout(f"vehicle {self.id} never showed {name}")
 
     @property
     def ready(self) -> bool:
@@ -237,23 +299,31 @@ class Vehicle:
 
     async def arm(self, force: bool = False, timeout: float = 5.0) -> None:
         await self.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1, FORCE if force else 0, what="arm")
+        self.arm_accepted = True
         await self._until(
             lambda: self.armed, timeout, ModeTimeout(f"vehicle {self.id} never showed armed")
         )
 
-    async def takeoff(self, altitude: float, timeout: float = 30.0) -> None:
-        """Arm if needed and climb to ``altitude`` metres above home; returns once there.
+    async def takeoff(
+        self, altitude: float, timeout: float = 30.0, within: float | None = None
+    ) -> None:
+        """Arm if needed and climb to ``altitude`` metres above home; returns once there
+        (within ``within`` m of it; default 10 % of it).
 
         A vehicle that disarms on the ground meanwhile is armed and sent the take-off
-        again, up to :data:`TAKEOFF_TRIES` times; ``timeout`` (wall s) is per try.
+        again, up to :data:`TAKEOFF_TRIES` times; ``timeout`` (wall s) is per try. Once
+        there it also waits until the autopilot's own take-off is over
+        (:meth:`takeoff_finished`): PX4 loses a mode change asked for before.
         """
         if self.dialect.takeoff_in_velocity_mode and self.mode != self.dialect.velocity_mode:
             await self.set_mode(self.dialect.velocity_mode)
         home = self.telemetry.home
         home_amsl = None if home is None else home[2]
 
+        short = 0.1 * altitude if within is None else within
+
         def there() -> bool:
-            return (self.relative_altitude or 0.0) >= 0.9 * altitude
+            return (self.relative_altitude or 0.0) >= altitude - short
 
         for _ in range(TAKEOFF_TRIES):
             if not self.armed:
@@ -269,11 +339,28 @@ class Vehicle:
                 TakeoffFailed(f"vehicle {self.id} did not reach {altitude} m"),
             )
             if there():
+                await self._until(
+                    lambda: self.takeoff_finished(altitude),
+                    timeout,
+                    TakeoffFailed(f"vehicle {self.id} never finished its take-off"),
+                )
                 return
         raise TakeoffFailed(
             f"vehicle {self.id} disarmed on the ground {TAKEOFF_TRIES} times before it "
             f"reached {altitude} m"
         )
+
+    def takeoff_finished(self, altitude: float) -> bool:
+        """Whether the autopilot's own take-off is over, so that a mode change now is not
+        lost to its end: PX4 out of AUTO_TAKEOFF (its HEARTBEAT), or EXTENDED_SYS_STATE
+        in the air with the target altitude reached (within TAKEOFF_ALT_RADIUS);
+        autopilots that stay in the take-off's mode (ArduCopter) are done when there."""
+        mode = self.dialect.takeoff_mode
+        if mode is None or self.mode != mode:
+            return True
+        alt = self.relative_altitude or 0.0
+        in_air = self.telemetry.landed_state == M.MAV_LANDED_STATE_IN_AIR
+        return in_air and alt >= altitude - TAKEOFF_ALT_RADIUS
 
     @property
     def streaming(self) -> bool:
@@ -373,6 +460,21 @@ class Vehicle:
             self.ch.send(
                 M.MAVLink_command_long_message(
                     self.sysid, 1, M.MAV_CMD_DO_SET_MODE, 0, *params, 0, 0, 0, 0
+                )
+            )
+        except Exception:  # best effort on the way out
+            pass
+        self.streamer.remove(self)
+
+    def land_now(self) -> None:
+        """Zero velocity and one LAND command, without waiting for anything (a second
+        Ctrl-C): the vehicle descends where it is even if the ACK is never read."""
+        try:
+            if self.streaming:
+                self.send_velocity(0.0, 0.0, 0.0)
+            self.ch.send(
+                M.MAVLink_command_long_message(
+                    self.sysid, 1, M.MAV_CMD_NAV_LAND, 0, 0, 0, 0, *[math.nan] * 4
                 )
             )
         except Exception:  # best effort on the way out
