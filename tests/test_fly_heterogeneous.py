@@ -45,7 +45,17 @@ def test_a_change_of_reference_vehicle_never_leaps_mission_time(tmp_path) -> Non
             "faults": {"cut": {"vehicle": 1, "at": 20.0, "for": 100.0}},
         },
     )
-    result, _flight, truth = fly(m, tmp_path)
+    paced: list[tuple[float, float]] = []
+
+    async def pace_spy(flight: Flight) -> None:
+        """The bridge's vehicle clock beside the stand-in's own, every 0.2 s of the
+        loop's clock from the first control tick on."""
+        await wait_phase(flight, "gather", "form", "trajectory", timeout=120.0)
+        while True:
+            paced.append((flight.clock.now(), flight.sitl.sim_time))
+            await asyncio.sleep(0.2)
+
+    result, _flight, truth = fly(m, tmp_path, pace_spy)
     assert result.outcome == DONE, kinds(result)
     assert [e.sysid for e in events(result, "vehicle-lost")] == [1]
     assert not truth["armed"][1:].any() and not truth["in_air"][1:].any()
@@ -54,12 +64,14 @@ def test_a_change_of_reference_vehicle_never_leaps_mission_time(tmp_path) -> Non
     dt = np.diff(t)
     median = float(np.median(dt))
     assert dt.max() <= 2 * median, f"mission time step {dt.max():.3f} s, median {median:.3f}"
-    # Nor does it change pace: over every ten ticks, mission seconds per wall second
-    # (the ticks' wall stamps) stay the stand-in's speedup. Today's clock read ~10 for
-    # the 4 s its window held both vehicles' samples, and the leader leapt ahead.
-    wall = np.array([r["wall"] for r in ticks])
-    pace = (t[10:] - t[:-10]) / (wall[10:] - wall[:-10])
-    assert pace.min() >= 4.0 and pace.max() <= 6.0, (pace.min(), pace.max())
+    # Nor does it change pace: over every 2 s, the bridge's vehicle seconds per second of
+    # the stand-in's own clock stay 1. The old clock read a rate of ~10 (the speedup
+    # is 5) for the 4 s its window held both vehicles' samples, and the leader leapt
+    # ahead. (The stand-in's clock, not the log's wall stamps: on simulated time the
+    # wall says only how fast this machine is.)
+    bridge, standin = np.array(paced).T
+    pace = (bridge[10:] - bridge[:-10]) / (standin[10:] - standin[:-10])
+    assert pace.min() >= 0.8 and pace.max() <= 1.2, (pace.min(), pace.max())
     lost_at = events(result, "vehicle-lost")[0].t
     errors = [
         e
