@@ -68,7 +68,7 @@ def _grid(rec: Recording) -> np.ndarray:
 
 def replay_fleet(rec: Recording, dynamics: Dynamics) -> np.ndarray:
     """Fly the recorded setpoints through ``Fleet.step`` (one vehicle hovering at 10 m);
-    returns the velocity at the recording's sample times within the sequence."""
+    returns the reported velocity at the recording's sample times within the sequence."""
     fleet = Fleet(1, dynamics)
     fleet.pos[:] = [0.0, 0.0, -10.0]
     fleet.armed[:] = fleet.in_air[:] = True
@@ -78,7 +78,7 @@ def replay_fleet(rec: Recording, dynamics: Dynamics) -> np.ndarray:
     vel = np.empty((len(grid), 3))
     for k in range(len(grid)):
         fleet.step(sp[k : k + 1], DT)
-        vel[k] = fleet.vel[0]
+        vel[k] = fleet.reported_vel[0]  # as LOCAL_POSITION_NED reports it
     return _at_samples(rec, grid, vel[:, None, :])[:, 0]
 
 

@@ -57,11 +57,34 @@ class AxisResponse:
 
 
 @dataclass(frozen=True)
+class ReportBias:
+    """How far the velocity an estimator reports is off the vehicle's true velocity (N-E).
+
+    The velocity loop (:class:`AxisResponse`) flies the *estimate* v̂, which is also what
+    GLOBAL_POSITION_INT and LOCAL_POSITION_NED report; the vehicle truly moves at
+    v = v̂ − b, and its reported position follows the truth. The bias is a part that
+    builds with sustained speed and decays, plus a Gauss–Markov part:
+
+        τ_b·ḃ_d = k_b·v̂ − b_d,    ḃ_g = −b_g/τ_c + σ·√(2/τ_c)·w,    b = b_d + b_g
+
+    (w white, unit intensity; per horizontal axis). Fitted by
+    ``benchmarks/fit_px4_truth.py fit`` to PX4 SIH's ground truth (px4-sih-formation).
+    """
+
+    gain: float
+    tau: float
+    sigma: float
+    corr_time: float
+
+
+@dataclass(frozen=True)
 class VelocityResponse:
     """A flavour's velocity response: its horizontal and vertical loops."""
 
     horizontal: AxisResponse
     vertical: AxisResponse
+    #: The estimator's velocity error (None: it reports the true velocity).
+    report: ReportBias | None = None
     #: Where the parameters come from (the recording they were fitted to).
     source: str = ""
 
@@ -81,7 +104,10 @@ PX4_SIH = VelocityResponse(
     vertical=AxisResponse(
         dead_time=0.031, kp=4.752, ki=6.08, drag=2.037, tau=0.063, max_accel=9.81
     ),
-    source="PX4 master SIH sihsim_quadx (px4-sih-boot-and-steps)",
+    # Fitted to the reported (estimated) velocity, which PX4's loop flies; the truth is
+    # ``report`` off it (benchmarks/fit_px4_truth.py, px4-sih-formation's ground truth).
+    report=ReportBias(gain=0.073, tau=0.25, sigma=0.215, corr_time=3.05),
+    source="PX4 master SIH sihsim_quadx (px4-sih-boot-and-steps; truth: px4-sih-formation)",
 )
 #: The calibrated response of each autopilot flavour.
 RESPONSES = {"ardupilot": ARDUCOPTER, "px4": PX4_SIH}
@@ -207,6 +233,11 @@ class Fleet:
         self.battery = np.ones(n)
         self.commanded = np.zeros((n, 3))  # velocity setpoint of the last step
         self.response = ResponseState(n)  # state of the calibrated velocity response
+        #: The estimator's velocity error (``VelocityResponse.report``): its deterministic
+        #: and Gauss–Markov parts (n, 2), and their random draws.
+        self.report_bias = np.zeros((n, 2))
+        self.report_noise = np.zeros((n, 2))
+        self.rng = np.random.default_rng(0x7678)
         self.yaw = np.zeros(n)  # heading (rad, NED: 0 north, π/2 east); homes face north
         self.yaw_target = np.full(n, np.nan)  # NaN: no yaw setpoint
         self.yaw_rate = np.zeros(n)  # commanded yaw rate when there is no yaw setpoint
@@ -214,6 +245,25 @@ class Fleet:
         #: Each vehicle's take-off climb rate as a share of the model's (SitlConfig
         #: ``climb_spread``); None: all climb alike.
         self.climb_factor: np.ndarray | None = None
+
+    @property
+    def reported_vel(self) -> np.ndarray:
+        """The velocity the autopilot reports (its estimate): ``vel`` is the true one."""
+        out = self.vel.copy()
+        out[:, :2] += self.report_bias + self.report_noise
+        return out
+
+    def _report(self, est: np.ndarray, dt: float, rest: np.ndarray) -> None:
+        """Advance the estimator's velocity error against the estimate ``est`` (n, 2)."""
+        rb = self.dyn.response.report if self.dyn.response is not None else None
+        if rb is None:
+            return
+        self.report_bias += (rb.gain * est - self.report_bias) * min(1.0, dt / rb.tau)
+        phi = math.exp(-dt / rb.corr_time)
+        draw = self.rng.standard_normal((self.n, 2))
+        self.report_noise = phi * self.report_noise + rb.sigma * math.sqrt(1 - phi**2) * draw
+        self.report_bias[rest] = 0.0
+        self.report_noise[rest] = 0.0
 
     # --- guidance -------------------------------------------------------------------
     def _position_control(self, target: np.ndarray) -> np.ndarray:
@@ -289,6 +339,11 @@ class Fleet:
         if d.response is not None:
             sp = np.column_stack([horiz, climb])
             rate[:] = self.response.step(d.response, sp, dt)
+            if d.response.report is not None:
+                # The loop flies the estimate; the vehicle moves at the estimate minus
+                # the estimator's error (ReportBias). Zero on the ground.
+                self._report(rate[:, :2], dt, ~self.in_air | self.falling)
+                rate[:, :2] -= self.report_bias + self.report_noise
             rate[:, :2] += d.F - d.F_hat + d.wind
         else:
             u = (horiz - d.F_hat) @ d.G_pinv.T

@@ -62,6 +62,7 @@ class Sitl:
         self.cfg = config
         self.autopilot = AUTOPILOTS[config.autopilot]()
         self.fleet = Fleet(config.count, config.dynamics)
+        self.fleet.rng = np.random.default_rng([config.seed, 0x7678])  # ReportBias draws
         rng = np.random.default_rng(config.seed)
         self.rng = random.Random(config.seed)
         #: The GPS position errors (see _gps_noise) and the simulated time they are of.

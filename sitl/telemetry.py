@@ -144,7 +144,7 @@ def global_position(i: int, fleet: Fleet, lla: np.ndarray, ms: int, fix: bool, h
     if not fix:  # no fix yet: all zeros, as a real ArduCopter sends before its EKF is up
         return M.MAVLink_global_position_int_message(ms, 0, 0, 0, 0, 0, 0, 0, 0)
     lat, lon, alt = lla[i]
-    v = fleet.vel[i]
+    v = fleet.reported_vel[i]  # the estimate (fleet.vel is the truth)
     hdg = int(math.degrees(float(fleet.yaw[i])) % 360 * 100)
     return M.MAVLink_global_position_int_message(
         ms,
@@ -160,7 +160,7 @@ def global_position(i: int, fleet: Fleet, lla: np.ndarray, ms: int, fix: bool, h
 
 
 def local_position(i: int, fleet: Fleet, ms: int) -> M.MAVLink_message:
-    p, v = fleet.pos[i], fleet.vel[i]
+    p, v = fleet.pos[i], fleet.reported_vel[i]
     return M.MAVLink_local_position_ned_message(ms, *map(float, p), *map(float, v))
 
 
@@ -346,7 +346,7 @@ def attitude_quaternion(i: int, fleet: Fleet, ms: int) -> M.MAVLink_message:
 
 
 def odometry(i: int, fleet: Fleet, usec: int) -> M.MAVLink_message:
-    p, v = fleet.pos[i], fleet.vel[i]
+    p, v = fleet.pos[i], fleet.reported_vel[i]
     return M.MAVLink_odometry_message(
         usec,
         M.MAV_FRAME_LOCAL_NED,
@@ -419,7 +419,7 @@ def servo_output_raw(usec: int, armed: bool) -> M.MAVLink_message:
 
 
 def vfr_hud(i: int, fleet: Fleet, amsl: float, armed: bool) -> M.MAVLink_message:
-    v = fleet.vel[i]
+    v = fleet.reported_vel[i]
     speed = math.hypot(float(v[0]), float(v[1]))
     heading = int(math.degrees(float(fleet.yaw[i])) % 360)
     return M.MAVLink_vfr_hud_message(speed, speed, heading, 50 if armed else 0, amsl, -float(v[2]))
@@ -557,7 +557,7 @@ def _fill_global_position(rec, idx, fleet, lla, homes, ms) -> None:
     # As global_position (with a fix): round() is round-half-even like np.rint, int() of
     # a float truncates like np.trunc.
     p = lla[idx]
-    v = fleet.vel[idx]
+    v = fleet.reported_vel[idx]
     rec["time_boot_ms"] = ms
     rec["lat"] = np.rint(p[:, 0] * 1e7)
     rec["lon"] = np.rint(p[:, 1] * 1e7)
@@ -569,7 +569,7 @@ def _fill_global_position(rec, idx, fleet, lla, homes, ms) -> None:
 
 
 def _fill_local_position(rec, idx, fleet, lla, homes, ms) -> None:
-    p, v = fleet.pos[idx], fleet.vel[idx]
+    p, v = fleet.pos[idx], fleet.reported_vel[idx]
     rec["time_boot_ms"] = ms
     rec["x"], rec["y"], rec["z"] = p[:, 0], p[:, 1], p[:, 2]
     rec["vx"], rec["vy"], rec["vz"] = v[:, 0], v[:, 1], v[:, 2]
