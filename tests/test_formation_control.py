@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -84,7 +85,9 @@ def test_a_new_route_while_paused_starts_from_rest_where_the_centre_is() -> None
     assert np.allclose(new.position(0.0), here) and np.allclose(new.velocity_at(0.0), 0.0)
 
 
-def _errors_around_a_move(target: list[float], moving: bool) -> tuple[float, float]:
+def _errors_around_a_move(
+    target: list[float], moving: bool, pacing: bool = True
+) -> tuple[float, float]:
     """rect4 on PX4's calibrated response (the stand-in's physics, no I/O), a move-leader
     to ``target`` 15 s after forming: the largest slot error in the 8 s before, and in
     the 12 s after."""
@@ -98,7 +101,10 @@ def _errors_around_a_move(target: list[float], moving: bool) -> tuple[float, flo
 
     m = load_mission(Path(__file__).parent.parent / "configs" / "rect4.yaml")
     loop = DIALECTS[mavlink.MAV_AUTOPILOT_PX4].velocity_loop
-    fc = FormationControl(setup_from_mission(m, loop=loop), 3.0, 2.0)
+    setup = setup_from_mission(m, loop=loop)
+    if not pacing:
+        setup = replace(setup, pacing=None)
+    fc = FormationControl(setup, 3.0, 2.0)
     fleet = Fleet(4, SitlConfig(autopilot="px4", dynamics=Dynamics(F=[0, 0], G=np.eye(2))).dynamics)
     fleet.pos[:] = [[-3, -3, -10], [-3, 3, -12], [3, -3, -14], [3, 3, -16]]
     fleet.armed[:] = fleet.in_air[:] = True
@@ -106,7 +112,7 @@ def _errors_around_a_move(target: list[float], moving: bool) -> tuple[float, flo
     sp, moved, errors = np.zeros((4, 3)), None, []
     for k in range(40 * 20):
         t = k / 20
-        step = fc.step(t, fleet.pos[:, :2].copy(), velocity=fleet.vel[:, :2].copy())
+        step = fc.step(t, fleet.pos[:, :2].copy(), velocity=fleet.reported_vel[:, :2].copy())
         if moved is None and fc.formed_at is not None and t - fc.formed_at >= 15.0:
             fc.set_route(t, [target], None, 2.0, moving=moving)
             moved = t
@@ -124,11 +130,16 @@ def _errors_around_a_move(target: list[float], moving: bool) -> tuple[float, flo
 def test_a_move_leader_in_flight_turns_the_formation_as_at_a_corner(target, bound) -> None:
     """Straight on, or a right angle away from the obstacle, the error after a
     move-leader stays within ``bound`` of its level before. From rest (as it was, and
-    still is when paused) the same moves raised it from 0.33 to 0.86 and 0.97 m."""
+    still is when paused) the same moves raised it from 0.33 to 0.86 and 0.97 m.
+
+    The contrast between the two entries is measured with the route's pace fixed
+    (formation feedback off): pacing slows a route the vehicles cannot follow, which
+    also softens the stop-and-go entry (measured 1.10-1.14 m without it, 0.88 m with)."""
     before, after = _errors_around_a_move(target, moving=True)
     assert after <= before + bound, (before, after)
-    stop_and_go = _errors_around_a_move(target, moving=False)[1]
-    assert stop_and_go > after + 0.3, (stop_and_go, after)
+    unpaced = _errors_around_a_move(target, moving=True, pacing=False)[1]
+    stop_and_go = _errors_around_a_move(target, moving=False, pacing=False)[1]
+    assert stop_and_go > unpaced + 0.3, (stop_and_go, unpaced)
 
 
 def test_a_new_formation_is_reassigned_in_phase_two() -> None:

@@ -151,15 +151,24 @@ class ModifiedLeader:
         return memo[2].copy()
 
     def step(
-        self, tau: Array | float, t: float, dt: float, released: np.ndarray | bool = True
+        self,
+        tau: Array | float,
+        t: float,
+        dt: float,
+        released: np.ndarray | bool = True,
+        rate: float = 1.0,
+        rate_dot: float = 0.0,
     ) -> Array:
         """Advance ``x^r*`` by ``dt`` (eq. 35) and return the ``ẋ^r*`` it moved with.
 
         Where ``released`` is false the nominal centre waits at the trajectory's start.
+        ``rate``, ``rate_dot``: the route clock's rate and its change (formation feedback,
+        swarmctl.control.pacing eq. P5); ``tau`` is then the route time σ.
         """
         p = self.params
         tau = np.where(released, np.maximum(tau, 0.0), 0.0)
-        nominal_v = self.trajectory.velocity_at(tau) * np.asarray(released)[..., None]
+        route_v = self.trajectory.velocity_at(tau) * np.asarray(released)[..., None]
+        nominal_v = route_v * rate
         f_c = obstacle_force(self.position, self.obstacles, t, p.k_c, p.rho0, p.s0, self.lam)
         nominal = self.nominal(tau)
         v = saturate(nominal_v + f_c - p.k_t * (self.position - nominal), p.speed_cap)
@@ -169,7 +178,8 @@ class ModifiedLeader:
         self._slow_for = np.where(slow & lagging, self._slow_for + dt, 0.0)
         self.deadlocked = self.deadlocked | (self._slow_for >= p.deadlock_time)
         self.velocity = v
-        self.acceleration = self.trajectory.acceleration_at(tau) * np.asarray(released)[..., None]
+        route_a = self.trajectory.acceleration_at(tau) * np.asarray(released)[..., None]
+        self.acceleration = route_a * rate**2 + route_v * rate_dot
         self.position = self.position + v * dt
         return v
 

@@ -16,6 +16,7 @@ accept positions shaped ``(..., n, d)`` so a Monte Carlo batch runs in one call.
 
 from __future__ import annotations
 
+import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from typing import ClassVar
@@ -249,6 +250,7 @@ class MapfAssigned(FormationController):
         self.integral = np.zeros(batch_shape + (n, d))
         self.last_command = np.zeros(batch_shape + (n, d))
         self.saturated = np.zeros(batch_shape + (n,), dtype=bool)
+        self.windup = np.zeros(batch_shape + (n, d))
         self.t_prev: float | None = None
 
     def keep(self, mask: np.ndarray) -> None:
@@ -258,6 +260,7 @@ class MapfAssigned(FormationController):
         self.integral = self.integral[mask]
         self.last_command = self.last_command[mask]
         self.saturated = self.saturated[mask]
+        self.windup = self.windup[mask]
 
     def _repulsion(self, x: Array) -> Array:
         pairs = self._pairs(x, self.repulsion_range)
@@ -407,7 +410,7 @@ class MapfAssigned(FormationController):
             g.lookahead + hold,
         )
         in2 = (self.phase == 2)[..., None]
-        frozen = self.saturated | ~in2
+        frozen = np.broadcast_to(~in2, self.saturated.shape)
         closing = vel - np.asarray(leader_velocity)[..., None, :]
         self.integral = integrate(
             self.integral,
@@ -419,6 +422,8 @@ class MapfAssigned(FormationController):
             frozen,
             closing,
             g.k_p,
+            self.windup,
+            1.0 / g.k_p if g.k_p > 0 else math.inf,  # T_t: the proportional loop's time
         )
         u_ff = feed_forward(leader_velocity, acc, g.lead + hold, g.ratio)
         pull = synchronised_saturation(g.k_p * e, self.config.s_max)
@@ -428,6 +433,7 @@ class MapfAssigned(FormationController):
         """Eq. T7: the repulsion whole, the tracking scaled into what is left of S_max."""
         v, over = priority_sum(repulsion, track, self.config.s_max)
         self.saturated = over
+        self.windup = v - (repulsion + track)  # u − ũ of eq. T6 (0 unless saturated)
         self.last_command = v
         return v
 

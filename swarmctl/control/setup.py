@@ -18,6 +18,7 @@ from swarmctl.control.formations import Formation
 from swarmctl.control.leader import LeaderParams, Trajectory
 from swarmctl.control.methods import ControlConfig
 from swarmctl.control.obstacles import Obstacle
+from swarmctl.control.pacing import PacingParams
 from swarmctl.control.reference import ReferenceLimits
 
 
@@ -37,6 +38,12 @@ class FormationSetup:
     #: Smooth the trajectory (and any route given in flight) to these limits; None: fly
     #: it as it is (the paper's setups).
     reference: ReferenceLimits | None = None
+    #: Each vehicle's velocity for the tracking law from its positions and its reported
+    #: velocity (swarmctl.control.velocity_estimator); False: the reported one as it is.
+    velocity_filter: bool = False
+    #: Formation feedback: the route's clock slows while the vehicles cannot follow
+    #: (swarmctl.control.pacing); None: the route runs at its own speed.
+    pacing: PacingParams | None = None
 
     @property
     def dim(self) -> int:

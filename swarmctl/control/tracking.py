@@ -15,7 +15,8 @@ each agent ``i`` with assigned slot ``x^d_i = x^r* + Δ_i``:
     x̂^d_i = x^d_i + ẋ^r* L + ½ ẍ^r* L²              where its slot will be             (T3)
     e_i = x̂^d_i − x̂_i                                                                   (T4)
     u_ff = (ẋ^r* + ẍ^r* (L + τ)) / ρ                 the slot's velocity, led and scaled (T5)
-    I_i ← clip(I_i + e_i Δt, |k_i I_i| ≤ I_max)      only while settled and unsaturated (T6)
+    I_i ← clip(I_i + (n_i e_i + b_i) Δt, |k_i I_i| ≤ I_max)     near the slot (n_i), (T6)
+          b_i = (u_i − ũ_i) / (k_i T_t)             back-calculation from the last command
     u_i = sat_p(F^rep_i, sat_sync(k_p e_i) + k_i I_i + u_ff, S_max)                      (T7)
 
 ``a_i`` is the age of the position ``x_i``; ``v_i`` its measured velocity; ``w_i`` fades
@@ -156,16 +157,20 @@ def integrate(
     frozen: np.ndarray,
     closing: Array | None = None,
     k_p: float = 0.0,
+    windup: Array | None = None,
+    tracking_time: float = math.inf,
 ) -> Array:
-    """Eq. T6: conditional integration with a clamp (anti-windup).
+    """Eq. T6: conditional integration with back-calculation and a clamp (anti-windup).
 
-    The integral grows only for agents near their slot (``|e| < radius``), not closing
-    on it faster than the proportional term would at that radius (``closing``: their
-    speed relative to the slot, ``|v − ẋ^r*| < k_p radius``; an agent flying through
-    its slot is still arriving), and whose last command was not saturated (``frozen``
-    false). Its contribution ``k_i I`` is clipped to ``limit`` in norm: it removes the
-    loop's steady deficit without winding up while an agent is still forming, held back
-    by a neighbour, or at S_max.
+    The error is integrated only for agents near their slot (``|e| < radius``), not
+    closing on it faster than the proportional term would at that radius (``closing``:
+    their speed relative to the slot, ``|v − ẋ^r*| < k_p radius``; an agent flying
+    through its slot is still arriving), and not ``frozen`` (not yet in Phase 2).
+    Saturation does not switch it off: ``windup`` = u − ũ, the last command as sent
+    minus as asked for (zero unless it was scaled into S_max), is fed back with the
+    tracking time constant ``T_t`` (back-calculation), so the integral keeps working
+    near the limit and unwinds by as much as the limit took away. Its contribution
+    ``k_i I`` is clipped to ``limit`` in norm.
     """
     if k_i <= 0 or dt <= 0:
         return integral
@@ -174,6 +179,9 @@ def integrate(
         near &= ~(np.linalg.norm(closing, axis=-1) >= k_p * radius)
     grow = (near & ~frozen)[..., None]
     out = integral + np.where(grow, error * dt, 0.0)
+    if windup is not None and np.isfinite(tracking_time) and tracking_time > 0:
+        back = np.asarray(windup, float) / (k_i * tracking_time)
+        out = out + np.where(frozen[..., None], 0.0, back * dt)
     norm = k_i * np.linalg.norm(out, axis=-1)
     scale = np.minimum(1.0, limit / np.maximum(norm, 1e-300))
     return out * scale[..., None]

@@ -19,9 +19,11 @@ from swarmctl.control.leader import ModifiedLeader
 from swarmctl.control.methods import FormationController, make_controller
 from swarmctl.control.metrics import formation_status
 from swarmctl.control.obstacles import Ball, Obstacle
+from swarmctl.control.pacing import RoutePace
 from swarmctl.control.reference import SmoothedTrajectory, smooth
 from swarmctl.control.setup import FormationSetup
 from swarmctl.control.tasks import Array
+from swarmctl.control.velocity_estimator import VelocityEstimator
 
 #: Builds of a new route at most, to start its reference where the one flown is.
 ROUTE_FITS = 4
@@ -40,6 +42,10 @@ class Step:
     done: bool
     #: (m, d) where each commanded vehicle's slot is (at this tick's leader position).
     slots: Array | None = None
+    #: The route clock's rate (formation feedback, 1: the asked speed) and the route's
+    #: nominal and flown time so far (s; None: no finite route, or not paced).
+    route_rate: float = 1.0
+    route_time: dict | None = None
 
 
 class FormationControl:
@@ -62,6 +68,10 @@ class FormationControl:
         self.formed_at: float | None = None
         self.held_since: float | None = None
         self.t_prev: float | None = None
+        #: The vehicles' velocity estimate (eqs. V1-V5) and the route's pace (P1-P5).
+        self.estimator = VelocityEstimator() if setup.velocity_filter else None
+        self.pace = RoutePace(setup.pacing) if setup.pacing is not None else None
+        self._errors: np.ndarray | None = None  # the last tick's slot errors
 
     def _fly_slots(self, slots: np.ndarray, lam: float | None, phase2: bool) -> None:
         """Fly the formation's ``slots`` (indices into ``sc.formation``) with a new controller."""
@@ -75,6 +85,11 @@ class FormationControl:
     def retire(self, index: int, x: Array) -> None:
         """Drop the ``index``-th commanded vehicle; ``x`` are all commanded positions now."""
         keep = np.delete(np.arange(len(x)), index)
+        if self.estimator is not None:
+            mask = np.zeros(len(x), dtype=bool)
+            mask[keep] = True
+            self.estimator.keep(mask)
+        self._errors = None
         if len(keep) == 0:
             self.slots = self.slots[:0]
             return
@@ -137,6 +152,8 @@ class FormationControl:
         self.leader.trajectory = new
         self.released_at = t
         self.held_since = None
+        if self.pace is not None:
+            self.pace.delay = 0.0  # the new route's own time (its pace carries on)
 
     def set_formation(self, formation: Formation, x: Array) -> None:
         """A new formation of as many slots; the commanded vehicles are assigned to it."""
@@ -171,9 +188,24 @@ class FormationControl:
             obstacles += [Ball(np.asarray(p, float), self.foreign_radius) for p in foreign]
         self.leader.obstacles = obstacles
         released = self.released_at is not None and t >= self.released_at
+        rate, rate_dot = 1.0, 0.0
+        route = self.leader.trajectory
+        if self.pace is not None and released and self.formed_at is not None:
+            sigma = t - dt - self.released_at  # the route time at the last tick
+            if sigma < route.duration and dt > 0:
+                speed = float(np.linalg.norm(route.velocity_at(max(sigma, 0.0))))
+                errors = np.zeros(0) if self._errors is None else self._errors
+                rate = self.pace.update(dt, errors, speed)
+                self.released_at += (1.0 - rate) * dt  # σ̇ = r (eq. P5)
+            rate, rate_dot = self.pace.rate, self.pace.rate_dot
         tau = 0.0 if self.released_at is None else t - self.released_at
         xr = self.leader.position.copy()
-        vr = self.leader.step(tau, t, dt, released) if dt > 0 else self.leader.velocity
+        if dt > 0:
+            vr = self.leader.step(tau, t, dt, released, rate, rate_dot)
+        else:
+            vr = self.leader.velocity
+        if self.estimator is not None and velocity is not None:
+            velocity = self.estimator.update(dt, x, velocity, 0.0 if age is None else age)
         v = self.ctrl.velocity(x, xr, vr, t, self.leader.acceleration, velocity, age, dt)
         # Errors at the instant of each position: the slots where they were then, i.e.
         # the position carried forward by the leader's motion over its age (and compared
@@ -181,6 +213,7 @@ class FormationControl:
         x_now = x if age is None else x + np.asarray(age, float)[:, None] * vr
         slots = self.formation.slots(xr)
         errors, reached = formation_status(x_now, slots, self.sc.tolerance)
+        self._errors = np.asarray(errors, float)
         reached = bool(reached) and int(self.ctrl.phase) == 2
         if reached and self.formed_at is None:
             self.formed_at = t
@@ -216,4 +249,19 @@ class FormationControl:
             nominal=np.asarray(nominal),
             done=done,
             slots=slots,
+            route_rate=rate,
+            route_time=self._route_time(),
         )
+
+    def _route_time(self) -> dict | None:
+        """The route's nominal time and the time it is taking (nominal + the time its
+        clock lost, eq. P5), once it is released and while it is finite."""
+        duration = float(self.leader.trajectory.duration)
+        if self.released_at is None or not np.isfinite(duration) or duration <= 0:
+            return None
+        lost = 0.0 if self.pace is None else self.pace.delay
+        return {
+            "nominal_s": round(duration, 3),
+            "flown_s": round(duration + lost, 3),
+            "ratio": round((duration + lost) / duration, 4),
+        }

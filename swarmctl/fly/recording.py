@@ -118,6 +118,8 @@ class FlightRecorder:
                 errors[k] = e
         if step is not None and phase in TRACKED_PHASES:  # figures: independent of order
             self.tracking.add(str(phase), np.asarray(errs, dtype=float))
+        if step is not None and getattr(step, "route_time", None) is not None:
+            self.tracking.route = step.route_time
         sep = separation
         if sep is None:
             pts = ned[~unknown]

@@ -122,6 +122,9 @@ class TrackingFigures:
     """
 
     phases: dict[str, PhaseTally] = field(default_factory=dict)
+    #: The route's nominal and flown time (s) and their ratio, as the formation's pace
+    #: made it (swarmctl.control.pacing); None: no finite route flown.
+    route: dict[str, float] | None = None
 
     def add(self, phase: str, errors: Iterable[float | None] | np.ndarray) -> None:
         """One tick's errors (m) in ``phase``; non-finite or negative ones are skipped."""
@@ -161,8 +164,12 @@ class TrackingFigures:
         return known + [p for p in self.phases if p not in TRACKED_PHASES and self.samples(p)]
 
     def summary(self) -> dict[str, dict[str, Any]]:
-        """``{phase: {"p50": m, "p95": m, "max": m, "samples": k}}``, phases with samples only."""
-        return {p: self.figures(p) for p in self.ordered_phases()}
+        """``{phase: {"p50": m, "p95": m, "max": m, "samples": k}}``, phases with samples
+        only; and ``route`` (``nominal_s``, ``flown_s``, ``ratio``) if a route was flown."""
+        out: dict[str, dict[str, Any]] = {p: self.figures(p) for p in self.ordered_phases()}
+        if self.route is not None:
+            out["route"] = dict(self.route)
+        return out
 
     def headline_phase(self) -> str | None:
         """The trajectory phase if it has samples, else the last phase that has some."""
@@ -177,7 +184,11 @@ class TrackingFigures:
         if phase is None:
             return None
         f = self.figures(phase)
-        return f"tracking ({phase}) p50 {f['p50']:.2f} / p95 {f['p95']:.2f} / max {f['max']:.2f} m"
+        text = f"tracking ({phase}) p50 {f['p50']:.2f} / p95 {f['p95']:.2f} / max {f['max']:.2f} m"
+        if self.route is not None:
+            r = self.route
+            text += f"; route {r['flown_s']:.1f} s flown / {r['nominal_s']:.1f} s nominal"
+        return text
 
     @property
     def nbytes(self) -> int:

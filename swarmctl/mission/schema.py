@@ -302,6 +302,11 @@ class TrackingSpec(Section):
     k_i: NonNegFloat | None = None
     integral_limit: NonNegFloat | None = None
     integral_radius: PositiveFloat | None = None
+    #: Each vehicle's velocity from its positions and its reported velocity (a
+    #: complementary filter, eqs. V1-V5) rather than the reported one alone.
+    velocity_filter: bool = True
+    #: Formation feedback (eqs. P1-P5): the route slows while the vehicles cannot follow.
+    pacing: bool = True
 
     def active(self, units: str, method: str) -> bool:
         on = self.enabled if self.enabled is not None else units == "si"

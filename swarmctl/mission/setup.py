@@ -13,6 +13,7 @@ import numpy as np
 from swarmctl.control.leader import ConstantVelocity, LeaderParams, Trajectory, Waypoints
 from swarmctl.control.methods import ControlConfig, Gains
 from swarmctl.control.obstacles import Ball, Box, Obstacle, Polygon
+from swarmctl.control.pacing import pacing_params
 from swarmctl.control.reference import ReferenceLimits, reference_limits
 from swarmctl.control.setup import FormationSetup
 from swarmctl.control.tracking import TrackingGains, VelocityLoop, derive_gains
@@ -46,11 +47,15 @@ def setup_from_mission(
         renew_period=a.renew_period,
     )
     reference = None
+    velocity_filter, pacing = False, None
     if mission.tracking.active(mission.units, method):
         loop = vehicle_loop(mission, loop)
         gains = tracking_gains(mission, loop, formation.min_spacing if formation.n > 1 else 1.0)
         control = replace(control, tracking=gains)
         reference = smoothing_limits(mission, loop)
+        velocity_filter = mission.tracking.velocity_filter
+        if mission.tracking.pacing:
+            pacing = pacing_params(gains.integral_radius, reference.max_accel, reference.max_jerk)
     ld = mission.leader
     start = np.array(ld.start if ld.start is not None else np.zeros(d), dtype=float)
     if ld.waypoints is not None:
@@ -71,6 +76,8 @@ def setup_from_mission(
         tolerance=mission.tolerance,
         leader_start=ld.start_when,
         reference=reference,
+        velocity_filter=velocity_filter,
+        pacing=pacing,
     )
 
 
