@@ -135,6 +135,9 @@ def test_flight_summary_tracking_agrees_with_the_logged_errors(tmp_path: Path) -
     tracking = summary["tracking"]
     assert tracking == json.loads(json.dumps(result.summary()["tracking"]))
     logged = _logged_errors(tmp_path / "flight.jsonl")
+    route = tracking.pop("route")  # the route's flown and nominal time (formation feedback)
+    assert route["flown_s"] >= route["nominal_s"] > 0
+    assert route["ratio"] == pytest.approx(route["flown_s"] / route["nominal_s"], abs=1e-3)
     assert "trajectory" in tracking and set(tracking) == set(logged)
     for phase, errors in logged.items():
         f = tracking[phase]
