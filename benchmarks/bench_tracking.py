@@ -147,7 +147,9 @@ BASE: dict[str, Any] = {
 }
 
 
-def mission_data(flavour: str, speed: float, speedup: float) -> dict[str, Any]:
+def mission_data(
+    flavour: str, speed: float, speedup: float, tracking: dict | None = None
+) -> dict[str, Any]:
     """The mission of one flight (see the module docstring for the scaling)."""
     d = copy.deepcopy(BASE)
     d["name"] = f"bench-tracking-{flavour}-{speed:g}"
@@ -167,6 +169,8 @@ def mission_data(flavour: str, speed: float, speedup: float) -> dict[str, Any]:
     ]
     g["radius"] = g["radius"] + grow
     d["sitl"] = {"autopilot": flavour, "speedup": speedup, "boot": "fast", "ready_after": 0.5}
+    if tracking:  # e.g. {"velocity_filter": False}: issue 23's parts one at a time
+        d["tracking"] = dict(tracking)
     return d
 
 
@@ -226,6 +230,8 @@ def analyse(path: Path) -> dict[str, Any]:
         "landed": None if end is None else end.get("landed"),
         "ticks": len(ticks),
         "late_ticks": None if summary is None else summary.get("late_ticks"),
+        # the route's flown over nominal time (formation feedback; absent before issue 23)
+        "route": None if summary is None else (summary.get("tracking") or {}).get("route"),
     }
 
 
@@ -289,8 +295,15 @@ async def _fly(mission, out: Path, truth: dict):
         return await flight.run()
 
 
-def fly_one(flavour: str, speed: float, speedup: float, out: Path, run: int = 1) -> dict[str, Any]:
-    data = mission_data(flavour, speed, speedup)
+def fly_one(
+    flavour: str,
+    speed: float,
+    speedup: float,
+    out: Path,
+    run: int = 1,
+    tracking: dict | None = None,
+) -> dict[str, Any]:
+    data = mission_data(flavour, speed, speedup, tracking)
     out.mkdir(parents=True, exist_ok=True)
     (out / "mission.json").write_text(json.dumps(data, indent=1))
     m = parse_mission(data)
@@ -319,8 +332,21 @@ def fly_one(flavour: str, speed: float, speedup: float, out: Path, run: int = 1)
         row["truth_offset_max"] = round(spy.worst_offset, 3)
     if error is not None:
         row["error"] = error
+    headline(row)
     row["log"] = str(out / "flight.jsonl")
     return row
+
+
+def headline(row: dict) -> None:
+    """The figures of issue 23 side by side: the true trajectory error (the stand-in's
+    true positions against the slots) and the bridge's logged one, and the route's
+    flown over nominal time (None: a bridge without formation feedback)."""
+    t = row.get("truth", {}).get("trajectory", {})
+    row["true_p50"], row["true_p95"], row["true_max"] = t.get("p50"), t.get("p95"), t.get("max")
+    lg = row["phases"]["trajectory"]
+    row["logged_p50"], row["logged_p95"], row["logged_max"] = lg["p50"], lg["p95"], lg["max"]
+    route = row.get("route")
+    row["route_time_ratio"] = None if not route else route.get("ratio")
 
 
 def _f(x: float | None, fmt: str = "5.2f") -> str:
@@ -334,7 +360,7 @@ def _triple(f: dict) -> str:
 HEADER = (
     f"{'flavour':9s} {'v m/s':>5s} {'run':>3s}  {'outcome':13s} {'landed':6s} {'formed s':>8s}  "
     + "  ".join(f"{p + ' p50 p95 max (m)':>23s}" for p in SHOWN)
-    + f"  {'true traj p50 p95 max':>21s}  {'min sep':>7s} {'late':>4s}  failsafes"
+    + f"  {'true traj p50 p95 max':>21s}  {'route':>5s}  {'min sep':>7s} {'late':>4s}  failsafes"
 )
 
 
@@ -346,6 +372,7 @@ def line(row: dict) -> str:
         f"{_f(row['formed_at'], '8.1f')}  "
         + "  ".join(f"{_triple(row['phases'][p]):>23s}" for p in SHOWN)
         + f"  {_triple(row['truth']['trajectory']) if 'truth' in row else '-':>21s}"
+        + f"  {_f(row.get('route_time_ratio'), '5.2f')}"
         + f"  {_f(row['min_separation'], '7.2f')} {row.get('late_ticks')!s:>4s}  {fs}"
     )
 
@@ -380,6 +407,18 @@ def medians(rows: list[dict]) -> dict[str, Any]:
             }
             for p in PHASES
         },
+        **{
+            k: med([r.get(k) for r in rows])
+            for k in (
+                "true_p50",
+                "true_p95",
+                "true_max",
+                "logged_p50",
+                "logged_p95",
+                "logged_max",
+                "route_time_ratio",
+            )
+        },
     }
 
 
@@ -392,7 +431,20 @@ def main() -> None:
     p.add_argument("--speedup", type=float, default=4.0, help="SITL speedup (vehicle/wall time)")
     p.add_argument("--repeat", type=int, default=1, help="flights per flavour and speed")
     p.add_argument("--keep", metavar="DIR", help="keep the flight logs under DIR")
+    p.add_argument(
+        "--no-velocity-filter",
+        action="store_true",
+        help="the tracking law takes the reported velocity as it is (tracking.velocity_filter)",
+    )
+    p.add_argument(
+        "--no-pacing", action="store_true", help="the route keeps its speed (tracking.pacing)"
+    )
     a = p.parse_args()
+    tracking = {}
+    if a.no_velocity_filter:
+        tracking["velocity_filter"] = False
+    if a.no_pacing:
+        tracking["pacing"] = False
 
     import pymavlink
 
@@ -417,7 +469,7 @@ def main() -> None:
                 group = []
                 for run in range(1, a.repeat + 1):
                     out = root / f"{flavour}-{speed:g}-{run}"
-                    row = fly_one(flavour, speed, a.speedup, out, run)
+                    row = fly_one(flavour, speed, a.speedup, out, run, tracking)
                     group.append(row)
                     rows.append(row)
                     print(line(row), flush=True)
@@ -428,6 +480,10 @@ def main() -> None:
                 print(line(medians(g)))
         for row in rows:
             print(json.dumps({"swarmctl": str(Path(swarmctl.__file__).parent), **row}))
+        print("headline (issue 23): one line per flight")
+        keys = ("flavour", "speed", "run", "true_p50", "true_p95", "true_max", "logged_p95")
+        for row in rows:
+            print(json.dumps({k: row.get(k) for k in (*keys, "route_time_ratio")}))
         if a.repeat > 1:
             for g in groups:
                 print(json.dumps({"swarmctl": str(Path(swarmctl.__file__).parent), **medians(g)}))
