@@ -148,7 +148,7 @@ BASE: dict[str, Any] = {
 
 
 def mission_data(
-    flavour: str, speed: float, speedup: float, tracking: dict | None = None
+    flavour: str, speed: float, speedup: float, tracking: dict | None = None, seed: int = 0
 ) -> dict[str, Any]:
     """The mission of one flight (see the module docstring for the scaling)."""
     d = copy.deepcopy(BASE)
@@ -168,7 +168,13 @@ def mission_data(
         [n + math.copysign(grow, n), e + math.copysign(grow, e)] for n, e in g["polygon"]
     ]
     g["radius"] = g["radius"] + grow
-    d["sitl"] = {"autopilot": flavour, "speedup": speedup, "boot": "fast", "ready_after": 0.5}
+    d["sitl"] = {
+        "autopilot": flavour,
+        "speedup": speedup,
+        "boot": "fast",
+        "ready_after": 0.5,
+        "seed": seed,  # the stand-in's draws (PX4's estimator error): one per run
+    }
     if tracking:  # e.g. {"velocity_filter": False}: issue 23's parts one at a time
         d["tracking"] = dict(tracking)
     return d
@@ -303,7 +309,7 @@ def fly_one(
     run: int = 1,
     tracking: dict | None = None,
 ) -> dict[str, Any]:
-    data = mission_data(flavour, speed, speedup, tracking)
+    data = mission_data(flavour, speed, speedup, tracking, seed=run - 1)
     out.mkdir(parents=True, exist_ok=True)
     (out / "mission.json").write_text(json.dumps(data, indent=1))
     m = parse_mission(data)
@@ -439,8 +445,17 @@ def main() -> None:
     p.add_argument(
         "--no-pacing", action="store_true", help="the route keeps its speed (tracking.pacing)"
     )
+    p.add_argument(
+        "--tracking",
+        nargs="*",
+        default=[],
+        metavar="KEY=VALUE",
+        help="other tracking: fields of the mission, e.g. ratio=0.78",
+    )
     a = p.parse_args()
-    tracking = {}
+    tracking: dict[str, Any] = {
+        k: json.loads(v) for k, v in (kv.split("=", 1) for kv in a.tracking)
+    }
     if a.no_velocity_filter:
         tracking["velocity_filter"] = False
     if a.no_pacing:

@@ -114,9 +114,16 @@ class Px4(Dialect):
     hold_mode = "HOLD"
     setpoint_timeout = 1.0  # COM_OF_LOSS_T default
     # PX4 SIH's horizontal steps (python benchmarks/fit_velocity_loop.py: medians of the
-    # recorded steps). max_accel: MPC_ACC_HOR's default.
+    # recorded steps). max_accel: MPC_ACC_HOR's default. ratio: what the vehicle truly
+    # delivers, 0.78 of the command (px4-sih-formation's ground truth, all four vehicles
+    # 0.773; python benchmarks/fit_px4_truth.py measure), not the 0.87 its reported
+    # velocity shows: the positions the tracking law closes on move at the true speed.
     velocity_loop = VelocityLoop(
-        delay=0.20, lag=0.43, ratio=0.87, max_accel=3.0, source="PX4 SIH step responses"
+        delay=0.20,
+        lag=0.43,
+        ratio=0.78,
+        max_accel=3.0,
+        source="PX4 SIH step responses; ratio from its ground truth",
     )
     #: PX4 streams ~260 messages a second per vehicle unasked on its API link (the
     #: real-firmware recording); the bridge reads none of these: all off.
