@@ -1,6 +1,7 @@
 """Formation precision on the calibrated stand-in (issue 11): a px4-4-like route with two
 corners at 1.5 m/s, on each flavour's fitted velocity response, holds every slot to
-p95 ≤ 0.5 m in the trajectory phase (it was 1.3–1.5 m with the paper's law)."""
+p95 ≤ 0.5 m in the trajectory phase (it was 1.3–1.5 m with the paper's law), the
+bridge's logged error; the route's flown time within 15 % of nominal (issue 23)."""
 
 from __future__ import annotations
 
@@ -52,4 +53,7 @@ def test_slots_are_held_within_half_a_metre_on_the_calibrated_response(autopilot
     summary = result.summary()
     if "tracking" in summary:  # the summary reports the same figures
         assert summary["tracking"]["trajectory"]["p95"] == pytest.approx(p95, abs=0.01)
+        # formation feedback (issue 23): the route waits for the vehicles, within 15 %
+        route = summary["tracking"]["route"]
+        assert 1.0 <= route["ratio"] <= 1.15, route
     assert not [e for e in result.events if e.kind in ("separation", "geofence")]

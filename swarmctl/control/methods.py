@@ -423,7 +423,7 @@ class MapfAssigned(FormationController):
             closing,
             g.k_p,
             self.windup,
-            1.0 / g.k_p if g.k_p > 0 else math.inf,  # T_t: the proportional loop's time
+            g.k_p / g.k_i if g.k_i > 0 else math.inf,  # T_t = T_i, the integral time
         )
         u_ff = feed_forward(leader_velocity, acc, g.lead + hold, g.ratio)
         pull = synchronised_saturation(g.k_p * e, self.config.s_max)
