@@ -346,6 +346,19 @@ def check() -> None:
             f"{fa['rep_ratio']:.3f} / {fb['rep_ratio']:.3f} | "
             f"{fa['dis_p50']:.2f} / {fb['dis_p50']:.2f} | {fa['dis_p95']:.2f} / {fb['dis_p95']:.2f}"
         )
+    # the loop (fitted to the step recording's reported velocity) against this
+    # recording's reported and true velocity: the report model's premise
+    err_rep, err_true = [], []
+    for a, b in zip(vs, sim, strict=True):
+        t = a["t"][(a["t"] > b["t"][0]) & (a["t"] < b["t"][-1])]
+        est = _at(b["t"], b["rep_v"], t)
+        err_rep.append(_at(a["t"], a["rep_v"], t) - est)
+        err_true.append(_at(a["t"], a["true_v"], t) - est)
+    rms = [float(np.sqrt(np.mean(np.concatenate(e) ** 2))) for e in (err_rep, err_true)]
+    print(
+        f"stand-in's reported velocity against the recording's: RMS {rms[0]:.3f} m/s per "
+        f"axis (against its true velocity {rms[1]:.3f})"
+    )
     rec = track_disagreement(*track("px4"))
     st = track_disagreement(*replay_steps())
     print(
