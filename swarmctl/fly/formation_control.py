@@ -195,7 +195,7 @@ class FormationControl:
             if sigma < route.duration and dt > 0:
                 speed = float(np.linalg.norm(route.velocity_at(max(sigma, 0.0))))
                 errors = np.zeros(0) if self._errors is None else self._errors
-                rate = self.pace.update(dt, errors, speed)
+                rate = self.pace.update(dt, self._cannot_follow(errors), speed)
                 self.released_at += (1.0 - rate) * dt  # σ̇ = r (eq. P5)
             rate, rate_dot = self.pace.rate, self.pace.rate_dot
         tau = 0.0 if self.released_at is None else t - self.released_at
@@ -252,6 +252,19 @@ class FormationControl:
             route_rate=rate,
             route_time=self._route_time(),
         )
+
+    def _cannot_follow(self, errors: np.ndarray) -> np.ndarray:
+        """The errors of eq. P1 that count: of the vehicles that cannot follow, whose
+        last command was at S_max or whose integral is at its clamp. A steady error of
+        vehicles with authority to spare (a neighbour's repulsion, a slot re-centred
+        after a retirement) is theirs to remove: slowing the route would not help."""
+        c = self.ctrl
+        g = getattr(c.config, "tracking", None)
+        sat = getattr(c, "saturated", None)
+        if g is None or sat is None or np.shape(sat) != np.shape(errors):
+            return errors
+        clamped = g.k_i * np.linalg.norm(c.integral, axis=-1) >= 0.95 * g.integral_limit
+        return np.where(np.asarray(sat) | clamped, errors, 0.0)
 
     def _route_time(self) -> dict | None:
         """The route's nominal time and the time it is taking (nominal + the time its
