@@ -297,24 +297,35 @@ def test_pilot_takeover_stops_commanding_that_vehicle_and_the_rest_fly_on(
     # at 5 it takes 100 ms.
     m = mission(sitl={"autopilot": autopilot, "speedup": 5.0})
 
+    # The pilot takes vehicle 1, at the back of the square (north -3): its hovering
+    # vehicle is then behind the formation, and "the rest fly on" can be checked to the
+    # route's end. (A pilot's vehicle ahead of the formation pins the leader in a local
+    # minimum of its potential field: docs/fly.md, "Known limit: a pilot's vehicle
+    # ahead". Before, this test took vehicle 3, ahead, and never checked the route.)
     async def take_over(flight: Flight) -> None:
         await wait_phase(flight, "trajectory")
-        flight.sitl.vehicles[2].set_mode(Mode.HOLD)  # the pilot's mode switch
+        flight.sitl.vehicles[0].set_mode(Mode.HOLD)  # the pilot's mode switch
 
     result, flight, truth = fly(m, tmp_path, take_over)
     (ev,) = events(result, "takeover")
-    assert ev.sysid == 3 and "no longer commanded" in ev.message
-    assert flight.supervisor.states[2] == "taken-over" and 2 not in flight.supervisor.commanded
+    assert ev.sysid == 1 and "no longer commanded" in ev.message
+    assert flight.supervisor.states[0] == "taken-over" and 0 not in flight.supervisor.commanded
     # We never landed the pilot's vehicle: it is still in the air, holding, and the
-    # flight says so: not all landed, vehicle 3 named at warning level.
-    assert truth["in_air"][2] and truth["armed"][2]
-    assert not truth["armed"][[0, 1, 3]].any()
+    # flight says so: not all landed, vehicle 1 named at warning level.
+    assert truth["in_air"][0] and truth["armed"][0]
+    assert not truth["armed"][[1, 2, 3]].any()
     assert result.outcome == DONE and not result.landed and not result.success
     (up,) = events(result, "not-landed")
-    assert up.sysid == 3 and up.level == "warning" and "in the air" in up.message
-    assert [e.sysid for e in result.vehicles if not e.landed] == [3]
+    assert up.sysid == 1 and up.level == "warning" and "in the air" in up.message
+    assert [e.sysid for e in result.vehicles if not e.landed] == [1]
     (end,) = events(result, "end")
-    assert end.level == "error" and "NOT down: 3" in end.message
+    assert end.level == "error" and "NOT down: 1" in end.message
+    # The rest flew the route to its end.
+    from swarmctl.record.flightlog import read_flight_log
+
+    log = read_flight_log(tmp_path / "flight.jsonl")
+    hold = [i for i, p in enumerate(log.phase) if p == "hold"]
+    assert hold and np.linalg.norm(log.leader[hold[-1]] - [24, 0]) < 0.5
 
 
 def test_predicted_geofence_breach_holds_then_lands(tmp_path) -> None:

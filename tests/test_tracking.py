@@ -139,6 +139,23 @@ def test_integral_clamps_freezes_and_integrates_only_near_the_slot():
     assert 2.0 * np.linalg.norm(I1[0]) == pytest.approx(0.3)  # anti-windup clamp
 
 
+def test_a_wound_integral_outside_the_radius_leaks_unless_the_agent_is_closing():
+    """An agent held outside the radius by its own integral (its pull and k_i I in
+    balance, I no longer growing) must not stay there for good: with a tracking time
+    T_t its integral leaks at 1/T_t; one closing on its slot keeps its integral."""
+    wound = np.array([[-0.4, 0.0], [-0.4, 0.0], [-0.4, 0.0]])
+    e = np.array([[0.6, 0.0], [0.6, 0.0], [0.2, 0.0]])  # outside, outside, inside
+    closing = np.array([[0.0, 0.0], [2.0, 0.0], [0.0, 0.0]])  # the second is closing
+    frozen = np.zeros(3, bool)
+    args = dict(k_i=1.0, limit=10.0, radius=0.5, frozen=frozen, closing=closing, k_p=1.0)
+    out = integrate(wound, e, 0.1, tracking_time=2.0, **args)
+    np.testing.assert_allclose(out[0], wound[0] * (1 - 0.1 / 2.0))  # leaks
+    np.testing.assert_allclose(out[1], wound[1])  # arriving: kept
+    np.testing.assert_allclose(out[2], wound[2] + 0.1 * e[2])  # inside: integrates
+    # Without a tracking time (no back-calculation configured) nothing leaks.
+    np.testing.assert_allclose(integrate(wound, e, 0.1, **args)[0], wound[0])
+
+
 def test_priority_sum_keeps_the_safety_term_whole_and_the_norm_within_s_max():
     rng = np.random.default_rng(1)
     first = rng.normal(size=(500, 3))

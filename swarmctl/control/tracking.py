@@ -15,8 +15,9 @@ each agent ``i`` with assigned slot ``x^d_i = x^r* + Δ_i``:
     x̂^d_i = x^d_i + ẋ^r* L + ½ ẍ^r* L²              where its slot will be             (T3)
     e_i = x̂^d_i − x̂_i                                                                   (T4)
     u_ff = (ẋ^r* + ẍ^r* (L + τ)) / ρ                 the slot's velocity, led and scaled (T5)
-    I_i ← clip(I_i + (n_i e_i + b_i) Δt, |k_i I_i| ≤ I_max)     near the slot (n_i), (T6)
-          b_i = (u_i − ũ_i) / (k_i T_t)             back-calculation from the last command
+    I_i ← clip(I_i + (n_i e_i + b_i − s_i I_i / T_t) Δt, |k_i I_i| ≤ I_max)            (T6)
+          n_i: near the slot; b_i = (u_i − ũ_i) / (k_i T_t), back-calculation from the
+          last command; s_i: outside the radius and not closing (the integral leaks)
     u_i = sat_p(F^rep_i, sat_sync(k_p e_i) + k_i I_i + u_ff, S_max)                      (T7)
 
 ``a_i`` is the age of the position ``x_i``; ``v_i`` its measured velocity; ``w_i`` fades
@@ -169,19 +170,31 @@ def integrate(
     Saturation does not switch it off: ``windup`` = u − ũ, the last command as sent
     minus as asked for (zero unless it was scaled into S_max), is fed back with the
     tracking time constant ``T_t`` (back-calculation), so the integral keeps working
-    near the limit and unwinds by as much as the limit took away. Its contribution
-    ``k_i I`` is clipped to ``limit`` in norm.
+    near the limit and unwinds by as much as the limit took away. An agent outside the
+    radius and not closing leaks its integral with ``T_t``: a wound integral would
+    otherwise hold it at the radius for good, its pull and ``k_i I`` in balance where
+    ``I`` no longer changes (seen when a pilot's hovering vehicle had pushed the
+    formation about). Its contribution ``k_i I`` is clipped to ``limit`` in norm.
     """
     if k_i <= 0 or dt <= 0:
         return integral
-    near = np.linalg.norm(error, axis=-1) < radius
-    if closing is not None:
-        near &= ~(np.linalg.norm(closing, axis=-1) >= k_p * radius)
-    grow = (near & ~frozen)[..., None]
+    inside = np.linalg.norm(error, axis=-1) < radius
+    slow = (
+        np.ones(inside.shape, bool)
+        if closing is None
+        else np.linalg.norm(closing, axis=-1) < k_p * radius
+    )
+    grow = (inside & slow & ~frozen)[..., None]
     out = integral + np.where(grow, error * dt, 0.0)
-    if windup is not None and np.isfinite(tracking_time) and tracking_time > 0:
-        back = np.asarray(windup, float) / (k_i * tracking_time)
-        out = out + np.where(frozen[..., None], 0.0, back * dt)
+    if np.isfinite(tracking_time) and tracking_time > 0:
+        if windup is not None:
+            back = np.asarray(windup, float) / (k_i * tracking_time)
+            out = out + np.where(frozen[..., None], 0.0, back * dt)
+        # Outside the radius and not closing: held there by its own integral (the
+        # proportional pull and k_i I balance at the radius, where I no longer
+        # changes). It leaks with T_t, so the pull wins and the agent comes in.
+        stuck = (~inside & slow & ~frozen)[..., None]
+        out = out - np.where(stuck, integral * (dt / tracking_time), 0.0)
     norm = k_i * np.linalg.norm(out, axis=-1)
     scale = np.minimum(1.0, limit / np.maximum(norm, 1e-300))
     return out * scale[..., None]
