@@ -55,7 +55,6 @@ comes after ``PYTHONPATH``; ``python -c`` or ``-m`` from the root would put the 
 from __future__ import annotations
 
 import argparse
-import asyncio
 import copy
 import json
 import math
@@ -73,6 +72,7 @@ import numpy as np
 sys.path.append(str(Path(__file__).resolve().parent.parent))
 
 import swarmctl
+from swarmctl import simtime
 from swarmctl.cli import freeze_gc_at_control
 from swarmctl.fly.errors import FlightError
 from swarmctl.fly.flight import Flight
@@ -320,7 +320,7 @@ def fly_one(
     error = None
     truth: dict = {}
     try:
-        asyncio.run(_fly(m, out, truth))
+        simtime.run(_fly(m, out, truth))  # the same flight on any machine
     except FlightError as exc:  # pre-flight, missing vehicles: the log says the rest
         error = f"{type(exc).__name__}: {exc}"
     row = {

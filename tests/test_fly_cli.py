@@ -65,7 +65,10 @@ def test_sigint_holds_then_lands_and_exits_3(tmp_path: Path) -> None:
     assert log.summary is not None and log.summary["outcome"] == "abort"
 
 
-def test_second_sigint_sends_hold_and_exits_at_once(tmp_path: Path) -> None:
+def test_second_sigint_lands_every_vehicle_and_exits_at_once(tmp_path: Path) -> None:
+    """The second Ctrl-C never interrupts a landing under way: vehicles already landing
+    are left to it, the hovering ones are sent LAND where they are (none stacked in
+    this square, so none is held), and the bridge exits at once (docs/fly.md)."""
     proc = _start(tmp_path, max_time=600)
     try:
         _read_until(proc, "control")
@@ -76,7 +79,13 @@ def test_second_sigint_sends_hold_and_exits_at_once(tmp_path: Path) -> None:
     finally:
         proc.kill()
     assert proc.returncode == 130
-    assert "second abort: hold sent" in out
+    (second,) = [
+        ev
+        for ev in (json.loads(line) for line in out.splitlines() if line.startswith("{"))
+        if ev["kind"] == "abort" and ev["message"].startswith("second abort")
+    ]
+    assert sorted(second["landing"] + second["land"]) == [1, 2, 3, 4], second
+    assert second["hold"] == [], second
 
 
 def test_sigterm_is_an_abort_too(tmp_path: Path) -> None:

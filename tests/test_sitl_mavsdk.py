@@ -61,6 +61,10 @@ NORTH_SPEED = 2.0  # m/s, offboard velocity setpoint
 OFFBOARD_SIM_S = 4.0  # simulated seconds flown north
 LAND_SPEED = 0.7  # m/s, the SITL's (and PX4's MPC_LAND_SPEED default) descent rate
 REL = 0.25  # relative tolerance of physics-derived expectations
+#: PX4 SIH as recorded: it truly flies 0.77 of a command of 1.8 m/s or more (the ground
+#: truth of /work/shared/real-firmware/px4-sih-formation, as the stand-in now does) and
+#: reaches 63 % of a 2 m/s step in 1.18 s (px4-sih-boot-and-steps' [2,0,0] step).
+PX4_TRUE_RATIO, PX4_T63 = 0.773, 1.18
 
 MAV_CMD_DO_SET_MODE = 176
 MAV_RESULT_TEMPORARILY_REJECTED = 1
@@ -330,10 +334,15 @@ async def check_flight(d: Drone) -> dict:
 
     moved_truth = d.truth() - truth_before
     moved_tel = await d.tel_ned() - tel_before
-    expected = NORTH_SPEED * (t_stop - t_start)
+    # What the recorded firmware truly flies from rest: its true ratio, after its rise.
+    expected = PX4_TRUE_RATIO * NORTH_SPEED * (t_stop - t_start - PX4_T63)
     assert moved_truth[0] == pytest.approx(expected, rel=REL), (d, moved_truth, expected)
     assert moved_tel[0] == pytest.approx(expected, rel=REL), (d, moved_tel, expected)
-    assert abs(moved_truth[1]) < 0.5 and abs(moved_truth[2]) < 0.5, (d, moved_truth)
+    # Sideways it wanders as the recorded firmware's velocity estimate errs (σ 0.215 m/s
+    # per axis, correlated over 3.05 s: px4-sih-formation's truth, docs/sitl.md): three
+    # of that wander's standard deviations over the leg, σ √(2 τ T).
+    wander = 3 * 0.215 * math.sqrt(2 * 3.05 * (t_stop - t_start))
+    assert abs(moved_truth[1]) < wander and abs(moved_truth[2]) < 0.5, (d, moved_truth, wander)
     np.testing.assert_allclose(moved_tel, moved_truth, atol=0.3, err_msg=str(d))
 
     # Land: descends at the land speed, touches down, disarms by itself.

@@ -27,6 +27,10 @@ from swarmctl_sitl.modes import Mode
 
 pytestmark = pytest.mark.integration
 
+#: The most px4-sih-boot-and-steps' reported position moved in AUTO_LOITER over 3 s and
+#: 2 s (/work/shared/real-firmware; LOCAL_POSITION_NED, both of its loiters).
+RECORDED_LOITER_WANDER_3S, RECORDED_LOITER_WANDER_2S = 0.71, 0.60
+
 M = mavlink
 ACCEPTED = M.MAV_RESULT_ACCEPTED
 TEMPORARILY_REJECTED = M.MAV_RESULT_TEMPORARILY_REJECTED
@@ -203,11 +207,14 @@ def test_takeoff_to_amsl_altitude_then_loiter() -> None:
             gp = await h.position()
             assert abs(gp.relative_alt / 1000 - 6.0) < 0.4
             assert abs(gp.alt / 1000 - (float(h.sitl.homes[0, 2]) + 6.0)) < 0.4
-            # It hovers there in AUTO.LOITER.
+            # It hovers there in AUTO.LOITER, wandering as the recorded firmware does: its
+            # velocity estimate errs (docs/sitl.md, "True motion and reported velocity"),
+            # and px4-sih-boot-and-steps' reported positions in AUTO_LOITER moved 0.57 m
+            # (median) and 0.71 m (most) over 3 s.
             await h.sleep(3.0)
             gp2 = await h.position()
             assert abs(gp2.relative_alt - gp.relative_alt) < 200
-            assert horizontal(h.ned(gp), h.ned(gp2)) < 0.2
+            assert horizontal(h.ned(gp), h.ned(gp2)) < RECORDED_LOITER_WANDER_3S
             ext = await h.wait("EXTENDED_SYS_STATE")
             assert ext.landed_state == M.MAV_LANDED_STATE_IN_AIR
 
@@ -366,11 +373,12 @@ def test_setpoint_loss_holds_after_com_of_loss_t() -> None:
             assert 1.8 < left - stopped < 2.6
             await h.heartbeat(lambda m: m.custom_mode == LOITER)
             assert v.armed
-            # Hold: it stops where it is.
+            # Hold: it stops where it is, wandering no more than the recorded firmware in
+            # AUTO_LOITER over 2 s (0.39 m median, 0.60 m most).
             a = h.ned(await h.position())
             await h.sleep(2.0)
             b = h.ned(await h.position())
-            assert horizontal(a, b) < 0.3
+            assert horizontal(a, b) < RECORDED_LOITER_WANDER_2S
 
     run(scenario())
 
