@@ -116,11 +116,13 @@ def test_ground_stations_see_every_vehicle_and_route_by_target(tmp_path, monkeyp
         await asyncio.sleep(0.5)  # any other vehicle's answer would be here by now
         gcs.poll()
         answers.extend(x for x in gcs.messages if x.get_type() == "PARAM_VALUE")
-        # The pilot at the ground station switches vehicle 3 to HOLD (PX4 AUTO.LOITER).
+        # The pilot at the ground station switches vehicle 1 to HOLD (PX4 AUTO.LOITER):
+        # at the back of the square, so the rest fly the route on (a pilot's vehicle
+        # ahead pins the leader: docs/fly.md, "Known limit: a pilot's vehicle ahead").
         await wait_phase(flight, "trajectory")
         gcs.send(
             M.MAVLink_command_long_message(
-                3,
+                1,
                 1,
                 M.MAV_CMD_DO_SET_MODE,
                 0,
@@ -154,10 +156,12 @@ def test_ground_stations_see_every_vehicle_and_route_by_target(tmp_path, monkeyp
     # What a ground station shows besides what the bridge reads was asked for and came.
     for kind in ("ATTITUDE", "GPS_RAW_INT", "VFR_HUD", "SYS_STATUS"):
         assert gcs.seen.get(kind, set()) >= {1, 2, 3, 4}, (kind, gcs.seen)
-    # The mode change from the ground station is a takeover of vehicle 3.
+    # The mode change from the ground station is a takeover of vehicle 1, and the rest
+    # flew the route.
     (ev,) = events(result, "takeover")
-    assert ev.sysid == 3, ev
-    assert flight.supervisor.states[2] == "taken-over"
+    assert ev.sysid == 1, ev
+    assert flight.supervisor.states[0] == "taken-over"
+    assert result.outcome.value == "done", [e.kind for e in result.events]
     counters = flight.status.interfaces["gcs"]
     assert counters["to_gcs"] > 0 and counters["routed"] >= 3, counters
     assert counters["refused_unsigned"] == 0 and counters["looped"] == 0, counters
