@@ -296,23 +296,23 @@ async def serve(
                 v.faults.jitter = jitter / 1000
         head = f"{cfg.count} {cfg.autopilot} vehicles, speedup {cfg.speedup}"
         if networks == 1 and index is None:
-            print(f"SITL: {head}", flush=True)
+            _say(f"SITL: {head}")
             _print_vehicles(sitls[0])
         else:
             if index is None:
-                print(f"SITL: {networks} networks of {head}", flush=True)
+                _say(f"SITL: {networks} networks of {head}")
             else:
-                print(f"SITL: network {index} of {networks}: {head}", flush=True)
+                _say(f"SITL: network {index} of {networks}: {head}")
             few = len(sitls) * cfg.count <= PER_VEHICLE_LINES
             for (j, _c), sitl in zip(configs, sitls, strict=True):
-                print(f"  network {j}: {_network_summary(sitl)}", flush=True)
+                _say(f"  network {j}: {_network_summary(sitl)}")
                 if few:
                     _print_vehicles(sitl, indent="    ")
         await stop.wait()
         for sitl in sitls:
             if (stalls := sitl.host_stall_summary()) is not None:
-                print(f"SITL: {stalls}", flush=True)
-        print("SITL: stopping", flush=True)
+                _say(f"SITL: {stalls}")
+        _say("SITL: stopping")
     finally:
         for sitl in sitls:
             await sitl.stop()
@@ -327,10 +327,10 @@ def _print_vehicles(sitl: Sitl, indent: str = "  ") -> None:
         links = ", ".join(
             f"{b[0]}:{b[1]} -> {r[0]}:{r[1]}" for b, r in entry["links"] if r is not None
         )
-        print(f"{indent}sysid {entry['sysid']}: {links}", flush=True)
+        _say(f"{indent}sysid {entry['sysid']}: {links}")
     if sitl.tcp is not None:
         host, port = sitl.tcp.bind
-        print(f"{indent}every vehicle: TCP server on {host}:{port} (tcp:{host}:{port})", flush=True)
+        _say(f"{indent}every vehicle: TCP server on {host}:{port} (tcp:{host}:{port})")
 
 
 def _span(values: list[int]) -> str:
@@ -356,6 +356,16 @@ def _network_summary(sitl: Sitl) -> str:
         host, port = sitl.tcp.bind
         parts.append(f"TCP server on {host}:{port}")
     return f"sysids {_span(sysids)}: " + ", ".join(parts)
+
+
+def _say(line: str) -> None:
+    """One line of the stand-in's report, in one write: with ``--processes`` the
+    children share one stdout pipe, and ``print`` (unbuffered, as a test or a log
+    reader runs it) writes the text and its newline apart, so two children's lines ran
+    into one ("...speedup 4.0SITL: network 0 ...") and a reader waiting for each line
+    waited for ever. A write of under PIPE_BUF bytes to a pipe is never interleaved."""
+    sys.stdout.write(line + "\n")
+    sys.stdout.flush()
 
 
 def _serve_processes(argv: list[str], networks: int) -> int:
@@ -412,7 +422,7 @@ def main(argv: Sequence[str] | None = None, prog: str = "python -m swarmctl_sitl
     if a.processes and a.network_index is None and a.networks > 1:
         args = list(sys.argv[1:] if argv is None else argv)
         args = [x for x in args if x != "--processes"]
-        print(f"SITL: {a.networks} networks, one process each", flush=True)
+        _say(f"SITL: {a.networks} networks, one process each")
         return _serve_processes(args, a.networks)
     asyncio.run(
         serve(
