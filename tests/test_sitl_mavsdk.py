@@ -334,14 +334,16 @@ async def check_flight(d: Drone) -> dict:
 
     moved_truth = d.truth() - truth_before
     moved_tel = await d.tel_ned() - tel_before
-    # What the recorded firmware truly flies from rest: its true ratio, after its rise.
+    # What the recorded firmware truly flies from rest: its true ratio, after its rise,
+    # give or take the wander of its velocity estimate's error (σ 0.215 m/s per axis,
+    # correlated over 3.05 s: px4-sih-formation's truth, docs/sitl.md), three of that
+    # wander's standard deviations over the leg, σ √(2 τ T).
     expected = PX4_TRUE_RATIO * NORTH_SPEED * (t_stop - t_start - PX4_T63)
-    assert moved_truth[0] == pytest.approx(expected, rel=REL), (d, moved_truth, expected)
-    assert moved_tel[0] == pytest.approx(expected, rel=REL), (d, moved_tel, expected)
-    # Sideways it wanders as the recorded firmware's velocity estimate errs (σ 0.215 m/s
-    # per axis, correlated over 3.05 s: px4-sih-formation's truth, docs/sitl.md): three
-    # of that wander's standard deviations over the leg, σ √(2 τ T).
     wander = 3 * 0.215 * math.sqrt(2 * 3.05 * (t_stop - t_start))
+    off = max(REL * expected, wander)
+    assert abs(moved_truth[0] - expected) < off, (d, moved_truth, expected, off)
+    assert abs(moved_tel[0] - expected) < off, (d, moved_tel, expected, off)
+    # Sideways it wanders alike.
     assert abs(moved_truth[1]) < wander and abs(moved_truth[2]) < 0.5, (d, moved_truth, wander)
     np.testing.assert_allclose(moved_tel, moved_truth, atol=0.3, err_msg=str(d))
 
