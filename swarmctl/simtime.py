@@ -102,8 +102,6 @@ class SimulatedTimeLoop(asyncio.SelectorEventLoop):
     def __init__(self, pace: float | None = None) -> None:
         self.pace = pace
         self._now = EPOCH
-        #: Simulated seconds the clock has jumped (idle time skipped), for reports.
-        self.skipped = 0.0
         super().__init__(_SimulatedSelector(selectors.DefaultSelector(), self))
         if pace is not None and not pace > 0:
             self.close()
@@ -131,7 +129,6 @@ class SimulatedTimeLoop(asyncio.SelectorEventLoop):
         """Move the clock on (only the selector does, when every task waits)."""
         if seconds > 0:
             self._now += seconds
-            self.skipped += seconds
 
 
 class SimulatedTimePolicy(asyncio.DefaultEventLoopPolicy):

@@ -46,6 +46,7 @@ from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync
 from udp_ports import free_udp_base
 
 from swarmctl_sitl.config import SitlConfig
+from swarmctl_sitl.fleet import PX4_SIH
 from swarmctl_sitl.modes import Mode
 from swarmctl_sitl.server import Sitl
 
@@ -339,7 +340,8 @@ async def check_flight(d: Drone) -> dict:
     # correlated over 3.05 s: px4-sih-formation's truth, docs/sitl.md), three of that
     # wander's standard deviations over the leg, σ √(2 τ T).
     expected = PX4_TRUE_RATIO * NORTH_SPEED * (t_stop - t_start - PX4_T63)
-    wander = 3 * 0.215 * math.sqrt(2 * 3.05 * (t_stop - t_start))
+    err = PX4_SIH.report  # the stand-in's fit of that error, not a copy of its numbers
+    wander = 3 * err.sigma * math.sqrt(2 * err.corr_time * (t_stop - t_start))
     off = max(REL * expected, wander)
     assert abs(moved_truth[0] - expected) < off, (d, moved_truth, expected, off)
     assert abs(moved_tel[0] - expected) < off, (d, moved_tel, expected, off)
