@@ -23,8 +23,13 @@ from pymavlink.dialects.v20 import ardupilotmega as M
 from test_fly import BASE, events, fly, mission, wait_phase
 from udp_ports import free_udp_base
 
-# Real time: an outside client or a process of its own keeps the wall's clock.
-pytestmark = [pytest.mark.integration, pytest.mark.realtime]
+# MAVProxy keeps the wall's clock, but it only listens and logs (nothing it does steers
+# the flight, and nothing asserted of it depends on how fast the flight runs for it):
+# the flight runs on simulated time, so a slow or busy machine slows it down instead of
+# leaping its clock (issue 21; on the wall's clock a loaded machine once lost the
+# takeover here). MAVProxy is waited for before the flight (``mavproxy_listening``),
+# not raced.
+pytestmark = [pytest.mark.integration, pytest.mark.simulated_time]
 
 MAVPROXY = shutil.which("mavproxy.py") or str(Path(sys.executable).parent / "mavproxy.py")
 HAVE_MAVPROXY = Path(MAVPROXY).exists()
@@ -69,6 +74,33 @@ class GroundStation:
             await asyncio.sleep(0.01)
 
 
+def mavproxy_listening(port: int, proc: subprocess.Popen, timeout: float = 60.0) -> None:
+    """Block until MAVProxy listens on ``udpin:127.0.0.1:port``: send it a heartbeat
+    (as system 250) and wait for its own heartbeat back. MAVProxy answers the address it
+    heard last, so the bridge's forwarder takes over once it sends."""
+    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    probe.bind(("127.0.0.1", 0))
+    probe.settimeout(0.5)
+    mav = M.MAVLink(None, 250, 1)
+    parser = M.MAVLink(None, 0, 0)
+    parser.robust_parsing = True
+    end = time.monotonic() + timeout
+    try:
+        while True:
+            assert proc.poll() is None, f"MAVProxy exited: {proc.communicate()[0][-2000:]}"
+            assert time.monotonic() < end, f"MAVProxy not listening within {timeout:g} s"
+            beat = M.MAVLink_heartbeat_message(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3)
+            probe.sendto(beat.pack(mav), ("127.0.0.1", port))
+            try:
+                data = probe.recv(65536)
+            except TimeoutError:
+                continue
+            if any(m.get_type() == "HEARTBEAT" for m in parser.parse_buffer(data) or []):
+                return
+    finally:
+        probe.close()
+
+
 def test_ground_stations_see_every_vehicle_and_route_by_target(tmp_path, monkeypatch) -> None:
     key = bytes(range(32))
     monkeypatch.setenv("SWARMCTL_TEST_KEY", key.hex())
@@ -90,6 +122,7 @@ def test_ground_stations_see_every_vehicle_and_route_by_target(tmp_path, monkeyp
             stderr=subprocess.STDOUT,
             text=True,
         )
+        mavproxy_listening(p_mavproxy, mavproxy)
     m = mission(
         vehicles={**BASE["vehicles"], "signing": {"key_env": "SWARMCTL_TEST_KEY"}},
         sitl={"speedup": 5.0},
