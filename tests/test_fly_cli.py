@@ -18,13 +18,13 @@ from swarmctl.record.flightlog import read_flight_log
 pytestmark = [pytest.mark.integration, pytest.mark.realtime]
 
 
-def _start(tmp_path: Path, **flight) -> subprocess.Popen:
+def _start(tmp_path: Path, *args: str, **flight) -> subprocess.Popen:
     data = {**BASE, "flight": {**BASE["flight"], **flight}}
     path = tmp_path / "mission.yaml"
     path.write_text(yaml.safe_dump(data))
     return subprocess.Popen(
         [sys.executable, "-m", "swarmctl", "fly", "--mission", str(path), "--json"]
-        + ["--out", str(tmp_path / "out")],
+        + ["--out", str(tmp_path / "out"), *args],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -101,7 +101,8 @@ def test_sigterm_is_an_abort_too(tmp_path: Path) -> None:
 
 
 def test_plot_makes_the_figures_of_a_flight(tmp_path: Path) -> None:
-    proc = _start(tmp_path)
+    # The flight is only the plot's input: a dry run on simulated time (no wall to keep).
+    proc = _start(tmp_path, "--simulated-time")
     out, err = proc.communicate(timeout=180)
     assert proc.returncode == 0, err
     summary = json.loads(out.splitlines()[-1])
