@@ -124,6 +124,7 @@ class ResponseState:
         self._hist: np.ndarray | None = None  # (L, n, 3) ring of past setpoints
         self._k = 0
         self._dt = 0.0
+        self._gains: _Gains | None = None  # of the response and dt the last step used
 
     def reset(self, mask: np.ndarray, vel: np.ndarray | None = None) -> None:
         """Vehicles at rest (or at ``vel``) with no pending setpoint: on the ground, after a fall."""
@@ -134,48 +135,97 @@ class ResponseState:
         if self._hist is not None:
             self._hist[:, mask] = v
 
-    def _delayed(self, dead: np.ndarray, dt: float) -> np.ndarray:
-        """Setpoint of ``dead`` seconds ago (linear between steps), per vehicle."""
-        m = np.broadcast_to(np.asarray(dead, float) / dt, (self.n,))
-        k0 = np.floor(m).astype(int)
-        f = (m - k0)[:, None]
+    def _delayed(self, lag: tuple[np.ndarray, np.ndarray], cols: np.ndarray) -> np.ndarray:
+        """Setpoint of a dead time ago (linear between steps), per vehicle: ``lag`` is the
+        dead time's whole steps and fraction (``_Gains``)."""
+        k0, f = lag
         L = self._hist.shape[0]
-        cols = np.arange(self.n)
         a = self._hist[(self._k - k0) % L, cols]
         b = self._hist[(self._k - k0 - 1) % L, cols]
         return (1.0 - f) * a + f * b
 
     def step(self, r: VelocityResponse, v_sp: np.ndarray, dt: float) -> np.ndarray:
         """Advance by ``dt`` towards the setpoints ``v_sp`` (n, 3); returns the velocity."""
-        h, z = r.horizontal, r.vertical
-        longest = float(np.max(np.maximum(h.dead_time, z.dead_time)))
-        need = int(math.ceil(longest / dt)) + 2
-        if self._hist is None or self._dt != dt or self._hist.shape[0] < need:
-            self._hist = np.zeros((need, self.n, 3))  # at rest, no setpoint pending
+        g = self._gains_of(r, dt)
+        if self._hist is None or self._dt != dt or self._hist.shape[0] < g.need:
+            self._hist = np.zeros((g.need, self.n, 3))  # at rest, no setpoint pending
             self._k, self._dt = 0, dt
         self._k += 1
         self._hist[self._k % self._hist.shape[0]] = v_sp
-        ref = self._delayed(h.dead_time, dt)
-        ref[:, 2] = self._delayed(z.dead_time, dt)[:, 2]
+        ref = self._delayed(g.lag_h, g.cols)
+        ref[:, 2] = self._delayed(g.lag_z, g.cols)[:, 2]
+        kp, ki, drag, amax, alpha = g.kp, g.ki, g.drag, g.amax, g.alpha
+        e = ref - self.v
+        self.i += e * dt
+        integral = np.clip(ki * self.i, -amax, amax)
+        self.i = np.where(g.ki_on, integral / g.ki_safe, 0.0)
+        a_cmd = kp * e + integral
+        hn = np.linalg.norm(a_cmd[:, :2], axis=1)
+        a_cmd[:, :2] *= np.minimum(1.0, amax[:, 0] / np.maximum(hn, 1e-9))[:, None]
+        a_cmd[:, 2] = np.clip(a_cmd[:, 2], -amax[:, 2], amax[:, 2])
+        self.a += (a_cmd - self.a) * alpha
+        self.v = self.v + (self.a - drag * self.v) * dt
+        return self.v
+
+    def _gains_of(self, r: VelocityResponse, dt: float) -> _Gains:
+        """The step's constants for ``r`` at ``dt``, built once (the stand-in steps a
+        flight at one ``dt`` with one frozen response; building them every step was a
+        third of the velocity response's CPU)."""
+        if self._gains is None or self._gains.response is not r or self._gains.dt != dt:
+            self._gains = _Gains.of(r, dt, self.n)
+        return self._gains
+
+
+@dataclass(frozen=True)
+class _Gains:
+    """A velocity response's constants at one ``dt``: each loop's gains as (n|1, 3)
+    columns (north, east: the horizontal loop; down: the vertical), the acceleration
+    lag's factor, and each dead time as whole steps and a fraction."""
+
+    response: VelocityResponse
+    dt: float
+    need: int  # setpoints to keep: the longest dead time's steps and two
+    kp: np.ndarray
+    ki: np.ndarray
+    ki_on: np.ndarray  # ki > 0: the loops with an integral
+    ki_safe: np.ndarray  # ki where on, else 1 (a divisor)
+    drag: np.ndarray
+    amax: np.ndarray
+    alpha: np.ndarray
+    lag_h: tuple[np.ndarray, np.ndarray]
+    lag_z: tuple[np.ndarray, np.ndarray]
+    cols: np.ndarray
+
+    @staticmethod
+    def of(r: VelocityResponse, dt: float, n: int) -> _Gains:
+        h, z = r.horizontal, r.vertical
 
         def col(x: float, y: float) -> np.ndarray:  # per-vehicle or scalar, as (n|1, 3)
             x, y = np.broadcast_arrays(np.asarray(x, float), np.asarray(y, float))
             return np.stack([x, x, y], axis=-1).reshape(-1, 3)
 
-        kp, ki, drag = col(h.kp, z.kp), col(h.ki, z.ki), col(h.drag, z.drag)
-        tau, amax = col(h.tau, z.tau), col(h.max_accel, z.max_accel)
-        e = ref - self.v
-        self.i += e * dt
-        integral = np.clip(ki * self.i, -amax, amax)
-        self.i = np.where(ki > 0, integral / np.where(ki > 0, ki, 1.0), 0.0)
-        a_cmd = kp * e + integral
-        hn = np.linalg.norm(a_cmd[:, :2], axis=1)
-        a_cmd[:, :2] *= np.minimum(1.0, amax[:, 0] / np.maximum(hn, 1e-9))[:, None]
-        a_cmd[:, 2] = np.clip(a_cmd[:, 2], -amax[:, 2], amax[:, 2])
-        alpha = np.where(tau > 0, 1.0 - np.exp(-dt / np.where(tau > 0, tau, 1.0)), 1.0)
-        self.a += (a_cmd - self.a) * alpha
-        self.v = self.v + (self.a - drag * self.v) * dt
-        return self.v
+        def lag(dead: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            m = np.broadcast_to(np.asarray(dead, float) / dt, (n,))
+            k0 = np.floor(m).astype(int)
+            return k0, (m - k0)[:, None]
+
+        tau, ki = col(h.tau, z.tau), col(h.ki, z.ki)
+        longest = float(np.max(np.maximum(h.dead_time, z.dead_time)))
+        return _Gains(
+            response=r,
+            dt=dt,
+            need=int(math.ceil(longest / dt)) + 2,
+            kp=col(h.kp, z.kp),
+            ki=ki,
+            ki_on=ki > 0,
+            ki_safe=np.where(ki > 0, ki, 1.0),
+            drag=col(h.drag, z.drag),
+            amax=col(h.max_accel, z.max_accel),
+            alpha=np.where(tau > 0, 1.0 - np.exp(-dt / np.where(tau > 0, tau, 1.0)), 1.0),
+            lag_h=lag(h.dead_time),
+            lag_z=lag(z.dead_time),
+            cols=np.arange(n),
+        )
 
 
 @dataclass
