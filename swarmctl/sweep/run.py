@@ -85,7 +85,7 @@ def plan(
 
 
 @dataclass
-class Outcome:
+class Execution:
     """What a call of :func:`execute` did."""
 
     stored: dict[str, dict]
@@ -151,14 +151,14 @@ def execute(
     cpus: int | None = None,
     on_done: Callable[[Cell, dict | None], None] | None = None,
     num_cpus: float = 1,
-) -> Outcome:
+) -> Execution:
     """Run ``work``'s tasks on Ray, storing each result as it arrives.
 
     ``on_done(cell, data)`` is called per finished task (``data`` None for a failure);
     ``num_cpus`` is what Ray reserves for each task (how many run at once per node)."""
     stored = dict(work.stored)
     if not work.tasks:  # nothing to do: Ray is not even started
-        return Outcome(stored, 0, work.skipped)
+        return Execution(stored, 0, work.skipped)
     ray, started = connect(address, cpus)
     failed: dict[str, str] = {}
     try:
@@ -182,13 +182,13 @@ def execute(
     finally:
         if started:
             ray.shutdown()
-    return Outcome(stored, len(work.tasks), work.skipped, failed)
+    return Execution(stored, len(work.tasks), work.skipped, failed)
 
 
-def execute_serial(work: Plan, out: Path) -> Outcome:
+def execute_serial(work: Plan, out: Path) -> Execution:
     """The same cells one after the other in this process (benchmarks, no Ray)."""
     stored = dict(work.stored)
     for cell, task in work.tasks:
         result = run_cell(task)
         stored[cell.id] = write_cell(out, cell, work.stamps[cell.id], result, stored.get(cell.id))
-    return Outcome(stored, len(work.tasks), work.skipped)
+    return Execution(stored, len(work.tasks), work.skipped)
