@@ -213,12 +213,16 @@ def fly(
     lookahead=True,
     seconds=60.0,
     smooth: tuple[float, float] | None = None,
+    observer=True,
 ):
-    """Two agents riding a moving formation; returns times and worst slot errors."""
+    """Two agents riding a moving formation; returns times and worst slot errors.
+    ``observer=False``: without the disturbance observer (eqs. D1-D4)."""
     formation = rectangle(1, 2, 8.0)
     gains = derive_gains(model, 8.0, 4.0)
     if k_i is not None:
         gains = type(gains)(**{**gains.__dict__, "k_i": k_i})
+    if not observer:
+        gains = type(gains)(**{**gains.__dict__, "disturbance_time": math.inf})
     if not lookahead:
         gains = type(gains)(**{**gains.__dict__, "lookahead": 0.0, "lead": 0.0})
     ctrl = make_controller("mapf-assigned", formation, ControlConfig(s_max=4.0, tracking=gains))
@@ -249,12 +253,22 @@ def test_integral_removes_the_steady_error_of_a_loop_that_under_delivers():
     plant = VelocityLoop(delay=0.1, lag=0.3, ratio=0.8)
     model = VelocityLoop(delay=0.1, lag=0.3, ratio=1.0)
     t, with_i = fly(STRAIGHT, plant, model, smooth=(1.0, 1.0))
-    _, p_only = fly(STRAIGHT, plant, model, k_i=0.0, smooth=(1.0, 1.0))
+    _, p_only = fly(STRAIGHT, plant, model, k_i=0.0, smooth=(1.0, 1.0), observer=False)
     late = t > 40
     k_p = derive_gains(model, 8.0, 4.0).k_p
     # Proportional only: e = (1 − ρ) V / (ρ k_p), as a type-1 loop leaves it.
     assert p_only[late].mean() == pytest.approx(0.2 * 1.5 / (0.8 * k_p), rel=0.05)
     assert with_i[late].max() < 0.01
+
+
+def test_disturbance_observer_alone_removes_the_steady_error_of_a_loop_that_under_delivers():
+    # As above, without the integral: the observer (D1-D4) sees the plant fly 80 % of
+    # what its model says and sends the rest, so the type-1 error of the proportional
+    # law (0.19 m here) goes.
+    plant = VelocityLoop(delay=0.1, lag=0.3, ratio=0.8)
+    model = VelocityLoop(delay=0.1, lag=0.3, ratio=1.0)
+    t, observed = fly(STRAIGHT, plant, model, k_i=0.0, smooth=(1.0, 1.0))
+    assert observed[t > 40].max() < 0.01
 
 
 def test_prediction_and_feed_forward_cut_the_corner_error_of_a_lagging_loop():

@@ -26,6 +26,7 @@ from scipy.spatial import cKDTree
 
 from swarmctl.control.assignment import assignment_cost, optimal_assignment, squared_costs
 from swarmctl.control.command import velocity_command
+from swarmctl.control.disturbance import CommandHistory, model_response, observe
 from swarmctl.control.forces import (
     force_agent_repulsion,
     force_assigned_slot,
@@ -251,6 +252,11 @@ class MapfAssigned(FormationController):
         self.last_command = np.zeros(batch_shape + (n, d))
         self.saturated = np.zeros(batch_shape + (n,), dtype=bool)
         self.windup = np.zeros(batch_shape + (n, d))
+        # Disturbance observer (eqs. D1-D4): the loop model's response, the estimate.
+        self.model = np.zeros(batch_shape + (n, d))
+        self.disturbance = np.zeros(batch_shape + (n, d))
+        g = self.config.tracking
+        self.history = CommandHistory(2.0 + (0.0 if g is None else g.lookahead))
         self.t_prev: float | None = None
 
     def keep(self, mask: np.ndarray) -> None:
@@ -261,6 +267,9 @@ class MapfAssigned(FormationController):
         self.last_command = self.last_command[mask]
         self.saturated = self.saturated[mask]
         self.windup = self.windup[mask]
+        self.model = self.model[mask]
+        self.disturbance = self.disturbance[mask]
+        self.history.keep(mask)
 
     def _repulsion(self, x: Array) -> Array:
         pairs = self._pairs(x, self.repulsion_range)
@@ -354,12 +363,13 @@ class MapfAssigned(FormationController):
             axis=-2,
         )
         if cfg.tracking is not None:
-            v2 = self._track(x, targets, leader_velocity, leader_acceleration, vel, age, dt)
+            v2 = self._track(x, targets, leader_velocity, leader_acceleration, vel, age, dt, t)
             v2 = self._tracked(v2, repulsion)
-            if f1 is None:
-                return v2
-            v1 = velocity_command(f1, leader_velocity, cfg.s_max)
-            return np.where((self.phase == 2)[..., None, None], v2, v1)
+            if f1 is not None:
+                v1 = velocity_command(f1, leader_velocity, cfg.s_max)
+                v2 = np.where((self.phase == 2)[..., None, None], v2, v1)
+            self.history.push(t, v2)
+            return v2
         attraction = synchronised_saturation(
             force_assigned_slot(x, targets, cfg.gains.k_a2), cfg.s_max
         )
@@ -390,6 +400,7 @@ class MapfAssigned(FormationController):
         vel: Array,
         age: Array | None,
         dt: float,
+        t: float = 0.0,
     ) -> Array:
         """The tracking part of eq. T7, ``sat_sync(k_p e) + k_i I + u_ff``, and eq. T6;
         ``vel``: the agents' velocities (:meth:`_velocity_estimate`, once per tick)."""
@@ -427,7 +438,22 @@ class MapfAssigned(FormationController):
         )
         u_ff = feed_forward(leader_velocity, acc, g.lead + hold, g.ratio)
         pull = synchronised_saturation(g.k_p * e, self.config.s_max)
-        return pull + g.k_i * self.integral + np.asarray(u_ff)[..., None, :]
+        track = pull + g.k_i * self.integral + np.asarray(u_ff)[..., None, :]
+        if math.isfinite(g.disturbance_time) and dt > 0:
+            track = track + self._compensation(vel, age, dt, t, w)
+        return track
+
+    def _compensation(self, vel: Array, age: Array | None, dt: float, t: float, w: Array) -> Array:
+        """Eqs. D1-D4: what the loop delivered beyond its model, removed at the command."""
+        g = self.config.tracking
+        a = np.broadcast_to(np.asarray(0.0 if age is None else age, float), w.shape)
+        sent = self.history.at(t - g.lookahead - a, self.last_command)
+        self.model = model_response(self.model, sent, dt, g.lead - g.lookahead, g.max_accel)
+        self.disturbance = observe(
+            self.disturbance, vel, self.model, g.ratio, dt, g.disturbance_time, g.integral_limit
+        )
+        on = ((self.phase == 2)[..., None] * w)[..., None]
+        return -on * self.disturbance / g.ratio
 
     def _tracked(self, track: Array, repulsion: Array) -> Array:
         """Eq. T7: the repulsion whole, the tracking scaled into what is left of S_max."""

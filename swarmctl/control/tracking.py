@@ -18,7 +18,8 @@ each agent ``i`` with assigned slot ``x^d_i = x^r* + Δ_i``:
     I_i ← clip(I_i + (n_i e_i + b_i − s_i I_i / T_t) Δt, |k_i I_i| ≤ I_max)            (T6)
           n_i: near the slot; b_i = (u_i − ũ_i) / (k_i T_t), back-calculation from the
           last command; s_i: outside the radius and not closing (the integral leaks)
-    u_i = sat_p(F^rep_i, sat_sync(k_p e_i) + k_i I_i + u_ff, S_max)                      (T7)
+    u_i = sat_p(F^rep_i, sat_sync(k_p e_i) + k_i I_i + u_ff + u_d,i, S_max)               (T7)
+          u_d,i: the disturbance observer's compensation (eqs. D1–D4, control/disturbance.py)
 
 ``a_i`` is the age of the position ``x_i``; ``v_i`` its measured velocity; ``w_i`` fades
 the extrapolation out far from the slot (:func:`prediction_weight`). ``sat_p``
@@ -41,6 +42,8 @@ from swarmctl.control.tasks import Array
 PHASE_MARGIN_DEG = 60.0
 #: The integral's corner frequency as a share of the crossover (a PI zero well below it).
 INTEGRAL_SHARE = 0.25
+#: The disturbance observer's time constant T_d as a share of the loop's response time.
+DISTURBANCE_SHARE = 1.0 / 3.0
 
 
 @dataclass(frozen=True)
@@ -70,6 +73,10 @@ class TrackingGains:
     #: m: beyond this distance from its slot an agent's own motion is not extrapolated
     #: (eq. T2, weight w of :func:`prediction_weight`); full within ``integral_radius``.
     prediction_radius: float = math.inf
+    #: s: T_d of the disturbance observer (eqs. D1–D4, control/disturbance.py); inf: off.
+    disturbance_time: float = math.inf
+    #: m/s²: the loop's acceleration limit (the model response of eq. D1 keeps to it).
+    max_accel: float = math.inf
 
 
 def derive_gains(
@@ -103,6 +110,8 @@ def derive_gains(
         integral_limit=0.25 * s_max,
         integral_radius=min(0.25 * spacing, tolerance),
         prediction_radius=0.5 * spacing,
+        disturbance_time=DISTURBANCE_SHARE * (loop.delay + loop.lag) if loop.lag > 0 else math.inf,
+        max_accel=loop.max_accel,
     )
 
 

@@ -16,7 +16,7 @@ a complementary filter (a two-state observer of position and bias driven by z_v)
     p̂ ← p̂ + l₁ r Δt,   β̂ ← clip(β̂ − l₂ r Δt, β_max),   v̂ = z_v − β̂                   (V5)
 
 Its error dynamics are ``s² + l₁ s + l₂``: ``l₁ = 2ζω``, ``l₂ = ω²`` with the bias
-tracked up to ``ω`` rad/s (default 1.5: above the 3 s correlation time of PX4's error,
+tracked up to ``ω`` rad/s (default 4: well above the 3 s correlation time of PX4's error,
 below the position noise). A bias constant over seconds is removed entirely; with
 agreeing signals (ArduCopter) v̂ = z_v up to the positions' noise.
 """
@@ -32,7 +32,7 @@ from swarmctl.control.tasks import Array
 
 @dataclass(frozen=True)
 class EstimatorGains:
-    omega: float = 1.5  # rad/s: the observer's natural frequency
+    omega: float = 4.0  # rad/s: the observer's natural frequency
     zeta: float = 0.8
     max_bias: float = 1.5  # m/s: β_max of eq. V5
 
