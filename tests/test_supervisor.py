@@ -54,6 +54,9 @@ class FakeController:
         self.ages: list[np.ndarray | None] = []
         self.retired: list[int] = []
 
+    def hold(self, t):  # the Controller protocol: a pause up to t is not integrated
+        self.t_prev = t
+
     def step(self, t, x, foreign=None, velocity=None, age=None):
         self.steps.append((t, x.copy(), None if foreign is None else foreign.copy()))
         self.velocities.append(None if velocity is None else np.array(velocity))

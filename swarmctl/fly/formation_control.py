@@ -99,6 +99,10 @@ class FormationControl:
         self._fly_slots(self.slots[np.sort(chosen)], self.ctrl.lam, phase2)
 
     # --- operator commands ---------------------------------------------------------------
+    def hold(self, t: float) -> None:
+        """The time up to ``t`` is not integrated (a pause: the next step's dt starts here)."""
+        self.t_prev = t
+
     def pause_for(self, duration: float) -> None:
         """After a pause: the route resumes where it was (its clock skips the pause)."""
         if self.released_at is not None:

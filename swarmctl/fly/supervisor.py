@@ -153,7 +153,6 @@ class Controller(Protocol):
     """What the supervisor needs of the formation controller (FormationControl)."""
 
     formed_at: float | None
-    t_prev: float | None
 
     def step(
         self,
@@ -161,9 +160,37 @@ class Controller(Protocol):
         x: np.ndarray,
         foreign: np.ndarray | None = None,
         velocity: np.ndarray | None = None,
+        age: np.ndarray | None = None,
     ) -> Any: ...
 
+    def hold(self, t: float) -> None:
+        """Time up to ``t`` is not the controller's to integrate (a pause)."""
+
     def retire(self, index: int, x: np.ndarray) -> None: ...
+
+
+@dataclass
+class _Tick:
+    """The values one tick's guards share (:meth:`Supervisor._control`): the snapshot,
+    the commanded vehicles, positions and velocities in the controller's frame, and what
+    the command guard asks for (``v_ne``, ``v_up``, the controller's ``step``)."""
+
+    s: Snapshot
+    idx: np.ndarray
+    commanded: np.ndarray  # (n,) bool
+    ne: np.ndarray
+    up: np.ndarray
+    x: np.ndarray
+    vel: np.ndarray
+    v_ne: np.ndarray | None = None
+    v_up: np.ndarray | None = None
+    step: Any = None
+
+    @classmethod
+    def of(cls, s: Snapshot, idx: np.ndarray, x: np.ndarray, vel: np.ndarray) -> _Tick:
+        commanded = np.zeros(s.n, dtype=bool)
+        commanded[idx] = True
+        return cls(s, idx, commanded, s.ned[:, :2], -s.ned[:, 2], x, vel)
 
 
 @dataclass
@@ -290,13 +317,27 @@ class Supervisor:
         return d
 
     def _control(self, s: Snapshot, d: Decision) -> None:
-        p, fs = self.policy, self.policy.failsafe
-        idx = np.array(self.commanded)
-        commanded = np.zeros(s.n, dtype=bool)
-        commanded[idx] = True
-        ne, up = s.ned[:, :2], -s.ned[:, 2]
+        """The control path as a chain of guards: each may end the tick (it returns the
+        decision), or passes on (None) what it added to ``d`` and the tick's values."""
+        c = _Tick.of(s, np.array(self.commanded), *self._frame(s))
+        guards = (
+            self._stale_gate,
+            self._landing_request,
+            self._pause,
+            self._command,
+            self._climb_limit,
+            self._geofence,
+            self._separation,
+            self._finish,
+        )
+        for guard in guards:
+            if guard(c, d) is not None:
+                return
 
-        stale = (s.position_age[idx] > fs.stale_after) | ~s.has_fix[idx]
+    def _stale_gate(self, c: _Tick, d: Decision) -> Decision | None:
+        """Any commanded vehicle's position stale (or no fix): everyone stops and waits."""
+        p, s, idx = self.policy, c.s, c.idx
+        stale = (s.position_age[idx] > p.failsafe.stale_after) | ~s.has_fix[idx]
         if stale.any():
             if self._stale_since is None:
                 self._stale_since = s.t
@@ -304,101 +345,130 @@ class Supervisor:
                 d.notice("stale", f"stale position from {old}: holding", "warning", sysids=old)
             d.stop(idx)
             d.phase = d.log_phase = Phase.STALE_HOLD
-            return
+            return d
         if self._stale_since is not None:
             d.notice("fresh", "positions fresh again: control resumes")
             self._stale_since = None
+        return None
 
-        x, vel = self._frame(s)
-        step = None
+    def _landing_request(self, c: _Tick, d: Decision) -> Decision | None:
+        """An operator's land of a 3D formation: it flies its landing layout first."""
         if self.land_requested and self.layout is None:
             self.land_requested = False
             self.paused_at = None
-            self._start_layout(s, idx, x[idx], d, Outcome.LAND_ALL)
-        if self.layout is not None:  # a 3D formation on its way to the landing layout
-            v_ne, v_up = self.layout.command(s.t, x[idx], p.max_climb)
+            self._start_layout(c.s, c.idx, c.x[c.idx], d, Outcome.LAND_ALL)
+        return None
+
+    def _pause(self, c: _Tick, d: Decision) -> Decision | None:
+        """Paused (and not flying the landing layout): each vehicle holds where it would
+        stop; the controller does not integrate the pause."""
+        if self.paused_at is None or self.layout is not None:
+            return None
+        p, idx = self.policy, c.idx
+        held = self._pause_points(idx, c.x[idx], c.vel[idx])
+        pull = hold_at(held, c.x[idx], PAUSE_GAIN, PAUSE_SPEED)
+        if p.dim == 3:  # a pause holds a 3D formation where it is, within the climb limit
+            v_up = np.clip(pull[:, 2], -p.max_climb, p.max_climb)
         else:
-            if p.dim == 3:
-                v_up = np.zeros(len(idx))  # a pause holds a 3D formation where it is
-            else:
-                v_up = altitude_hold(p.altitudes[idx], up[idx], p.altitude_gain, p.max_climb)
-            if self.paused_at is not None:
-                held = self._pause_points(idx, x[idx], vel[idx])
-                pull = hold_at(held, x[idx], PAUSE_GAIN, PAUSE_SPEED)
-                if p.dim == 3:
-                    pull[:, 2] = np.clip(pull[:, 2], -p.max_climb, p.max_climb)
-                    v_up = pull[:, 2]
-                d.targets = idx
-                d.velocity = np.column_stack([pull[:, :2], -v_up])
-                self.control.t_prev = s.t  # the controller does not integrate the pause
-                d.phase = d.log_phase = Phase.PAUSED
-                return
-            visible = self._visible(s, commanded)
-            foreign = np.flatnonzero(visible)
-            step = self.control.step(
-                s.t,
-                x[idx],
-                x[foreign] if len(foreign) else None,
-                velocity=vel[idx],
-                age=s.position_age[idx],
-            )
-            d.step = step
-            v = np.asarray(step.v, dtype=float)
-            if p.dim == 3:  # the vertical from the formation, within the climb limit
-                v = climb_limited(v, p.max_climb)
-                v_ne, v_up = v[:, :2], v[:, 2]
-            else:
-                v_ne = v
-
-        if p.geofence is not None:
-            goal = None
-            if self.layout is not None:  # flying to its launch spot: it brakes there
-                row = {int(k): j for j, k in enumerate(self.layout.vehicles)}
-                if all(int(k) in row for k in idx):
-                    goal = self.layout.goal[[row[int(k)] for k in idx], :2]
-            breach = p.geofence.predicted(ne[idx], up[idx], v_ne, v_up, goal)
-            bad = [(p.sysids[k], w) for k, w in zip(idx, breach, strict=True) if w]
-            if bad:
-                text = "; ".join(
-                    f"vehicle {sid} would be {', '.join(map(str, w))}" for sid, w in bad
-                )
-                d.notice(
-                    "geofence",
-                    f"predicted geofence breach: {text}",
-                    "error",
-                    sysids=[sid for sid, _ in bad],
-                )
-                d.log_phase = Phase.FAILSAFE_HOLD
-                d.outcome = Outcome.FAILSAFE_HOLD
-                return
-        if fs.min_separation > 0:
-            seen = np.flatnonzero(commanded | self._visible(s, commanded))
-            if len(seen) > 1:
-                pts = np.column_stack([ne[seen], up[seen]])
-                d.separation, a, b = closest_pair(pts)
-                if d.separation < fs.min_separation:
-                    pair = [p.sysids[seen[a]], p.sysids[seen[b]]]
-                    d.notice(
-                        "separation",
-                        f"vehicles {pair[0]} and {pair[1]} are {d.separation:.2f} m "
-                        f"apart (< {fs.min_separation:g} m)",
-                        "error",
-                        sysids=pair,
-                    )
-                    d.log_phase = Phase.FAILSAFE_HOLD
-                    d.outcome = Outcome.FAILSAFE_HOLD
-                    return
-
+            v_up = altitude_hold(p.altitudes[idx], c.up[idx], p.altitude_gain, p.max_climb)
         d.targets = idx
-        d.velocity = np.column_stack([v_ne, -v_up])
-        if step is None:
-            self._layout_progress(s, x[idx], d)
-            return
-        d.phase = d.log_phase = Phase(step.phase)
-        if step.reached and self.control.formed_at == s.t:
+        d.velocity = np.column_stack([pull[:, :2], -v_up])
+        self.control.hold(c.s.t)
+        d.phase = d.log_phase = Phase.PAUSED
+        return d
+
+    def _command(self, c: _Tick, d: Decision) -> Decision | None:
+        """The velocities asked for: the landing layout's, or the controller's step (a 2D
+        formation holds its altitude layers)."""
+        p, s, idx = self.policy, c.s, c.idx
+        if self.layout is not None:  # a 3D formation on its way to the landing layout
+            c.v_ne, c.v_up = self.layout.command(s.t, c.x[idx], p.max_climb)
+            return None
+        foreign = np.flatnonzero(self._visible(s, c.commanded))
+        c.step = d.step = self.control.step(
+            s.t,
+            c.x[idx],
+            c.x[foreign] if len(foreign) else None,
+            velocity=c.vel[idx],
+            age=s.position_age[idx],
+        )
+        v = np.asarray(c.step.v, dtype=float)
+        if p.dim == 3:  # the vertical from the formation (limited by _climb_limit)
+            c.v_ne, c.v_up = v[:, :2], v[:, 2]
+        else:
+            c.v_ne = v
+            c.v_up = altitude_hold(p.altitudes[idx], c.up[idx], p.altitude_gain, p.max_climb)
+        return None
+
+    def _climb_limit(self, c: _Tick, d: Decision) -> Decision | None:
+        """A 3D formation's step within the climb limit, scaled as one (:func:`climb_limited`)."""
+        if self.policy.dim == 3 and c.step is not None:
+            v = climb_limited(np.column_stack([c.v_ne, c.v_up]), self.policy.max_climb)
+            c.v_ne, c.v_up = v[:, :2], v[:, 2]
+        return None
+
+    def _geofence(self, c: _Tick, d: Decision) -> Decision | None:
+        """A predicted geofence breach of the velocities asked for: failsafe hold."""
+        p, idx = self.policy, c.idx
+        if p.geofence is None:
+            return None
+        goal = None
+        if self.layout is not None:  # flying to its launch spot: it brakes there
+            row = {int(k): j for j, k in enumerate(self.layout.vehicles)}
+            if all(int(k) in row for k in idx):
+                goal = self.layout.goal[[row[int(k)] for k in idx], :2]
+        breach = p.geofence.predicted(c.ne[idx], c.up[idx], c.v_ne, c.v_up, goal)
+        bad = [(p.sysids[k], w) for k, w in zip(idx, breach, strict=True) if w]
+        if not bad:
+            return None
+        text = "; ".join(f"vehicle {sid} would be {', '.join(map(str, w))}" for sid, w in bad)
+        d.notice(
+            "geofence",
+            f"predicted geofence breach: {text}",
+            "error",
+            sysids=[sid for sid, _ in bad],
+        )
+        d.log_phase = Phase.FAILSAFE_HOLD
+        d.outcome = Outcome.FAILSAFE_HOLD
+        return d
+
+    def _separation(self, c: _Tick, d: Decision) -> Decision | None:
+        """Two vehicles (commanded, or seen flying) closer than the minimum: failsafe hold."""
+        p, fs = self.policy, self.policy.failsafe
+        if fs.min_separation <= 0:
+            return None
+        seen = np.flatnonzero(c.commanded | self._visible(c.s, c.commanded))
+        if len(seen) <= 1:
+            return None
+        d.separation, a, b = closest_pair(np.column_stack([c.ne[seen], c.up[seen]]))
+        if d.separation >= fs.min_separation:
+            return None
+        pair = [p.sysids[seen[a]], p.sysids[seen[b]]]
+        d.notice(
+            "separation",
+            f"vehicles {pair[0]} and {pair[1]} are {d.separation:.2f} m "
+            f"apart (< {fs.min_separation:g} m)",
+            "error",
+            sysids=pair,
+        )
+        d.log_phase = Phase.FAILSAFE_HOLD
+        d.outcome = Outcome.FAILSAFE_HOLD
+        return d
+
+    def _finish(self, c: _Tick, d: Decision) -> Decision | None:
+        """Send the velocities; then the landing layout's progress, or the step's phase,
+        the formed notice and the orderly ends (done, max-time)."""
+        p, s, idx = self.policy, c.s, c.idx
+        d.targets = idx
+        d.velocity = np.column_stack([c.v_ne, -c.v_up])
+        if c.step is None:
+            self._layout_progress(s, c.x[idx], d)
+            return d
+        d.phase = d.log_phase = Phase(c.step.phase)
+        if c.step.reached and self.control.formed_at == s.t:
             d.notice("formed", f"formation reached at t = {s.t:.1f} s", formed_at=s.t)
         ending = None
-        if step.done:
+        if c.step.done:
             ending = Outcome.DONE
         elif s.t > p.max_time:
             d.notice("max-time", f"formation control ran {p.max_time:g} s: ending", "warning")
@@ -406,9 +476,10 @@ class Supervisor:
         if ending is not None and p.dim == 3 and p.launch is not None:
             # A 3D formation may stack vehicles in columns: land from the layout, where
             # none shares a column, whichever orderly end this is.
-            self._start_layout(s, idx, x[idx], d, ending)
+            self._start_layout(s, idx, c.x[idx], d, ending)
         else:
             d.outcome = ending
+        return d
 
     def _frame(self, s: Snapshot) -> tuple[np.ndarray, np.ndarray]:
         """Every vehicle's position and measured velocity in the controller's frame:
