@@ -213,11 +213,3 @@ class Px4Boot(Boot):
 
     def refusals(self, t: float, mode: Mode) -> list[str]:
         return [] if t >= PX4_READY else ["Preflight Fail: ekf2 not ready"]
-
-
-def make_boot(kind: str, autopilot: str, ready_after: float, home_alt: float) -> Boot:
-    if kind == "fast":
-        return Boot(ready_after)
-    if kind != "realistic":
-        raise ValueError(f"boot must be one of {BOOTS}, not {kind!r}")
-    return ArduCopterBoot(home_alt) if autopilot == "ardupilot" else Px4Boot()

@@ -13,6 +13,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from swarmctl_sitl.autopilots import AUTOPILOTS
 from swarmctl_sitl.config import PX4_STREAMS, SitlConfig
 from swarmctl_sitl.faults import apply_schedule
 from swarmctl_sitl.fleet import Dynamics
@@ -37,8 +38,21 @@ def _float_list(text: str) -> list[float]:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Every option of the stand-in, one function per group (in --help order)."""
+    _fleet_arguments(p)
+    _time_arguments(p)
+    _port_arguments(p)
+    _boot_arguments(p)
+    _dynamics_arguments(p)
+    _link_fault_arguments(p)
+    _vehicle_arguments(p)
+    _network_arguments(p)
+
+
+def _fleet_arguments(p: argparse.ArgumentParser) -> None:
+    """The fleet: how many, which firmware, where and with which system ids."""
     p.add_argument("--count", "-n", type=int, default=4, help="number of vehicles")
-    p.add_argument("--autopilot", choices=["px4", "ardupilot"], default="px4")
+    p.add_argument("--autopilot", choices=list(AUTOPILOTS), default="px4")
     p.add_argument(
         "--home",
         type=lambda s: _floats(s, 3),
@@ -48,6 +62,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--spacing", type=float, default=3.0, help="metres between homes on the grid")
     p.add_argument("--home-noise", type=float, default=0.0, help="std. dev. of home offsets (m)")
+
+
+def _time_arguments(p: argparse.ArgumentParser) -> None:
+    """Time: the speedup, the host-stall lockstep and the physics and stream rates."""
     p.add_argument("--sysid-base", type=int, default=1, help="system id of the first vehicle")
     p.add_argument("--speedup", type=float, default=1.0, help="simulated seconds per wall second")
     p.add_argument(
@@ -64,6 +82,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="PX4 position and attitude rate (Hz; default 10 with the minimal streams, as"
         " recorded with --px4-streams recorded)",
     )
+
+
+def _port_arguments(p: argparse.ArgumentParser) -> None:
+    """The ports: per-vehicle (the firmware's SITL conventions) or shared, and TCP."""
     p.add_argument(
         "--layout",
         choices=["default", "shared"],
@@ -87,6 +109,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="PORT",
         help="also serve every vehicle on this TCP server port (as ArduPilot SITL's 5760)",
     )
+
+
+def _boot_arguments(p: argparse.ArgumentParser) -> None:
+    """The boot timeline and MAVLink 2 signing."""
     p.add_argument(
         "--boot",
         choices=["realistic", "fast"],
@@ -99,6 +125,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="fast boot: simulated seconds until armable (default 2; GPS fix at half)",
     )
     p.add_argument("--signing-key", help="MAVLink 2 signing key: 64 hex digits (32 bytes)")
+
+
+def _dynamics_arguments(p: argparse.ArgumentParser) -> None:
+    """The velocity response: calibrated to the firmware, or the paper's plant."""
     p.add_argument(
         "--F", type=lambda s: _floats(s, 2), default=(2.0, 4.0), help="plant drift F (N,E)"
     )
@@ -121,6 +151,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="plant dynamics: first-order multicopter velocity response",
     )
+
+
+def _link_fault_arguments(p: argparse.ArgumentParser) -> None:
+    """Faults of every link: loss, fades, latency; coalesced datagrams."""
     p.add_argument("--loss", type=float, default=0.0, help="packet loss on every link (%%)")
     p.add_argument(
         "--burst",
@@ -133,6 +167,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--coalesce", action="store_true", help="pack each turn's frames into one datagram"
     )
+
+
+def _vehicle_arguments(p: argparse.ArgumentParser) -> None:
+    """Faults and differences of the vehicles: arming, schedules, power-on, ground, climb, PX4 quirks."""
     p.add_argument(
         "--arm-refused-for",
         type=float,
@@ -179,6 +217,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         " a vehicle) or minimal (default: recorded with the realistic boot, minimal with"
         " the fast one)",
     )
+
+
+def _network_arguments(p: argparse.ArgumentParser) -> None:
+    """Several MAVLink networks, in one process or one each."""
     p.add_argument(
         "--networks",
         type=int,
@@ -276,16 +318,7 @@ async def serve(
         configs = list(enumerate(network_configs(cfg, networks, stride)))
     else:
         configs = [(index, network_configs(cfg, networks, stride)[index])]
-    schedule = _read_schedule(faults_file) if faults_file else None
-    sitls = [Sitl(c) for _j, c in configs]
-    for sitl in sitls:
-        for v in sitl.vehicles:
-            v.faults.arm_refused_for = arm_refused_for
-        if schedule:
-            try:  # before anything starts: an unknown vehicle is an error, not a traceback
-                apply_schedule(sitl.vehicles, schedule)
-            except ValueError as exc:
-                raise SystemExit(f"--faults {faults_file}: {exc}") from None
+    sitls = _make_sitls([c for _j, c in configs], faults_file, arm_refused_for)
     try:
         for sitl in sitls:
             await sitl.start()
@@ -294,20 +327,7 @@ async def serve(
                 v.faults.burst = burst
                 v.faults.latency = latency / 1000
                 v.faults.jitter = jitter / 1000
-        head = f"{cfg.count} {cfg.autopilot} vehicles, speedup {cfg.speedup}"
-        if networks == 1 and index is None:
-            _say(f"SITL: {head}")
-            _print_vehicles(sitls[0])
-        else:
-            if index is None:
-                _say(f"SITL: {networks} networks of {head}")
-            else:
-                _say(f"SITL: network {index} of {networks}: {head}")
-            few = len(sitls) * cfg.count <= PER_VEHICLE_LINES
-            for (j, _c), sitl in zip(configs, sitls, strict=True):
-                _say(f"  network {j}: {_network_summary(sitl)}")
-                if few:
-                    _print_vehicles(sitl, indent="    ")
+        _announce(cfg, configs, sitls, networks, index)
         await stop.wait()
         for sitl in sitls:
             if (stalls := sitl.host_stall_summary()) is not None:
@@ -316,6 +336,48 @@ async def serve(
     finally:
         for sitl in sitls:
             await sitl.stop()
+
+
+def _make_sitls(
+    configs: list[SitlConfig], faults_file: str | None, arm_refused_for: float
+) -> list[Sitl]:
+    """One stand-in per configuration, with the fault schedule of ``faults_file``
+    applied before anything starts (an unknown vehicle is an error, not a traceback)."""
+    schedule = _read_schedule(faults_file) if faults_file else None
+    sitls = [Sitl(c) for c in configs]
+    for sitl in sitls:
+        for v in sitl.vehicles:
+            v.faults.arm_refused_for = arm_refused_for
+        if schedule:
+            try:
+                apply_schedule(sitl.vehicles, schedule)
+            except ValueError as exc:
+                raise SystemExit(f"--faults {faults_file}: {exc}") from None
+    return sitls
+
+
+def _announce(
+    cfg: SitlConfig,
+    configs: list[tuple[int, SitlConfig]],
+    sitls: list[Sitl],
+    networks: int,
+    index: int | None,
+) -> None:
+    """The stand-in's first lines: what runs and where each vehicle listens."""
+    head = f"{cfg.count} {cfg.autopilot} vehicles, speedup {cfg.speedup}"
+    if networks == 1 and index is None:
+        _say(f"SITL: {head}")
+        _print_vehicles(sitls[0])
+        return
+    if index is None:
+        _say(f"SITL: {networks} networks of {head}")
+    else:
+        _say(f"SITL: network {index} of {networks}: {head}")
+    few = len(sitls) * cfg.count <= PER_VEHICLE_LINES
+    for (j, _c), sitl in zip(configs, sitls, strict=True):
+        _say(f"  network {j}: {_network_summary(sitl)}")
+        if few:
+            _print_vehicles(sitl, indent="    ")
 
 
 #: Several networks: per-vehicle port lines only up to this many vehicles in all.

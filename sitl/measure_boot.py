@@ -24,12 +24,9 @@ INTERVALS = [(33, 50_000), (32, 50_000), (1, 1_000_000), (245, 1_000_000)]
 INTERVALS += [(242, 2_000_000), (24, 500_000), (30, 100_000), (193, 1_000_000)]
 
 
-async def measure(autopilot: str, speedup: float) -> dict[str, float | None]:
-    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    sock.bind(("127.0.0.1", 0))
-    sock.setblocking(False)
-    port = sock.getsockname()[1]
-    cfg = SitlConfig(
+def _config(autopilot: str, speedup: float, port: int) -> SitlConfig:
+    """One vehicle of ``autopilot`` that sends to ``port`` on either flavour's link."""
+    return SitlConfig(
         count=1,
         autopilot=autopilot,
         speedup=speedup,
@@ -38,6 +35,55 @@ async def measure(autopilot: str, speedup: float) -> dict[str, float | None]:
         gcs_port=0,
         ardupilot_port=port,
     )
+
+
+def _receive(sock: socket.socket, parser: M.MAVLink) -> list[tuple[M.MAVLink_message, tuple]]:
+    """Every message waiting on ``sock`` with the address it came from."""
+    batch = []
+    while True:
+        try:
+            batch.append(sock.recvfrom(65536))
+        except BlockingIOError:
+            break
+    return [(m, addr) for data, addr in batch for m in parser.parse_buffer(data) or []]
+
+
+def _note(seen: dict[str, float | None], m: M.MAVLink_message, now: float) -> None:
+    """Record the first time (s) each readiness sign shows in ``m``."""
+    kind = m.get_type()
+    if kind == "GPS_RAW_INT" and m.fix_type >= 3:
+        seen["GPS fix"] = seen["GPS fix"] or m.time_usec / 1e6
+    elif kind == "HOME_POSITION":
+        seen["home"] = seen["home"] or now
+    elif kind == "SYS_STATUS" and m.onboard_control_sensors_health & PREARM:
+        seen["pre-arm bit"] = seen["pre-arm bit"] or now
+    elif kind == "EKF_STATUS_REPORT" and m.flags & 16:
+        seen["EKF pos horiz abs"] = seen["EKF pos horiz abs"] or now
+    elif kind == "COMMAND_ACK" and m.command == 400:
+        if m.result == 0:
+            seen["armed"] = now
+        elif seen["first arm refused"] is None:
+            seen["first arm refused"] = now
+
+
+def _try_to_arm(sitl: Sitl, sock: socket.socket, mav: M.MAVLink, vehicle: tuple) -> None:
+    """As the recordings' ground station: switch to the external-control mode first
+    where the firmware arms in it (ArduCopter's GUIDED; PX4 refuses OFFBOARD on the
+    ground and arms in Hold), then arm."""
+    ap = sitl.autopilot
+    if ap.external_mode_arm_refusal is None and sitl.vehicles[0].mode != ap.external_mode:
+        custom = ap.custom_mode(ap.external_mode)
+        cmd = M.MAVLink_command_long_message(1, 1, 176, 0, 1, custom, 0, 0, 0, 0, 0)
+        sock.sendto(cmd.pack(mav), vehicle)
+    cmd = M.MAVLink_command_long_message(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)
+    sock.sendto(cmd.pack(mav), vehicle)
+
+
+async def measure(autopilot: str, speedup: float) -> dict[str, float | None]:
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    sock.setblocking(False)
+    cfg = _config(autopilot, speedup, sock.getsockname()[1])
     mav = M.MAVLink(None, 255, 190)
     parser = M.MAVLink(None)
     parser.robust_parsing = True
@@ -48,44 +94,21 @@ async def measure(autopilot: str, speedup: float) -> dict[str, float | None]:
         vehicle = None
         next_try = 0.0
         while sitl.sim_time < 60 and seen["armed"] is None:
-            batch = []
-            while True:
-                try:
-                    batch.append(sock.recvfrom(65536))
-                except BlockingIOError:
-                    break
-            if not batch:
+            msgs = _receive(sock, parser)
+            if not msgs:
                 await asyncio.sleep(0.001)
-            msgs = [(m, addr) for data, addr in batch for m in parser.parse_buffer(data) or []]
             for m, addr in msgs:
-                kind = m.get_type()
-                if vehicle is None and kind == "HEARTBEAT":
+                if vehicle is None and m.get_type() == "HEARTBEAT":
                     vehicle = addr
                     for msg_id, us in INTERVALS:
                         cmd = M.MAVLink_command_long_message(
                             1, 1, 511, 0, msg_id, us, 0, 0, 0, 0, 0
                         )
                         sock.sendto(cmd.pack(mav), vehicle)
-                if kind == "GPS_RAW_INT" and m.fix_type >= 3:
-                    seen["GPS fix"] = seen["GPS fix"] or m.time_usec / 1e6
-                elif kind == "HOME_POSITION":
-                    seen["home"] = seen["home"] or sitl.sim_time
-                elif kind == "SYS_STATUS" and m.onboard_control_sensors_health & PREARM:
-                    seen["pre-arm bit"] = seen["pre-arm bit"] or sitl.sim_time
-                elif kind == "EKF_STATUS_REPORT" and m.flags & 16:
-                    seen["EKF pos horiz abs"] = seen["EKF pos horiz abs"] or sitl.sim_time
-                elif kind == "COMMAND_ACK" and m.command == 400:
-                    if m.result == 0:
-                        seen["armed"] = sitl.sim_time
-                    elif seen["first arm refused"] is None:
-                        seen["first arm refused"] = sitl.sim_time
+                _note(seen, m, sitl.sim_time)
             if vehicle is not None and sitl.sim_time >= next_try:
                 next_try = sitl.sim_time + 2.0
-                if autopilot == "ardupilot" and sitl.vehicles[0].mode.name != "GUIDED":
-                    cmd = M.MAVLink_command_long_message(1, 1, 176, 0, 1, 4, 0, 0, 0, 0, 0)
-                    sock.sendto(cmd.pack(mav), vehicle)
-                cmd = M.MAVLink_command_long_message(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)
-                sock.sendto(cmd.pack(mav), vehicle)
+                _try_to_arm(sitl, sock, mav, vehicle)
     sock.close()
     return seen
 

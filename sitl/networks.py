@@ -36,11 +36,10 @@ from dataclasses import replace
 
 import pymap3d
 
+from swarmctl_sitl.autopilots import AUTOPILOTS
 from swarmctl_sitl.config import SitlConfig
 from swarmctl_sitl.server import Sitl
 
-#: Default port stride between networks of PX4's per-vehicle layout.
-PX4_STRIDE = 1000
 #: The ports of a configuration that move with the network (0 stays 0).
 PORT_FIELDS = (
     "api_port",
@@ -58,9 +57,7 @@ def default_stride(cfg: SitlConfig) -> int:
     """Ports between network j and j + 1 (see the module docstring)."""
     if cfg.layout == "shared":
         return 1
-    if cfg.autopilot == "ardupilot":
-        return cfg.ardupilot_step * cfg.count
-    return PX4_STRIDE
+    return AUTOPILOTS[cfg.autopilot]().network_stride(cfg)
 
 
 def network_config(cfg: SitlConfig, j: int, stride: int | None = None) -> SitlConfig:
@@ -87,16 +84,11 @@ def ports(cfg: SitlConfig) -> set[int]:
     out: set[int] = set()
     if cfg.layout == "shared":
         out |= {cfg.shared_port} | ({cfg.shared_bind} if cfg.shared_bind else set())
-    elif cfg.autopilot == "px4":
-        out |= {cfg.api_port + i for i in n}
-        if cfg.api_bind:
-            out |= {cfg.api_bind + i for i in n}
-        if cfg.gcs_port:
-            out.add(cfg.gcs_port)
-            if cfg.gcs_bind:
-                out |= {cfg.gcs_bind + i for i in n}
     else:
-        out |= {cfg.ardupilot_port + cfg.ardupilot_step * i for i in n}
+        ap = AUTOPILOTS[cfg.autopilot]()
+        for i in n:
+            for _name, bind, remote in ap.udp_links(cfg, i):
+                out |= {remote} | ({bind} if bind else set())
     if cfg.tcp_port:
         out.add(cfg.tcp_port)
     return out

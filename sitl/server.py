@@ -23,8 +23,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from swarmctl_sitl import rtk as rtk_rx
 from swarmctl_sitl import telemetry as tm
-from swarmctl_sitl.autopilots import ACCEPTED, AUTOPILOTS, DENIED, UNSUPPORTED, ArduCopter
-from swarmctl_sitl.boot import make_boot
+from swarmctl_sitl.autopilots import ACCEPTED, AUTOPILOTS, DENIED, UNSUPPORTED
 from swarmctl_sitl.config import SitlConfig
 from swarmctl_sitl.faults import apply_schedule, estimator_smoothing, gauss_markov
 from swarmctl_sitl.fleet import Fleet
@@ -73,24 +72,43 @@ class Sitl:
         self.homes = grid_homes(config, rng)
         defaults = self._default_intervals()
         self.realistic = config.boot == "realistic"
-        self.vehicles = [
-            Vehicle(
-                i,
-                config.sysid(i),
-                self.autopilot,
-                self.fleet,
-                self.homes[i],
-                make_boot(
-                    config.boot or "realistic",
-                    config.autopilot,
-                    config.ready_after or 2.0,
-                    float(self.homes[i, 2]),
-                ),
-                defaults,
-            )
-            for i in range(config.count)
-        ]
+        self.vehicles = [self._make_vehicle(i, defaults) for i in range(config.count)]
         self.by_sysid = {v.sysid: v for v in self.vehicles}
+        self._set_up_vehicles()
+        if len(self.by_sysid) != config.count:
+            raise ValueError("system ids must be unique")
+        if not all(1 <= s <= 255 for s in self.by_sysid):
+            raise ValueError("MAVLink system ids are 1..255 (at most 255 vehicles)")
+        self.links: list[Link] = []
+        #: The TCP server link when ``tcp_port`` is set (its ``bind`` is where it listens).
+        self.tcp: TcpLink | None = None
+        self.links_of: dict[int, list[Link]] = {v.sysid: [] for v in self.vehicles}
+        self._served_by: dict[int, tuple[Link, list[Vehicle], frozenset[int]]] = {}
+        self.geo = tm.Geodetic(self.homes)
+        self.sim_time = 0.0
+        self._schedule_streams()
+        self._tasks: list[asyncio.Task] = []
+        self._wall0 = 0.0
+        #: Wall seconds the simulated world waited for each host stall beyond
+        #: ``max_host_stall`` (``SitlConfig``), in order.
+        self.host_stalls: list[float] = []
+        self._next_logic = 0.0
+        self.steps = 0
+        self.telemetry_errors = 0
+        self.last_error: Exception | None = None
+
+    def _make_vehicle(self, i: int, defaults: dict[int, float]) -> Vehicle:
+        """Vehicle ``i`` at its home, with its flavour's boot and streams."""
+        cfg = self.cfg
+        boot = self.autopilot.make_boot(
+            cfg.boot or "realistic", cfg.ready_after or 2.0, float(self.homes[i, 2])
+        )
+        return Vehicle(i, cfg.sysid(i), self.autopilot, self.fleet, self.homes[i], boot, defaults)
+
+    def _set_up_vehicles(self) -> None:
+        """What the configuration sets per vehicle after they exist: power-on times, the
+        take-off race, climb rates, the fault schedule and the RTK receivers."""
+        config = self.cfg
         #: Each vehicle's power-on time (simulated s; ``SitlConfig.power_on``).
         self.power_on = np.array(config.power_on_times())
         for v, t_on in zip(self.vehicles, self.power_on.tolist(), strict=True):
@@ -105,34 +123,18 @@ class Sitl:
                 v.faults.advance(0.0)  # what is due at the start is in force from it
         #: Each vehicle's RTK receiver (``GPS_RTCM_DATA`` in; fix type 6 while fresh).
         self.rtk = [rtk_rx.RtcmReceiver() for _ in self.vehicles]
-        if len(self.by_sysid) != config.count:
-            raise ValueError("system ids must be unique")
-        if not all(1 <= s <= 255 for s in self.by_sysid):
-            raise ValueError("MAVLink system ids are 1..255 (at most 255 vehicles)")
-        self.links: list[Link] = []
-        #: The TCP server link when ``tcp_port`` is set (its ``bind`` is where it listens).
-        self.tcp: TcpLink | None = None
-        self.links_of: dict[int, list[Link]] = {v.sysid: [] for v in self.vehicles}
-        self._served_by: dict[int, tuple[Link, list[Vehicle], frozenset[int]]] = {}
-        self.geo = tm.Geodetic(self.homes)
-        self.sim_time = 0.0
-        self.next_due = np.zeros((config.count, len(tm.STREAMED)))
+
+    def _schedule_streams(self) -> None:
+        """Each vehicle's stream intervals and when each stream is next due."""
+        n = self.cfg.count
+        self.next_due = np.zeros((n, len(tm.STREAMED)))
         self.interval_table = np.array(
             [[v.intervals[m] for m in tm.STREAMED] for v in self.vehicles]
         )
         # Stagger the slow streams across vehicles so they do not all fall in one step.
-        share = np.arange(config.count)[:, None] / max(config.count, 1)
+        share = np.arange(n)[:, None] / max(n, 1)
         slow = np.isfinite(self.interval_table) & (self.interval_table >= 0.5)
         self.next_due[slow] = (share * np.where(slow, self.interval_table, 0.0))[slow]
-        self._tasks: list[asyncio.Task] = []
-        self._wall0 = 0.0
-        #: Wall seconds the simulated world waited for each host stall beyond
-        #: ``max_host_stall`` (``SitlConfig``), in order.
-        self.host_stalls: list[float] = []
-        self._next_logic = 0.0
-        self.steps = 0
-        self.telemetry_errors = 0
-        self.last_error: Exception | None = None
 
     def _default_intervals(self) -> dict[int, float]:
         """Streams a fresh link gets: PX4 streams by itself; ArduCopter waits to be asked.
@@ -145,8 +147,8 @@ class Sitl:
         off = math.inf
         intervals = {m: off for m in tm.STREAMED}
         intervals[M.MAVLINK_MSG_ID_HEARTBEAT] = 1.0
-        if isinstance(self.autopilot, ArduCopter):
-            return intervals
+        if not self.autopilot.streams_unasked:
+            return intervals  # ArduCopter waits to be asked
         position = (M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, M.MAVLINK_MSG_ID_LOCAL_POSITION_NED)
         if self.cfg.px4_streams == "recorded":
             intervals.update({m: 1.0 / hz for m, hz in tm.PX4_RECORDED_RATES.items()})
@@ -239,15 +241,8 @@ class Sitl:
             )
             return
         for i, v in enumerate(self.vehicles):
-            if cfg.autopilot == "px4":
-                api_bind = cfg.api_bind + i if cfg.api_bind else 0
-                gcs_bind = cfg.gcs_bind + i if cfg.gcs_bind else 0
-                await self._open(loop, f"api{i}", api_bind, (host, cfg.api_port + i), [v.sysid])
-                if cfg.gcs_port:
-                    await self._open(loop, f"gcs{i}", gcs_bind, (host, cfg.gcs_port), [v.sysid])
-            else:
-                port = cfg.ardupilot_port + cfg.ardupilot_step * i
-                await self._open(loop, f"serial0-{i}", 0, (host, port), [v.sysid])
+            for name, bind, port in self.autopilot.udp_links(cfg, i):
+                await self._open(loop, name, bind, (host, port), [v.sysid])
 
     # --- time ---------------------------------------------------------------------------
     def _wall_period(self, rate: float) -> float:
@@ -389,7 +384,7 @@ class Sitl:
         quiet = np.zeros(n, bool)
         fix = np.zeros(n, bool)
         local = np.zeros(n, bool)
-        need_position = self.realistic and not isinstance(self.autopilot, ArduCopter)
+        need_position = self.realistic and not self.autopilot.position_before_fix
         for i, v in enumerate(self.vehicles):
             fa, boot = v.faults, v.boot
             if v.power_on or fa.schedule or fa.gps_lost or fa.active or not boot.initialised(t):
@@ -493,7 +488,7 @@ class Sitl:
             # PX4 sends no position before its fix (realistic: its EKF's global
             # position, recorded from 2.5 s); ArduCopter sends zeros.
             px4_ok = v.has_position(t) if self.realistic else fix
-            if not isinstance(self.autopilot, ArduCopter) and not px4_ok:
+            if not self.autopilot.position_before_fix and not px4_ok:
                 return None
             return tm.global_position(i, f, lla, ms, fix, float(self.homes[i, 2]))
         if msg_id == M.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
@@ -513,7 +508,7 @@ class Sitl:
         if msg_id == M.MAVLINK_MSG_ID_BATTERY_STATUS:
             return tm.battery_status(float(f.battery[i]))
         if msg_id == M.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
-            return tm.autopilot_version(v.sysid, self.autopilot.name)
+            return tm.autopilot_version(v.sysid, self.autopilot.firmware_version)
         return None
 
     def _build_extra(
@@ -522,15 +517,14 @@ class Sitl:
         """PX4's further streams (placeholders from the state) and ArduPilot's EKF report."""
         i, f = v.index, self.fleet
         usec = int(t * 1e6)
-        px4 = not isinstance(self.autopilot, ArduCopter)
         if msg_id == tm.EKF_STATUS_REPORT:
-            if px4 or not v.boot.initialised(t):
+            if not self.autopilot.ekf_status_report or not v.boot.initialised(t):
                 return None
             flags = v.boot.ekf_flags(t)
             if flags is not None and v.faults.gps_lost:
                 flags &= ~(16 | 8 | 512 | 256)  # no horizontal position without GPS
             return None if flags is None else tm.ekf_status_report(flags)
-        if not px4:
+        if not self.autopilot.px4_streams:
             return None  # (ArduCopter sends these only in other dialect forms; not modelled)
         if msg_id == M.MAVLINK_MSG_ID_HIGHRES_IMU:
             return tm.highres_imu(i, f, usec, float(lla[i, 2]))
@@ -626,9 +620,7 @@ class Sitl:
         t = v.clock(self.sim_time)  # the vehicle's own time
         kind = m.get_type()
         if kind == "HEARTBEAT":
-            if self._is_gcs(v, m):
-                v.last_gcs_heartbeat = t
-                v.gcs_failsafe_fired = False
+            v.on_heartbeat(m, t)
         elif kind == "SET_POSITION_TARGET_LOCAL_NED":
             if v.faults.cuts_after_target:  # a cut timed from offboard control's start
                 v.faults.on_target(self.sim_time)
@@ -675,12 +667,6 @@ class Sitl:
                 ),
             )
 
-    def _is_gcs(self, v: Vehicle, m: mavlink.MAVLink_message) -> bool:
-        """ArduCopter counts only its SYSID_MYGCS as the GCS; PX4 any GCS-type heartbeat."""
-        if isinstance(self.autopilot, ArduCopter):
-            return m.get_srcSystem() == int(v.param("SYSID_MYGCS"))
-        return m.type == M.MAV_TYPE_GCS
-
     def _command(self, v: Vehicle, m: mavlink.MAVLink_message, t: float) -> None:
         v.counters["commands"] += 1
         cmd = m.command
@@ -690,15 +676,15 @@ class Sitl:
         )
         after: mavlink.MAVLink_message | None = None
         if cmd == M.MAV_CMD_COMPONENT_ARM_DISARM:
-            result = v._cmd_arm(p[0], p[1], t)
+            result = v.command_arm(p[0], p[1], t)
         elif cmd == M.MAV_CMD_DO_SET_MODE:
-            result = v._cmd_set_mode(p[0], p[1], p[2], t)
+            result = v.command_set_mode(p[0], p[1], p[2], t)
         elif cmd == M.MAV_CMD_NAV_TAKEOFF:
-            result = v._cmd_takeoff(p7, t)
+            result = v.command_takeoff(p7, t)
         elif cmd == M.MAV_CMD_NAV_LAND:
-            result = v._cmd_land(t)
+            result = v.command_land(t)
         elif cmd == M.MAV_CMD_NAV_RETURN_TO_LAUNCH:
-            result = v._cmd_rtl(t)
+            result = v.command_rtl(t)
         elif cmd in (M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAV_CMD_REQUEST_MESSAGE) and not (
             math.isfinite(p[0]) and (cmd == M.MAV_CMD_REQUEST_MESSAGE or math.isfinite(p[1]))
         ):
@@ -726,9 +712,9 @@ class Sitl:
     def _set_interval(self, v: Vehicle, msg_id: int, interval_us: float, t: float) -> int:
         if msg_id not in tm.COLUMN:
             return UNSUPPORTED
-        ardupilot = isinstance(self.autopilot, ArduCopter)
-        if (msg_id == tm.EKF_STATUS_REPORT and not ardupilot) or (
-            msg_id in tm.PX4_ONLY and ardupilot
+        ap = self.autopilot
+        if (msg_id == tm.EKF_STATUS_REPORT and not ap.ekf_status_report) or (
+            msg_id in tm.PX4_ONLY and not ap.px4_streams
         ):
             return UNSUPPORTED  # EKF_STATUS_REPORT is ArduPilot's; the placeholders PX4's
         if interval_us < 0:

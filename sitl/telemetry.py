@@ -268,7 +268,8 @@ def battery_status(battery: float) -> M.MAVLink_message:
     )
 
 
-def autopilot_version(sysid: int, autopilot_name: str) -> M.MAVLink_message:
+def autopilot_version(sysid: int, version: int) -> M.MAVLink_message:
+    """AUTOPILOT_VERSION of ``sysid`` running firmware ``version`` (flight_sw_version)."""
     caps = (
         M.MAV_PROTOCOL_CAPABILITY_MISSION_INT
         | M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
@@ -277,10 +278,6 @@ def autopilot_version(sysid: int, autopilot_name: str) -> M.MAVLink_message:
         | M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT
         | M.MAV_PROTOCOL_CAPABILITY_MAVLINK2
     )
-    if autopilot_name == "px4":
-        version = (1 << 24) | (15 << 16) | (0 << 8) | 0xFF  # 1.15.0 release
-    else:
-        version = (4 << 24) | (5 << 16) | (0 << 8) | 0xFF  # 4.5.0 release
     uid = 0x5157_0000 + sysid
     return M.MAVLink_autopilot_version_message(
         caps, version, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0x1234, 0x5678, uid, [0] * 18

@@ -21,10 +21,7 @@ from swarmctl_sitl.autopilots import (
     FAILED,
     FORCE_MAGIC,
     TEMPORARILY_REJECTED,
-    UNSUPPORTED,
-    ArduCopter,
     Autopilot,
-    Px4,
 )
 from swarmctl_sitl.boot import Boot
 from swarmctl_sitl.faults import Faults
@@ -39,10 +36,6 @@ Reply = Callable[[mavlink.MAVLink_message], None]
 #: AUTO_LOITER 0.6 m, vehicle 2 0.77 m below the altitude it was sent to, both still
 #: climbing the rest in AUTO_LOITER. Used with ``SitlConfig.px4_takeoff_race``.
 PX4_TAKEOFF_ALT_RADIUS = 0.8
-#: ArduCopter's refusal of an arm (``Faults.arm_refused_for``) as recorded
-#: (arducopter-boot-and-steps: "Arm: Need Position Estimate", severity 2, result 4 FAILED,
-#: the GUIDED arm refused while the STABILIZE pre-arm checks already passed).
-ARDUCOPTER_ARM_REFUSAL = "Arm: Need Position Estimate"
 
 # SET_POSITION_TARGET type_mask bits.
 IGNORE_POS = 0b111
@@ -103,7 +96,7 @@ class Vehicle:
         self.counters = {"commands": 0, "setpoints": 0}
         #: PX4: the last setpoint received outside OFFBOARD, flown when OFFBOARD starts.
         self.pending_target: tuple | None = None
-        self.fleet.yaw_to_course[index] = isinstance(autopilot, ArduCopter)
+        self.fleet.yaw_to_course[index] = autopilot.yaw_to_course
         #: Simulated second of the stand-in at which this vehicle is powered on: its own
         #: clock (``time_boot_ms``, the ``t`` every method here takes) is sim time minus it.
         self.power_on = 0.0
@@ -208,12 +201,13 @@ class Vehicle:
         f.takeoff_alt[i] = 0.0
         f.target_kind[i] = 0
         self.pending_mode = None
-        if isinstance(self.ap, Px4) and self.mode not in (Mode.MANUAL, Mode.POSCTL, Mode.ALTCTL):
-            f.mode[i] = int(Mode.HOLD)  # PX4 falls back to hold when disarmed
+        f.mode[i] = int(self.ap.mode_after_disarm(self.mode))  # PX4: hold
         self.statustext("Disarmed")
 
-    def _cmd_arm(self, p1: float, p2: float, t: float) -> int:
-        # PX4 answers any refusal with TEMPORARILY_REJECTED, ArduPilot with FAILED.
+    # --- commands (the server's COMMAND_LONG / COMMAND_INT; each returns the ACK's result)
+    def command_arm(self, p1: float, p2: float, t: float) -> int:
+        """COMPONENT_ARM_DISARM. PX4 answers any refusal with TEMPORARILY_REJECTED,
+        ArduPilot with FAILED (``Autopilot.refused``)."""
         if not math.isfinite(p1) or round(p1) not in (0, 1):
             return DENIED  # param 1 must say arm (1) or disarm (0)
         force = math.isfinite(p2) and round(p2) == FORCE_MAGIC
@@ -235,14 +229,14 @@ class Vehicle:
                 return refused
             if not force and self.mode in (Mode.LAND, Mode.RTL):
                 return refused
-            if not force and isinstance(self.ap, Px4) and self.mode == Mode.OFFBOARD:
-                # Real PX4 SIH refused arming straight into OFFBOARD on the ground.
-                self.statustext("Arming denied: offboard on the ground", M.MAV_SEVERITY_CRITICAL)
+            denial = self.ap.external_mode_arm_refusal
+            if not force and denial and self.mode == self.ap.external_mode:
+                self.statustext(denial, M.MAV_SEVERITY_CRITICAL)  # PX4: not in OFFBOARD
                 return refused
             if not force and self.faults.arm_refused(t):
                 # Refused though ready (Faults.arm_refused_for): what each firmware says.
-                if isinstance(self.ap, ArduCopter):
-                    self.statustext(ARDUCOPTER_ARM_REFUSAL, M.MAV_SEVERITY_CRITICAL)
+                if self.ap.arm_refused_text:
+                    self.statustext(self.ap.arm_refused_text, M.MAV_SEVERITY_CRITICAL)
                 return refused
             self.arm(t)
             return ACCEPTED
@@ -255,20 +249,19 @@ class Vehicle:
         return ACCEPTED
 
     # --- take-off, land, return -------------------------------------------------------
-    def _cmd_takeoff(self, p7: float, t: float) -> int:
+    def command_takeoff(self, p7: float, t: float) -> int:
+        """NAV_TAKEOFF to ``p7`` (``Autopilot.takeoff_altitude`` reads it)."""
         f, i = self.fleet, self.index
-        if isinstance(self.ap, Px4):
-            # PX4 switches to AUTO.TAKEOFF armed or not (it climbs once armed), but
-            # not without a position estimate.
-            if not self.ready(t):
-                return TEMPORARILY_REJECTED
-        elif not self.armed or self.mode != Mode.GUIDED or f.in_air[i]:
-            return FAILED  # ArduCopter takes off only armed, in GUIDED, from the ground
+        refusal = self.ap.takeoff_refusal(
+            armed=self.armed, ready=self.ready(t), mode=self.mode, in_air=bool(f.in_air[i])
+        )
+        if refusal is not None:
+            return refusal
         alt = self.ap.takeoff_altitude(p7, float(self.home[2]), self.param_values())
         if alt is None:
             return DENIED
-        if isinstance(self.ap, Px4):
-            self.set_mode(Mode.TAKEOFF)
+        if self.ap.takeoff_mode is not None:
+            self.set_mode(self.ap.takeoff_mode)  # PX4: AUTO.TAKEOFF
         else:
             f.target_kind[i] = TARGET_POSITION
             f.target_pos[i] = [f.pos[i, 0], f.pos[i, 1], -alt]
@@ -276,34 +269,35 @@ class Vehicle:
         f.takeoff_alt[i] = alt
         return ACCEPTED
 
-    def _cmd_land(self, t: float) -> int:
-        if not self.armed and isinstance(self.ap, Px4):
-            return self.ap.refused  # (ArduCopter switches to LAND on the ground too)
+    def command_land(self, t: float) -> int:
+        """NAV_LAND: land where it is."""
+        if not self.armed and self.ap.land_needs_armed:
+            return self.ap.refused
         self.set_mode(Mode.LAND)
         return ACCEPTED
 
-    def _cmd_rtl(self, t: float) -> int:
+    def command_rtl(self, t: float) -> int:
+        """NAV_RETURN_TO_LAUNCH."""
         if not self.armed:
             return DENIED
         self._start_rtl()
         return ACCEPTED
 
     def _start_rtl(self) -> None:
-        if isinstance(self.ap, Px4):
-            alt = self.param("RTL_RETURN_ALT")
-        else:
-            alt = self.param("RTL_ALT") / 100.0
+        alt = self.ap.rtl_altitude(self.param)
         # Both climb to the return altitude if lower, and return at their altitude if higher.
         f, i = self.fleet, self.index
         f.rtl_alt[i] = max(alt, float(-f.pos[i, 2]))
         self.set_mode(Mode.RTL)
 
-    def _cmd_set_mode(self, p1: float, p2: float, p3: float, t: float) -> int:
-        if isinstance(self.ap, ArduCopter) and not self.ap.custom_mode_flag(p1):
-            return DENIED  # ArduPilot takes custom modes only
+    def command_set_mode(self, p1: float, p2: float, p3: float, t: float) -> int:
+        """DO_SET_MODE (base mode, custom main mode, custom sub mode)."""
+        refusal = self.ap.mode_set_refusal(p1)  # ArduPilot takes custom modes only
+        if refusal is not None:
+            return refusal
         mode = self.ap.mode_from_command(p1, p2, p3)
         if mode is None:
-            return UNSUPPORTED if isinstance(self.ap, Px4) else FAILED
+            return self.ap.unknown_mode_result
         if mode == self.mode:
             return ACCEPTED
         if mode == Mode.OFFBOARD and not self.setpoints_streaming(t):
@@ -315,14 +309,14 @@ class Vehicle:
         if mode == Mode.GUIDED and not self._guided_allowed(t):
             return FAILED
         if mode == Mode.TAKEOFF:
-            return self._cmd_takeoff(math.nan, t)
+            return self.command_takeoff(math.nan, t)
         if mode == Mode.RTL:
             if not self.armed:
                 return self.ap.refused
             self._start_rtl()
             return ACCEPTED
-        if mode == Mode.LAND and not self.armed and isinstance(self.ap, Px4):
-            return self.ap.refused  # (ArduCopter switches to LAND on the ground too)
+        if mode == Mode.LAND and not self.armed and self.ap.land_needs_armed:
+            return self.ap.refused
         if self._in_takeoff_race():
             # PX4 acknowledges it now and switches at its next mode update, unless the
             # take-off completes first (periodic): then AUTO_LOITER wins.
@@ -336,7 +330,7 @@ class Vehicle:
         f, i = self.fleet, self.index
         return (
             self.takeoff_race > 0
-            and isinstance(self.ap, Px4)
+            and self.ap.takeoff_races_mode_change
             and self.mode == Mode.TAKEOFF
             and self.armed
             and f.takeoff_alt[i] > 0
@@ -414,8 +408,8 @@ class Vehicle:
             return  # a NaN setpoint would poison the physics of the whole fleet
         target = (mask, pos, vel, t, yaw, yaw_rate)
         if self.mode != self.ap.external_mode:
-            if isinstance(self.ap, Px4):
-                self.pending_target = target  # proves the stream; flown on switch
+            if self.ap.keeps_target_outside_external_mode:
+                self.pending_target = target  # PX4: proves the stream; flown on switch
             return  # ArduCopter ignores targets outside GUIDED
         self._apply_target(*target)
 
@@ -465,70 +459,109 @@ class Vehicle:
                     self.statustext("PreArm: " + why, M.MAV_SEVERITY_CRITICAL)
 
     def periodic(self, t: float) -> None:
-        f, i = self.fleet, self.index
+        """The autopilot's rules at the logic rate, in the firmware's order: boot texts,
+        the take-off's end, a raced mode change, the disarm on the ground, then the
+        setpoint-loss and GCS failsafes (a rule that disarms ends the turn)."""
         self.boot_texts(t)
         if not self.armed:
             return
+        self._end_takeoff()
+        self._apply_pending_mode(t)
+        if self._disarm_on_ground(t):
+            return
+        self._setpoint_loss_failsafe(t)
+        self._gcs_failsafe(t)
+
+    def _end_takeoff(self) -> None:
+        """A take-off within its radius of the altitude ends: hold there (PX4:
+        AUTO.TAKEOFF ends in AUTO.LOITER)."""
+        f, i = self.fleet, self.index
         recorded_end = self.takeoff_race > 0 and self.mode == Mode.TAKEOFF
         radius = PX4_TAKEOFF_ALT_RADIUS if recorded_end else 0.1
-        if f.takeoff_alt[i] > 0 and -f.pos[i, 2] >= f.takeoff_alt[i] - radius:
-            goal = float(f.takeoff_alt[i])
-            f.takeoff_alt[i] = 0.0
-            f.hold_pos[i] = f.pos[i]
-            if self.mode == Mode.TAKEOFF:
-                f.mode[i] = int(Mode.HOLD)  # PX4: AUTO.TAKEOFF ends in AUTO.LOITER
-                if recorded_end:
-                    f.hold_pos[i, 2] = -goal  # it loiters at the take-off altitude
-                    self.pending_mode = None  # the accepted change is lost, as recorded
-            else:
-                f.target_kind[i] = TARGET_POSITION
-                f.target_pos[i] = f.pos[i]
+        if not (f.takeoff_alt[i] > 0 and -f.pos[i, 2] >= f.takeoff_alt[i] - radius):
+            return
+        goal = float(f.takeoff_alt[i])
+        f.takeoff_alt[i] = 0.0
+        f.hold_pos[i] = f.pos[i]
+        if self.mode == Mode.TAKEOFF:
+            f.mode[i] = int(Mode.HOLD)  # PX4: AUTO.TAKEOFF ends in AUTO.LOITER
+            if recorded_end:
+                f.hold_pos[i, 2] = -goal  # it loiters at the take-off altitude
+                self.pending_mode = None  # the accepted change is lost, as recorded
+        else:
+            f.target_kind[i] = TARGET_POSITION
+            f.target_pos[i] = f.pos[i]
+
+    def _apply_pending_mode(self, t: float) -> None:
+        """A mode change accepted in the take-off applies at the commander's update."""
         if self.pending_mode is not None and t >= self.pending_mode[1]:
             mode, _ = self.pending_mode
             self.pending_mode = None
             if self.mode == Mode.TAKEOFF:
                 self.set_mode(mode)
-        if not f.in_air[i] and f.takeoff_alt[i] == 0:
-            on_ground_for = t - max(self.landed_at, self.armed_at)
-            flown = self.landed_at > self.armed_at
-            if flown and (isinstance(self.ap, Px4) or self.mode in (Mode.LAND, Mode.RTL)):
-                # PX4: COM_DISARM_LAND after any landing; ArduCopter: LAND and RTL
-                # disarm on touchdown, other modes after DISARM_DELAY (below).
-                if on_ground_for > self.ap.land_disarm_delay(self.param_values()):
-                    self.statustext("Landing detected: disarming")
-                    self.disarm(t)
-                    return
-            elif on_ground_for > self.ap.disarm_delay(self.param_values()):
-                self.statustext("Disarming: not flown after arming")
+
+    def _disarm_on_ground(self, t: float) -> bool:
+        """Auto-disarm on the ground after a landing or when never flown; True if it did."""
+        f, i = self.fleet, self.index
+        if f.in_air[i] or f.takeoff_alt[i] != 0:
+            return False
+        on_ground_for = t - max(self.landed_at, self.armed_at)
+        flown = self.landed_at > self.armed_at
+        if flown and self.ap.disarms_after_landing_in(self.mode):
+            # PX4: COM_DISARM_LAND after any landing; ArduCopter: LAND and RTL
+            # disarm on touchdown, other modes after DISARM_DELAY (below).
+            if on_ground_for > self.ap.land_disarm_delay(self.param_values()):
+                self.statustext("Landing detected: disarming")
+                self.disarm(t)
+                return True
+        elif on_ground_for > self.ap.disarm_delay(self.param_values()):
+            self.statustext("Disarming: not flown after arming")
+            self.disarm(t)
+            return True
+        return False
+
+    def _setpoint_loss_failsafe(self, t: float) -> None:
+        """PX4's offboard loss: no setpoint for COM_OF_LOSS_T in OFFBOARD."""
+        timeout = self.ap.setpoint_loss_param
+        if timeout is None or self.mode != self.ap.external_mode:
+            return
+        last = self.setpoint_times[-1] if self.setpoint_times else -math.inf
+        if t - last > self.param(timeout):
+            loss_mode = self.ap.offboard_loss_mode(self.param_values())
+            self.statustext("Failsafe: offboard signal lost", M.MAV_SEVERITY_WARNING)
+            if loss_mode is None:
+                self.disarm(t)
+            elif loss_mode == Mode.RTL:
+                self._start_rtl()
+            else:
+                self.set_mode(loss_mode)
+
+    def _gcs_failsafe(self, t: float) -> None:
+        """ArduCopter's GCS failsafe: only once a GCS has been heard (it never fires for
+        a vehicle no GCS ever talked to); on the ground it disarms."""
+        f, i = self.fleet, self.index
+        timeout = self.ap.gcs_timeout_param
+        seen_gcs = self.last_gcs_heartbeat > -math.inf
+        if timeout is None or not seen_gcs or self.gcs_failsafe_fired:
+            return
+        fs = self.ap.gcs_failsafe_mode(self.param_values())
+        if fs is not None and t - self.last_gcs_heartbeat > self.param(timeout):
+            self.gcs_failsafe_fired = True
+            if not f.in_air[i]:
+                self.statustext("GCS Failsafe - Disarming", M.MAV_SEVERITY_WARNING)
                 self.disarm(t)
                 return
-        if isinstance(self.ap, Px4) and self.mode == Mode.OFFBOARD:
-            last = self.setpoint_times[-1] if self.setpoint_times else -math.inf
-            if t - last > self.param("COM_OF_LOSS_T"):
-                loss_mode = self.ap.offboard_loss_mode(self.param_values())
-                self.statustext("Failsafe: offboard signal lost", M.MAV_SEVERITY_WARNING)
-                if loss_mode is None:
-                    self.disarm(t)
-                elif loss_mode == Mode.RTL:
-                    self._start_rtl()
-                else:
-                    self.set_mode(loss_mode)
-        # ArduCopter's GCS failsafe: only once a GCS has been heard (it never fires for a
-        # vehicle no GCS ever talked to); on the ground it disarms.
-        seen_gcs = self.last_gcs_heartbeat > -math.inf
-        if isinstance(self.ap, ArduCopter) and seen_gcs and not self.gcs_failsafe_fired:
-            fs = self.ap.gcs_failsafe_mode(self.param_values())
-            if fs is not None and t - self.last_gcs_heartbeat > self.param("FS_GCS_TIMEOUT"):
-                self.gcs_failsafe_fired = True
-                if not f.in_air[i]:
-                    self.statustext("GCS Failsafe - Disarming", M.MAV_SEVERITY_WARNING)
-                    self.disarm(t)
-                    return
-                self.statustext("GCS Failsafe", M.MAV_SEVERITY_WARNING)
-                if fs == Mode.RTL:
-                    self._start_rtl()
-                else:
-                    self.set_mode(fs)
+            self.statustext("GCS Failsafe", M.MAV_SEVERITY_WARNING)
+            if fs == Mode.RTL:
+                self._start_rtl()
+            else:
+                self.set_mode(fs)
+
+    def on_heartbeat(self, m: mavlink.MAVLink_message, t: float) -> None:
+        """A HEARTBEAT heard: a GCS's (``Autopilot.is_gcs``) feeds the GCS failsafe."""
+        if self.ap.is_gcs(m.get_srcSystem(), m.type, self.param):
+            self.last_gcs_heartbeat = t
+            self.gcs_failsafe_fired = False
 
     def on_touchdown(self, t: float) -> None:
         self.landed_at = t

@@ -16,6 +16,7 @@ obstacles readable, which a perspective 3D axes does not.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -185,16 +186,13 @@ def draw_trajectories(
     legend: bool = True,
 ) -> None:
     """Draw Figure 9 onto one projection ``plane`` of ``ax`` (so it can be composed)."""
-    from matplotlib.lines import Line2D
-
     h = _arrays(hist)
     x, t = h["x"], h["t"]
     _, n, d = x.shape
     i, j = plane
     colours = _colours(n)
-    z_span = _z_span(h)
 
-    _add_obstacles(ax, obstacles, float(t[-1]), plane, d, z_span)
+    _add_obstacles(ax, obstacles, float(t[-1]), plane, d, _z_span(h))
     for a in range(n):
         c = colours[a]
         ax.plot(x[:, a, i], x[:, a, j], color=c, lw=1.4, zorder=3, label=f"agent {a + 1}")
@@ -202,38 +200,53 @@ def draw_trajectories(
         ax.plot(x[-1, a, i], x[-1, a, j], "o", color=c, ms=8, mec="k", mew=0.7, zorder=5)
 
     ax.plot(h["leader"][:, i], h["leader"][:, j], "--", color="k", lw=1.2, zorder=2)
-    if np.abs(h["leader"] - h["nominal"]).max() > 1e-6:
+    replanned = bool(np.abs(h["leader"] - h["nominal"]).max() > 1e-6)
+    if replanned:
         ax.plot(h["nominal"][:, i], h["nominal"][:, j], ":", color="0.35", lw=1.4, zorder=2)
     slots = formation.slots(h["leader"][-1])
     ax.plot(slots[:, i], slots[:, j], "x", color="k", ms=9, mew=2, zorder=6)
 
     k = _switch_index(t, switch_time)
     if k is not None:
-        ax.plot(x[k, :, i], x[k, :, j], "s", mfc="none", mec="k", ms=9, mew=1.2, zorder=6)
-        # Label once, beside the agent farthest from the centre, where there is room.
-        p = x[k][:, [i, j]]
-        far = int(np.linalg.norm(p - p.mean(axis=0), axis=1).argmax())
-        ax.annotate(
-            f"switch t={t[k]:.4g}",
-            (x[k, far, i], x[k, far, j]),
-            xytext=(8, 8),
-            textcoords="offset points",
-            fontsize=8,
-            zorder=7,
-        )
+        _mark_switch(ax, x, t, k, plane)
     _label_axes(ax, plane)
+    if legend:
+        _trajectory_legend(ax, colours, replanned, k is not None, bool(obstacles))
 
-    if not legend:
-        return
+
+def _mark_switch(ax: Axes, x: Array, t: Array, k: int, plane: tuple[int, int]) -> None:
+    """Squares where the agents were at the switch (sample ``k``), labelled once."""
+    i, j = plane
+    ax.plot(x[k, :, i], x[k, :, j], "s", mfc="none", mec="k", ms=9, mew=1.2, zorder=6)
+    # Label once, beside the agent farthest from the centre, where there is room.
+    p = x[k][:, [i, j]]
+    far = int(np.linalg.norm(p - p.mean(axis=0), axis=1).argmax())
+    ax.annotate(
+        f"switch t={t[k]:.4g}",
+        (x[k, far, i], x[k, far, j]),
+        xytext=(8, 8),
+        textcoords="offset points",
+        fontsize=8,
+        zorder=7,
+    )
+
+
+def _trajectory_legend(
+    ax: Axes, colours: list[Any], replanned: bool, switched: bool, obstacles: bool
+) -> None:
+    """Figure 9's legend: the markers, the leader (and nominal route if it differs),
+    the switch, obstacles and, for up to ten agents, each agent's colour."""
+    from matplotlib.lines import Line2D
+
     handles = [
         Line2D([], [], ls="none", marker="o", color="0.4", ms=5, label="start"),
         Line2D([], [], ls="none", marker="o", color="0.4", mec="k", ms=8, label="end"),
         Line2D([], [], ls="none", marker="x", color="k", ms=9, mew=2, label="final slots"),
         Line2D([], [], ls="--", color="k", label="leader $x^{r*}$"),
     ]
-    if np.abs(h["leader"] - h["nominal"]).max() > 1e-6:
+    if replanned:
         handles.append(Line2D([], [], ls=":", color="0.35", lw=1.4, label="nominal $x^r$"))
-    if k is not None:
+    if switched:
         handles.append(
             Line2D([], [], ls="none", marker="s", mfc="none", mec="k", ms=9, label="at switch")
         )
@@ -241,6 +254,7 @@ def draw_trajectories(
         from matplotlib.patches import Patch
 
         handles.append(Patch(facecolor=OBSTACLE_FACE, edgecolor="0.3", label="obstacle"))
+    n = len(colours)
     if n <= 10:
         handles += [Line2D([], [], color=colours[a], label=f"agent {a + 1}") for a in range(n)]
     ax.legend(handles=handles, fontsize=7, loc="best", framealpha=0.85)
@@ -330,6 +344,23 @@ def frame_indices(T: int, max_frames: int) -> Array:
     return np.unique(np.linspace(0, T - 1, count).round().astype(int))
 
 
+@dataclass
+class _Panel:
+    """One projection of the animation and its moving artists."""
+
+    ax: Axes
+    plane: tuple[int, int]
+    patches: list[Any]
+    trails: list[Any]
+    agents: Any
+    slots: Any
+    lead: Any
+
+    @property
+    def moving(self) -> list[Any]:
+        return [*self.patches, *self.trails, self.agents, self.slots, self.lead]
+
+
 def animate(
     hist: dict[str, Array],
     formation: Formation,
@@ -348,46 +379,26 @@ def animate(
 
     h = _arrays(hist)
     x, t = h["x"], h["t"]
-    _, n, d = x.shape
+    d = x.shape[2]
     planes = PLANES[d]
     z_span = _z_span(h)
-    colours = _colours(n)
-    frames = frame_indices(len(t), max_frames)
+    colours = _colours(x.shape[1])
 
     fig = _new_figure((5.5 * len(planes), 5.0))
     fig.set_dpi(GIF_DPI)
     canvas = FigureCanvasAgg(fig)
     axes = fig.subplots(1, len(planes), squeeze=False)[0]
-    panels = []
-    for ax, plane in zip(axes, planes, strict=True):
-        i, j = plane
-        patches = _add_obstacles(ax, obstacles, float(t[0]), plane, d, z_span, False)
-        trails = [ax.plot([], [], color=c, lw=1, alpha=0.6)[0] for c in colours]
-        agents = ax.scatter(x[0, :, i], x[0, :, j], c=colours, s=40, edgecolors="k", zorder=5)
-        (slots,) = ax.plot([], [], "x", color="k", ms=8, mew=2, zorder=4)
-        (lead,) = ax.plot([], [], "*", color="k", ms=10, zorder=4)
-        # Fixed limits covering the whole run and every obstacle position it saw.
-        pts = [x[:, :, [i, j]].reshape(-1, 2), h["leader"][:, [i, j]]]
-        pts.append(formation.slots(h["leader"])[..., [i, j]].reshape(-1, 2))
-        for obs in obstacles:
-            for tt in (t[0], t[-1]):
-                pts.append(obstacle_outline(obs, float(tt), plane, d, z_span))
-        pts = np.concatenate(pts)
-        lo, hi = pts.min(axis=0), pts.max(axis=0)
-        margin = 0.05 * (hi - lo).max() + 0.5
-        ax.set_xlim(lo[0] - margin, hi[0] + margin)
-        ax.set_ylim(lo[1] - margin, hi[1] + margin)
-        _label_axes(ax, plane)
-        ax.set_aspect("equal", adjustable="box")
-        moving = [*patches, *trails, agents, slots, lead]
-        panels.append((ax, plane, patches, trails, agents, slots, lead, moving))
+    panels = [
+        _animation_panel(ax, plane, h, formation, obstacles, colours, z_span)
+        for ax, plane in zip(axes, planes, strict=True)
+    ]
     clock = fig.suptitle("t = 0.0  phase 1")
     # Blitting: draw the static parts (axes, ticks, grid) once, lay the figure out once,
     # and per frame paint only the moving artists over a copy of that background. Tick
     # labels dominate a full redraw, so this is several times faster, and the fixed
     # layout keeps the frames from jittering.
-    for *_, moving in panels:
-        for artist in moving:
+    for panel in panels:
+        for artist in panel.moving:
             artist.set_animated(True)
     clock.set_animated(True)
     canvas.draw()
@@ -395,19 +406,10 @@ def animate(
     background = canvas.copy_from_bbox(fig.bbox)
 
     images = []
-    for k in frames:
+    for k in frame_indices(len(t), max_frames):
         canvas.restore_region(background)
-        for ax, (i, j), patches, trails, agents, slots, lead, moving in panels:
-            for obs, patch in zip(obstacles, patches, strict=True):
-                patch.set_xy(obstacle_outline(obs, float(t[k]), (i, j), d, z_span))
-            for a, line in enumerate(trails):
-                line.set_data(x[: k + 1, a, i], x[: k + 1, a, j])
-            agents.set_offsets(x[k][:, [i, j]])
-            s = formation.slots(h["leader"][k])
-            slots.set_data(s[:, i], s[:, j])
-            lead.set_data([h["leader"][k, i]], [h["leader"][k, j]])
-            for artist in sorted(moving, key=lambda a: a.get_zorder()):
-                ax.draw_artist(artist)
+        for panel in panels:
+            _draw_frame(panel, k, h, formation, obstacles, z_span)
         phase = f"  phase {int(h['phase'][k])}" if "phase" in h else ""
         clock.set_text(f"t = {t[k]:.1f}{phase}")
         fig.draw_artist(clock)
@@ -415,9 +417,70 @@ def animate(
             Image.frombuffer("RGBA", canvas.get_width_height(), canvas.buffer_rgba()).convert("RGB")
         )
     fig.clear()
+    return _save_gif(images, path, fps)
 
+
+def _animation_panel(
+    ax: Axes,
+    plane: tuple[int, int],
+    h: dict[str, Array],
+    formation: Formation,
+    obstacles: Sequence[Obstacle],
+    colours: list[Any],
+    z_span: tuple[float, float],
+) -> _Panel:
+    """One panel's artists at the first sample, with fixed limits covering the whole run
+    and every obstacle position it saw (the frames must not rescale)."""
+    x, t = h["x"], h["t"]
+    d = x.shape[2]
+    i, j = plane
+    patches = _add_obstacles(ax, obstacles, float(t[0]), plane, d, z_span, False)
+    trails = [ax.plot([], [], color=c, lw=1, alpha=0.6)[0] for c in colours]
+    agents = ax.scatter(x[0, :, i], x[0, :, j], c=colours, s=40, edgecolors="k", zorder=5)
+    (slots,) = ax.plot([], [], "x", color="k", ms=8, mew=2, zorder=4)
+    (lead,) = ax.plot([], [], "*", color="k", ms=10, zorder=4)
+    pts = [x[:, :, [i, j]].reshape(-1, 2), h["leader"][:, [i, j]]]
+    pts.append(formation.slots(h["leader"])[..., [i, j]].reshape(-1, 2))
+    for obs in obstacles:
+        for tt in (t[0], t[-1]):
+            pts.append(obstacle_outline(obs, float(tt), plane, d, z_span))
+    pts = np.concatenate(pts)
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    margin = 0.05 * (hi - lo).max() + 0.5
+    ax.set_xlim(lo[0] - margin, hi[0] + margin)
+    ax.set_ylim(lo[1] - margin, hi[1] + margin)
+    _label_axes(ax, plane)
+    ax.set_aspect("equal", adjustable="box")
+    return _Panel(ax, plane, patches, trails, agents, slots, lead)
+
+
+def _draw_frame(
+    panel: _Panel,
+    k: int,
+    h: dict[str, Array],
+    formation: Formation,
+    obstacles: Sequence[Obstacle],
+    z_span: tuple[float, float],
+) -> None:
+    """Move ``panel``'s artists to sample ``k`` and paint them over the background."""
+    x, t = h["x"], h["t"]
+    i, j = panel.plane
+    for obs, patch in zip(obstacles, panel.patches, strict=True):
+        patch.set_xy(obstacle_outline(obs, float(t[k]), (i, j), x.shape[2], z_span))
+    for a, line in enumerate(panel.trails):
+        line.set_data(x[: k + 1, a, i], x[: k + 1, a, j])
+    panel.agents.set_offsets(x[k][:, [i, j]])
+    s = formation.slots(h["leader"][k])
+    panel.slots.set_data(s[:, i], s[:, j])
+    panel.lead.set_data([h["leader"][k, i]], [h["leader"][k, j]])
+    for artist in sorted(panel.moving, key=lambda a: a.get_zorder()):
+        panel.ax.draw_artist(artist)
+
+
+def _save_gif(images: list[Any], path: str | Path, fps: int) -> Path:
+    """Write the frames as a looping GIF: what matplotlib's PillowWriter does with its
+    frames, minus a full redraw per frame."""
     out = _output(path)
-    # What matplotlib's PillowWriter does with its frames, minus a full redraw per frame.
     images[0].save(
         out,
         format="GIF",
