@@ -18,6 +18,7 @@ from swarmctl_sitl.config import PX4_STREAMS, SitlConfig
 from swarmctl_sitl.faults import apply_schedule
 from swarmctl_sitl.fleet import Dynamics
 from swarmctl_sitl.networks import network_configs
+from swarmctl_sitl.radio import RadioConfig
 from swarmctl_sitl.server import Sitl
 
 
@@ -45,6 +46,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     _boot_arguments(p)
     _dynamics_arguments(p)
     _link_fault_arguments(p)
+    _radio_arguments(p)
     _vehicle_arguments(p)
     _network_arguments(p)
 
@@ -166,6 +168,41 @@ def _link_fault_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--jitter", type=float, default=0.0, help="latency jitter (ms)")
     p.add_argument(
         "--coalesce", action="store_true", help="pack each turn's frames into one datagram"
+    )
+
+
+def _radio_arguments(p: argparse.ArgumentParser) -> None:
+    """A SiK telemetry radio between the vehicles and the bridge (off by default)."""
+    p.add_argument(
+        "--radio",
+        type=float,
+        metavar="AIR_KBPS",
+        help="put the vehicles behind a SiK radio of this air rate (kbit/s; SiK's default"
+        " 64): budget, TDM windows, a 2048 B buffer, RADIO_STATUS (docs/sitl.md)",
+    )
+    p.add_argument("--radio-ecc", action="store_true", help="radio: Golay ECC (halves the rate)")
+    p.add_argument(
+        "--radio-max-window",
+        type=float,
+        default=131.0,
+        metavar="MS",
+        help="radio: MAX_WINDOW, the longest transmit window (ms; default 131)",
+    )
+    p.add_argument(
+        "--radio-per-vehicle",
+        action="store_true",
+        help="radio: one radio per vehicle (default: one for the network)",
+    )
+
+
+def _radio_config(a: argparse.Namespace) -> RadioConfig | None:
+    if a.radio is None:
+        return None
+    return RadioConfig(
+        air_kbps=a.radio,
+        ecc=a.radio_ecc,
+        max_window_ms=a.radio_max_window,
+        shared=not a.radio_per_vehicle,
     )
 
 
@@ -292,6 +329,7 @@ def config_from_args(a: argparse.Namespace) -> SitlConfig:
         home_altitudes=a.home_altitudes,
         climb_spread=a.climb_spread,
         px4_takeoff_race=a.px4_takeoff_race,
+        radio=_radio_config(a),
     )
 
 

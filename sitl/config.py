@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 
 from swarmctl_sitl.fleet import DYNAMICS_MODELS, RESPONSES, Dynamics
+from swarmctl_sitl.radio import RadioConfig
 
 #: ``SitlConfig.px4_streams``: PX4's unasked stream sets.
 PX4_STREAMS = ("recorded", "minimal")
@@ -98,8 +99,14 @@ class SitlConfig:
     #: px4-sih-offboard-after-takeoff). 0: off (a change applies at once, the take-off
     #: ends 0.1 m short of its altitude as before).
     px4_takeoff_race: float = 0.0
+    #: A SiK telemetry radio between the vehicles and the bridge (:mod:`swarmctl_sitl.radio`;
+    #: a mapping of ``RadioConfig``'s fields is taken too, as a mission's ``sitl.radio``
+    #: gives it). None: no radio, unlimited links as before.
+    radio: RadioConfig | Mapping | None = None
 
     def __post_init__(self) -> None:
+        if isinstance(self.radio, Mapping):
+            self.radio = RadioConfig(**self.radio)
         # The fleet's velocity response follows dynamics_model and the flavour.
         if self.dynamics_model not in DYNAMICS_MODELS:
             raise ValueError(f"dynamics_model must be one of {DYNAMICS_MODELS}")

@@ -16,6 +16,7 @@ import random
 import socket
 import time
 from collections.abc import Iterable
+from functools import partial
 
 import numpy as np
 import pymap3d
@@ -28,6 +29,7 @@ from swarmctl_sitl.config import SitlConfig
 from swarmctl_sitl.faults import apply_schedule, estimator_smoothing, gauss_markov
 from swarmctl_sitl.fleet import Fleet
 from swarmctl_sitl.link import Address, Link, TcpLink
+from swarmctl_sitl.radio import Direction, Radio
 from swarmctl_sitl.vehicle import Vehicle
 
 M = mavlink
@@ -87,6 +89,7 @@ class Sitl:
         self.geo = tm.Geodetic(self.homes)
         self.sim_time = 0.0
         self._schedule_streams()
+        self._make_radios()
         self._tasks: list[asyncio.Task] = []
         self._wall0 = 0.0
         #: Wall seconds the simulated world waited for each host stall beyond
@@ -123,6 +126,22 @@ class Sitl:
                 v.faults.advance(0.0)  # what is due at the start is in force from it
         #: Each vehicle's RTK receiver (``GPS_RTCM_DATA`` in; fix type 6 while fresh).
         self.rtk = [rtk_rx.RtcmReceiver() for _ in self.vehicles]
+
+    def _make_radios(self) -> None:
+        """The SiK radios of ``SitlConfig.radio``: one for the network (``shared``) or
+        one per vehicle; each carries its vehicles' first UDP link (the API, SERIAL0 or
+        shared link; a PX4 GCS link and the TCP server bypass it)."""
+        radio = self.cfg.radio
+        self.radios: list[Radio] = []
+        self.radio_of: dict[int, Radio] = {}
+        if radio is None:
+            return
+        if radio.shared:
+            self.radios = [Radio(radio, self.cfg.speedup)]
+            self.radio_of = dict.fromkeys(self.by_sysid, self.radios[0])
+        else:
+            self.radios = [Radio(radio, self.cfg.speedup) for _ in self.vehicles]
+            self.radio_of = {v.sysid: r for v, r in zip(self.vehicles, self.radios, strict=True)}
 
     def _schedule_streams(self) -> None:
         """Each vehicle's stream intervals and when each stream is next due."""
@@ -184,6 +203,8 @@ class Sitl:
         self._tasks = [
             asyncio.create_task(self._physics_ticker(), name="sitl-physics"),
         ]
+        for radio in self.radios:
+            radio.start()
 
     async def stop(self) -> None:
         for task in self._tasks:
@@ -191,6 +212,8 @@ class Sitl:
         for task in self._tasks:
             with contextlib.suppress(asyncio.CancelledError):
                 await task
+        for radio in self.radios:
+            await radio.stop()
         for link in self.links:
             link.close()
         self._tasks = []
@@ -432,7 +455,11 @@ class Sitl:
                 seq = mav.seq
                 mav.seq = (seq + 1) & 0xFF
                 body = header(0xFD, n, 0, 0, seq, sysid, mav.srcComponent, lo, hi) + payload
-                link.send_bytes(body + crc16(body[1:] + crc_extra).to_bytes(2, "little"))
+                frame = body + crc16(body[1:] + crc_extra).to_bytes(2, "little")
+                if self.radios:
+                    self._transmit(sysid, link, frame)
+                else:
+                    link.send_bytes(frame)
         return slow
 
     def _gps_noise(self) -> np.ndarray:
@@ -573,11 +600,21 @@ class Sitl:
             buf = link.pack(v.sysid, msg)
             copies = fa.copies(self.rng)
             delay = fa.delay(self.rng) / self.cfg.speedup if fa.active else 0.0
+            out = partial(self._transmit, v.sysid, link) if self.radios else link.send_bytes
             for _ in range(copies):
                 if delay > 0:
-                    asyncio.get_running_loop().call_later(delay, link.send_bytes, buf)
+                    asyncio.get_running_loop().call_later(delay, out, buf)
                 else:
-                    link.send_bytes(buf)
+                    out(buf)
+
+    def _transmit(self, sysid: int, link: Link, buf: bytes) -> None:
+        """Send ``buf`` of vehicle ``sysid`` on ``link``: through its radio's air (a
+        window, the buffer, the budget) if the radio carries that link."""
+        radio = self.radio_of.get(sysid)
+        if radio is None or link is not self.links_of[sysid][0]:
+            link.send_bytes(buf)
+            return
+        radio.send(Direction.DOWN, len(buf), partial(link.send_bytes, buf))
 
     # --- receiving -------------------------------------------------------------------------
     def _served(self, link: Link) -> tuple[list[Vehicle], frozenset[int]]:
@@ -602,6 +639,33 @@ class Sitl:
         else:
             link.counters.not_for_us += 1
             return
+        if self.radios:
+            self._radio_receive(link, m, recipients)
+        else:
+            self._receive(link, m, recipients)
+
+    def _radio_receive(
+        self, link: Link, m: mavlink.MAVLink_message, recipients: list[Vehicle]
+    ) -> None:
+        """``m`` crosses each radio of ``recipients`` that carries ``link`` (once per
+        radio) before they hear it; a HEARTBEAT makes the ground radio report."""
+        by_radio: dict[int, tuple[Radio, list[Vehicle]]] = {}
+        direct = []
+        for v in recipients:
+            radio = self.radio_of.get(v.sysid)
+            if radio is None or link is not self.links_of[v.sysid][0]:
+                direct.append(v)
+            else:
+                by_radio.setdefault(id(radio), (radio, []))[1].append(v)
+        if direct:
+            self._receive(link, m, direct)
+        size = len(m.get_msgbuf())
+        status_to = link.send_bytes if m.get_type() == "HEARTBEAT" else None
+        for radio, group in by_radio.values():
+            radio.send(Direction.UP, size, partial(self._receive, link, m, group), status_to)
+
+    def _receive(self, link: Link, m: mavlink.MAVLink_message, recipients: list[Vehicle]) -> None:
+        """``recipients`` hear ``m`` (each through its own link faults)."""
         for v in recipients:
             if not v.powered(self.sim_time):
                 continue  # not powered on yet: nothing listens

@@ -252,6 +252,20 @@ class LogSpec(Section):
     plots: bool = True
 
 
+class RadioSpec(Section):
+    """A SiK telemetry radio in the stand-in (``sitl.radio``; docs/sitl.md, "A SiK
+    radio"): the link's byte budget, transmit windows, buffer and RADIO_STATUS."""
+
+    #: Air rate (kbit/s): SiK offers 2 .. 250, 64 by default.
+    air_kbps: Annotated[float, Field(gt=0, le=250)] = 64.0
+    #: Golay error correction (halves the usable rate).
+    ecc: bool = False
+    #: MAX_WINDOW: the longest transmit window (ms).
+    max_window_ms: Annotated[float, Field(gt=0, le=1000)] = 131.0
+    #: One radio for the network (multipoint or one ground modem); False: one per vehicle.
+    shared: bool = True
+
+
 class SitlSpec(Section):
     """Spawn the bundled SITL stand-in in-process, one vehicle per slot.
 
@@ -295,6 +309,8 @@ class SitlSpec(Section):
     #: PX4: seconds from the ACK of a mode change in AUTO_TAKEOFF to the commander's mode
     #: update; a take-off that completes first wins (AUTO_LOITER). 0: off.
     px4_takeoff_race: Annotated[float, Field(ge=0, le=10)] = 0.0
+    #: A SiK telemetry radio between the vehicles and the bridge; None: unlimited links.
+    radio: RadioSpec | None = None
 
     def standin_options(self, first: int = 0, count: int | None = None) -> dict:
         """The ``SitlConfig`` keywords of the fields above for the stand-in of vehicles
@@ -311,6 +327,7 @@ class SitlSpec(Section):
             "home_altitudes": part(self.home_altitudes),
             "climb_spread": self.climb_spread,
             "px4_takeoff_race": self.px4_takeoff_race,
+            "radio": None if self.radio is None else self.radio.model_dump(),
         }
 
     def vehicle_list_errors(self, n: int) -> list[tuple[str, str]]:
