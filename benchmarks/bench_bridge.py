@@ -649,7 +649,7 @@ def print_profile(path: Path, mode: str, top: int, cpu: float) -> None:
     if d["ticks"]:
         w, c = (1e3 * np.array(x) for x in zip(*d["ticks"], strict=True))
         print(
-            f"    Flight.tick wall ms p50/p99/max {np.median(w):.2f}/{np.percentile(w, 99):.2f}/"
+            f"    ControlLoop.tick wall ms p50/p99/max {np.median(w):.2f}/{np.percentile(w, 99):.2f}/"
             f"{w.max():.2f}; its CPU ms p50/p99/max {np.median(c):.2f}/"
             f"{np.percentile(c, 99):.2f}/{c.max():.2f}"
         )
@@ -712,10 +712,10 @@ TIMED = [
     ("swarmctl.link.connection", "Connection._route_position"),
     ("swarmctl.link.channel", "Channel.deliver"),
     ("swarmctl.link.telemetry", "Telemetry.update"),
-    ("swarmctl.fly.flight", "Flight.tick"),
-    ("swarmctl.fly.flight", "Flight._observe_clock"),
-    ("swarmctl.fly.flight", "Flight.snapshot"),
-    ("swarmctl.fly.flight", "Flight.positions"),
+    ("swarmctl.fly.control_loop", "ControlLoop.tick"),
+    ("swarmctl.fly.sensing", "SwarmSensor.observe_clock"),
+    ("swarmctl.fly.sensing", "SwarmSensor.snapshot"),
+    ("swarmctl.fly.sensing", "SwarmSensor.positions"),
     ("swarmctl.fly.supervisor", "Supervisor.decide"),
     ("swarmctl.fly.supervisor", "Supervisor._judge_links"),
     ("swarmctl.fly.formation_control", "FormationControl.step"),
@@ -765,7 +765,7 @@ class Timers:
             print(f"--profile timers: {module}.{attr} not found, not timed", file=sys.stderr)
             return
         entry = self.spent.setdefault(attr, [0, 0.0, 0.0, 0.0])  # calls, wall, CPU, worst
-        per_call = self.ticks if attr == "Flight.tick" else None
+        per_call = self.ticks if attr == "ControlLoop.tick" else None
         clock, cpu = time.perf_counter, time.thread_time
 
         def timed(*args, **kwargs):

@@ -44,7 +44,7 @@ from swarmctl.fly import recording as recording_mod
 from swarmctl.fly.events import FlightStatus, VehicleStatus
 from swarmctl.fly.formation_control import FormationControl
 from swarmctl.fly.plan import build_plan
-from swarmctl.fly.recording import FlightRecorder
+from swarmctl.fly.recording import FlightRecorder, TickRecord
 from swarmctl.fly.supervisor import Policy, Snapshot, Supervisor
 from swarmctl.link.dialects import Px4
 from swarmctl.link.frames import SharedFrame
@@ -241,17 +241,19 @@ def run_timed(n: int, rate: float, ticks: int, warmup: int, min_sep: float, seed
                 t2 = time.perf_counter()
                 if d.log_phase is not None:
                     b.recorder.tick(
-                        snap.t,
-                        snap.t,
-                        d.log_phase,
-                        b.vehicles,
-                        b.supervisor.states,
-                        b.supervisor.commanded,
-                        snap.ned,
-                        d.step,
-                        None,
-                        d.separation,
-                        snap.rate,
+                        TickRecord(
+                            snap.t,
+                            snap.t,
+                            d.log_phase,
+                            b.vehicles,
+                            b.supervisor.states,
+                            b.supervisor.commanded,
+                            snap.ned,
+                            d.step,
+                            None,
+                            d.separation,
+                            snap.rate,
+                        )
                     )
                 t3 = time.perf_counter()
                 if d.outcome is not None:
@@ -404,17 +406,19 @@ def run_record(scenarios: list[tuple[int, float, int]], min_sep: float, seed: in
                     b.apply(d)
                     if d.log_phase is not None:
                         b.recorder.tick(
-                            snap.t,
-                            snap.t * 1.0001 + 5.0,
-                            d.log_phase,
-                            b.vehicles,
-                            b.supervisor.states,
-                            b.supervisor.commanded,
-                            snap.ned,
-                            d.step,
-                            None if k % 7 == 3 else snap.t + 5.01,
-                            d.separation,
-                            snap.rate,
+                            TickRecord(
+                                snap.t,
+                                snap.t * 1.0001 + 5.0,
+                                d.log_phase,
+                                b.vehicles,
+                                b.supervisor.states,
+                                b.supervisor.commanded,
+                                snap.ned,
+                                d.step,
+                                None if k % 7 == 3 else snap.t + 5.01,
+                                d.separation,
+                                snap.rate,
+                            )
                         )
                     decisions.append(_decision_record(d))
                     status.append(_status_record(b.status))

@@ -78,6 +78,7 @@ from swarmctl.fly.errors import FlightError
 from swarmctl.fly.flight import Flight
 from swarmctl.fly.plan import prepare_flight
 from swarmctl.mission.load import parse_mission
+from swarmctl.standin import BundledStandIn
 
 PHASES = ("gather", "form", "trajectory", "hold")
 SHOWN = ("form", "trajectory", "hold")
@@ -294,7 +295,7 @@ class TruthSpy:
 
 # --- flying -------------------------------------------------------------------------------
 async def _fly(mission, out: Path, truth: dict):
-    flight = Flight(mission, out_dir=out)
+    flight = Flight(mission, out_dir=out, standin=BundledStandIn.of(mission))
     freeze_gc_at_control(flight.port)  # as swarmctl fly does
     with TruthSpy(flight) as spy:
         truth["spy"] = spy

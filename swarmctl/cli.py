@@ -282,37 +282,41 @@ def simulated_time_problems(mission: Mission, args: argparse.Namespace) -> list[
     return problems
 
 
-def cmd_fly(args: argparse.Namespace) -> int:
+def _flight_out(args: argparse.Namespace, mission: Mission) -> Path:
+    """The flight's log folder: ``--out``, ``log.dir``, or one folder per flight (a
+    flight's records are never overwritten by the next)."""
+    if args.out or mission.log.dir:
+        return Path(args.out or mission.log.dir)
+    stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime())
+    return Path("runs") / mission.name / f"flight-{stamp}"
+
+
+def build_flight(mission: Mission, args: argparse.Namespace, out: Path):
+    """The flight of ``swarmctl fly`` with its plug-ins: the bundled stand-in (a mission
+    with a ``sitl:`` section, unless ``--no-sitl``) and the interfaces it asks for."""
+    from swarmctl.fly.flight import Flight
+
+    standin = None
+    if mission.sitl is not None and not args.no_sitl:
+        from swarmctl.standin import BundledStandIn
+
+        standin = BundledStandIn(mission)
+    flight = Flight(
+        mission, Path(args.mission), standin=standin, out_dir=out, links=args.link or None
+    )
+    plug_interfaces(flight, mission, Path(args.mission))
+    freeze_gc_at_control(flight.port)
+    return flight
+
+
+def _run_flight(flight, args: argparse.Namespace):
+    """Fly, with the live view or the JSON events; Ctrl-C aborts (twice: exits now)."""
     import asyncio
     import signal
 
     from swarmctl import simtime
-    from swarmctl.fly.errors import FlightError, MissingVehicles, PreflightFailed
-    from swarmctl.fly.flight import Flight, Outcome
-    from swarmctl.fly.plan import prepare_flight
-    from swarmctl.link.errors import LinkOpenError
     from swarmctl.view import JsonEvents, TerminalView
 
-    mission = with_command_line(_load(args.mission), args)
-    problems = prepare_flight(mission, Path(args.mission))
-    if args.simulated_time:
-        problems += simulated_time_problems(mission, args)
-    if problems:
-        raise MissionError(args.mission, problems)
-    if args.out or mission.log.dir:
-        out = Path(args.out or mission.log.dir)
-    else:  # one folder per flight: a flight's records are never overwritten by the next
-        stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime())
-        out = Path("runs") / mission.name / f"flight-{stamp}"
-    flight = Flight(
-        mission,
-        Path(args.mission),
-        use_sitl=not args.no_sitl,
-        out_dir=out,
-        links=args.link or None,
-    )
-    plug_interfaces(flight, mission, Path(args.mission))
-    freeze_gc_at_control(flight.port)
     port = flight.port
 
     def on_signal() -> None:
@@ -330,54 +334,74 @@ def cmd_fly(args: argparse.Namespace) -> int:
         view = contextlib.nullcontext()
     else:
         view = TerminalView(port.status, port.events)
+    with view:
+        return (simtime.run if args.simulated_time else asyncio.run)(main())
+
+
+def _flight_plots(mission: Mission, args: argparse.Namespace, out: Path) -> list[Path]:
+    if not (mission.log.plots and not args.no_plots and (out / "flight.jsonl").exists()):
+        return []
     try:
-        with view:
-            result = (simtime.run if args.simulated_time else asyncio.run)(main())
+        from swarmctl.record.plot_flight import plot_flight
+
+        return plot_flight(out / "flight.jsonl", out)
+    except ImportError as exc:
+        print(f"plots skipped: {exc} (pip install 'swarmctl[plots]')", file=sys.stderr)
+    except ValueError as exc:  # nothing flown under control: no figure to draw
+        print(f"plots skipped: {exc}", file=sys.stderr)
+    return []
+
+
+def _print_flight(mission: Mission, result, out: Path, written: list[Path], as_json: bool) -> None:
+    """The flight's summary: one JSON line, or the summary line and what was written."""
+    if as_json:
+        summary = {
+            **result.summary(),
+            "log": str(out / "flight.jsonl"),
+            "plots": [str(p) for p in written],
+        }
+        print(json.dumps({"kind": "summary", **summary}))
+        return
+    formed = f"formed at t = {result.formed_at:.1f} s" if result.formed else "formation NOT reached"
+    down = (
+        "landed"
+        if result.landed
+        else "NOT all landed: "
+        + ", ".join(f"{e.sysid} {e.where}" for e in result.vehicles if not e.landed)
+    )
+    tracking = result.tracking.text()  # the trajectory phase's, else the last one's
+    print(
+        f"{mission.name}: {result.outcome}, {formed}, {down}"
+        + (f", {tracking}" if tracking else "")
+    )
+    print("wrote " + ", ".join([str(out / "flight.jsonl"), *map(str, written)]))
+
+
+def cmd_fly(args: argparse.Namespace) -> int:
+    from swarmctl.fly.errors import FlightError, MissingVehicles, PreflightFailed
+    from swarmctl.fly.plan import prepare_flight
+    from swarmctl.fly.states import Outcome
+    from swarmctl.link.errors import LinkOpenError
+
+    mission = with_command_line(_load(args.mission), args)
+    problems = prepare_flight(mission, Path(args.mission))
+    if args.simulated_time:
+        problems += simulated_time_problems(mission, args)
+    if problems:
+        raise MissionError(args.mission, problems)
+    out = _flight_out(args, mission)
+    flight = build_flight(mission, args, out)
+    try:
+        result = _run_flight(flight, args)
     except LinkOpenError as exc:
         print(f"swarmctl fly: link {exc}; nothing was commanded", file=sys.stderr)
         return EXIT_LINK
-    except MissingVehicles as exc:
+    except (MissingVehicles, PreflightFailed, FlightError) as exc:
         print(f"swarmctl fly: {exc}", file=sys.stderr)
-        return EXIT_NO_VEHICLES
-    except PreflightFailed as exc:
-        print(f"swarmctl fly: {exc}", file=sys.stderr)
-        return EXIT_PREFLIGHT
-    except FlightError as exc:
-        print(f"swarmctl fly: {exc}", file=sys.stderr)
-        return EXIT_FAILED
-    written = []
-    if mission.log.plots and not args.no_plots and (out / "flight.jsonl").exists():
-        try:
-            from swarmctl.record.plot_flight import plot_flight
-
-            written = plot_flight(out / "flight.jsonl", out)
-        except ImportError as exc:
-            print(f"plots skipped: {exc} (pip install 'swarmctl[plots]')", file=sys.stderr)
-        except ValueError as exc:  # nothing flown under control: no figure to draw
-            print(f"plots skipped: {exc}", file=sys.stderr)
-    summary = {
-        **result.summary(),
-        "log": str(out / "flight.jsonl"),
-        "plots": [str(p) for p in written],
-    }
-    if args.json:
-        print(json.dumps({"kind": "summary", **summary}))
-    else:
-        formed = (
-            f"formed at t = {result.formed_at:.1f} s" if result.formed else "formation NOT reached"
-        )
-        down = (
-            "landed"
-            if result.landed
-            else "NOT all landed: "
-            + ", ".join(f"{e.sysid} {e.where}" for e in result.vehicles if not e.landed)
-        )
-        tracking = result.tracking.text()  # the trajectory phase's, else the last one's
-        print(
-            f"{mission.name}: {result.outcome}, {formed}, {down}"
-            + (f", {tracking}" if tracking else "")
-        )
-        print("wrote " + ", ".join([str(out / "flight.jsonl"), *map(str, written)]))
+        if isinstance(exc, MissingVehicles):
+            return EXIT_NO_VEHICLES
+        return EXIT_PREFLIGHT if isinstance(exc, PreflightFailed) else EXIT_FAILED
+    _print_flight(mission, result, out, _flight_plots(mission, args, out), args.json)
     if result.outcome == Outcome.ABORT:
         return EXIT_ABORTED
     return 0 if result.success else EXIT_FAILED
@@ -456,10 +480,8 @@ def cmd_sitl(argv: Sequence[str]) -> int:
     return sitl_main(list(argv), prog="swarmctl sitl")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="swarmctl", description="MAPF swarm formation control")
-    sub = p.add_subparsers(dest="command", required=True)
-
+def _add_offline_parsers(sub) -> None:
+    """``validate``, ``simulate`` and ``compare``: the missions without vehicles."""
     v = sub.add_parser("validate", help="check mission files and report every problem")
     v.add_argument("missions", nargs="+", metavar="MISSION")
     v.set_defaults(func=cmd_validate)
@@ -483,6 +505,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--quiet", action="store_true", help="no progress bar")
     c.set_defaults(func=cmd_compare)
 
+
+def _add_fly_parser(sub) -> None:
     f = sub.add_parser(
         "fly", help="fly a mission over MAVLink (the bundled SITL if it has a sitl: section)"
     )
@@ -518,6 +542,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     f.set_defaults(func=cmd_fly)
 
+
+def _add_watch_parsers(sub) -> None:
+    """``plot`` and ``monitor``: a flight's figures, a flight followed over MQTT."""
     pl = sub.add_parser("plot", help="the paper-style figures of a flight log")
     pl.add_argument("log", metavar="LOG", help="a flight.jsonl written by swarmctl fly")
     pl.add_argument("--out", help="output folder (default: the log's)")
@@ -538,6 +565,14 @@ def build_parser() -> argparse.ArgumentParser:
         "--until-offline", action="store_true", help="exit when the bridge goes offline"
     )
     mo.set_defaults(func=cmd_monitor)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="swarmctl", description="MAPF swarm formation control")
+    sub = p.add_subparsers(dest="command", required=True)
+    _add_offline_parsers(sub)
+    _add_fly_parser(sub)
+    _add_watch_parsers(sub)
 
     from swarmctl.dashboard.cli import add_parser as add_dashboard_parser
     from swarmctl.sweep.cli import add_parser as add_sweep_parser

@@ -24,6 +24,7 @@ from swarmctl.control.obstacles import Ball
 from swarmctl.fly.errors import MissingVehicles
 from swarmctl.fly.flight import Flight, FlightResult, Outcome
 from swarmctl.mission.load import parse_mission
+from swarmctl.standin import BundledStandIn
 from swarmctl_sitl.modes import Mode
 
 ABORT, DONE, FAILSAFE_HOLD, LAND_ALL = (
@@ -102,7 +103,7 @@ def fly(m, tmp_path: Path, during=None, truth_out: dict | None = None, plug: boo
         truth_out["truth"] = truth
 
     async def main() -> FlightResult:
-        flight = Flight(m, out_dir=tmp_path)
+        flight = Flight(m, out_dir=tmp_path, standin=BundledStandIn.of(m))
         if plug:
             plug_interfaces(flight, m, None)
         freeze_gc_at_control(flight.port)  # as swarmctl fly does
@@ -198,7 +199,7 @@ def test_missing_vehicle_sends_no_command(tmp_path) -> None:
     truth: dict = {}
 
     async def main() -> None:
-        flight = Flight(m, out_dir=tmp_path)
+        flight = Flight(m, out_dir=tmp_path, standin=BundledStandIn.of(m))
         spy = asyncio.create_task(_watch(flight, truth))
         with pytest.raises(MissingVehicles):
             await flight.run()
@@ -516,9 +517,9 @@ def test_a_signed_flight_flies_through_forged_far_future_frames(tmp_path, monkey
     sent = {"n": 0}
 
     async def forge(flight: Flight) -> None:
-        while not flight.connections:
+        while not flight.links.connections:
             await asyncio.sleep(0.01)
-        port = flight.connections[0].local_address[1]
+        port = flight.links.connections[0].local_address[1]
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             while True:

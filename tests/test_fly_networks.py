@@ -13,6 +13,7 @@ import pytest
 
 from swarmctl.fly.flight import Flight, Outcome
 from swarmctl.mission.load import MissionError, load_mission, parse_mission
+from swarmctl.standin import BundledStandIn
 
 BASE: dict[str, Any] = {
     "name": "two-networks",
@@ -113,7 +114,7 @@ def test_two_networks_reusing_sysids_fly_and_land(tmp_path) -> None:
     seen: dict = {}
 
     async def main():
-        flight = Flight(m, out_dir=tmp_path)
+        flight = Flight(m, out_dir=tmp_path, standin=BundledStandIn.of(m))
         task = asyncio.create_task(flight.run())
         while len(flight.sitls) < 2 or not flight.vehicles:
             await asyncio.sleep(0.01)

@@ -22,6 +22,7 @@ from swarmctl.cli import freeze_gc_at_control, plug_interfaces
 from swarmctl.fly.flight import Flight, Outcome
 from swarmctl.mqtt.monitor import MonitorState
 from swarmctl.mqtt.payloads import VEHICLE_FIELDS
+from swarmctl.standin import BundledStandIn
 
 DONE, LAND_ALL, RTL_ALL = Outcome.DONE, Outcome.LAND_ALL, Outcome.RTL_ALL
 
@@ -102,7 +103,7 @@ def fly_with(m, tmp_path: Path, collector: Collector, during=None):
     async def main():
         listen = asyncio.create_task(collector.run())
         await asyncio.wait_for(collector.ready.wait(), 10)
-        flight = Flight(m, out_dir=tmp_path / "out")
+        flight = Flight(m, out_dir=tmp_path / "out", standin=BundledStandIn.of(m))
         plug_interfaces(flight, m, None)
         freeze_gc_at_control(flight.port)  # as swarmctl fly does
         run = asyncio.create_task(flight.run())

@@ -22,6 +22,7 @@ from swarmctl import timebase
 from swarmctl.fly.flight import Flight, Outcome
 from swarmctl.mission.rtk import RtkSpec
 from swarmctl.rtk.interface import RtkInterface
+from swarmctl.standin import BundledStandIn
 from swarmctl_sitl.rtk import FRESH_FOR
 
 pytestmark = pytest.mark.integration
@@ -107,7 +108,7 @@ def test_corrections_give_every_vehicle_an_rtk_fix_and_a_lost_base_is_an_event(t
             reconnect_min=0.2,
             rate_limit=2000.0 * SPEEDUP,
         )
-        flight = Flight(m, out_dir=tmp_path)
+        flight = Flight(m, out_dir=tmp_path, standin=BundledStandIn.of(m))
         rtk = RtkInterface(flight.port, spec)
         flight.plug(rtk)
         flight.port.tap(fixes)

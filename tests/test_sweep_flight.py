@@ -15,9 +15,9 @@ from pathlib import Path
 
 import pytest
 
-from swarmctl.fly.sitl_launch import fault_schedule, sitl_config
 from swarmctl.mission.faults import SitlFaultsSpec
 from swarmctl.mission.load import MissionError, load_mission, parse_mission
+from swarmctl.standin import fault_schedule, sitl_config
 from swarmctl.sweep import cli as sweep_cli
 from swarmctl.sweep import run as sweep_run
 from swarmctl.sweep.flights import FlightFacts, aggregate, flight_mission, flight_row, flight_seed

@@ -23,7 +23,7 @@ from swarmctl.control.formations import cube, rectangle
 from swarmctl.control.methods import ControlConfig, MapfAssigned
 from swarmctl.fly import supervisor as supervisor_mod
 from swarmctl.fly.events import FlightStatus, VehicleStatus
-from swarmctl.fly.recording import FlightRecorder
+from swarmctl.fly.recording import FlightRecorder, TickRecord
 from swarmctl.fly.states import Phase, VehicleState
 from swarmctl.fly.tracking_figures import TRACKED_PHASES, TrackingFigures
 from swarmctl.record.flightlog import FlightLog
@@ -218,7 +218,9 @@ def test_the_log_line_lists_are_as_before(tmp_path: Path, commanded, with_step) 
         },
     )
     states = [VehicleState.CONTROLLED] * n
-    rec.tick(0.5, 1.0, Phase.TRAJECTORY, vehicles, states, commanded, ned, step, 1.0, 0.7)
+    rec.tick(
+        TickRecord(0.5, 1.0, Phase.TRAJECTORY, vehicles, states, commanded, ned, step, 1.0, 0.7)
+    )
     rec.log.close()
     line = json.loads((tmp_path / "flight.jsonl").read_text().splitlines()[1])
     tracking = TrackingFigures()

@@ -94,18 +94,52 @@ def gathering_radius(mission: Mission, formation: Formation) -> float:
 def altitude_problems(mission: Mission, formation: Formation) -> list[tuple[str, str]]:
     """A 3D formation's altitude envelope at every leader point: its lowest slot (and the
     Phase-1 gathering ball where it gathers) above the geofence's ``min_altitude`` and
-    :data:`GROUND_CLEARANCE`, its highest below ``max_altitude``; and the take-off layers
-    below ``max_altitude``. Leader points without an up component (and the vehicles'
-    centroid, when ``leader.start`` is not given) are at ``flight.altitude``."""
+    :data:`GROUND_CLEARANCE`, its highest below ``max_altitude``; the legs' climb; the
+    gathering ring's spacing; and the take-off layers below ``max_altitude``. Leader
+    points without an up component (and the vehicles' centroid, when ``leader.start`` is
+    not given) are at ``flight.altitude``."""
+    fl, ld, fence = mission.flight, mission.leader, mission.geofence
+    ceiling = None if fence is None else fence.max_altitude
+    points = [("leader.start" if ld.start is not None else "flight.altitude", ld.start)]
+    points += [(f"leader.waypoints[{i}]", w) for i, w in enumerate(ld.waypoints or [])]
+    gather = gathering_radius(mission, formation)
+    problems = _envelope_problems(mission, formation, points, gather)
+    problems += _climb_problems(mission, points)
+    sep = mission.failsafe.min_separation
+    chord = 2.0 * gather * np.sin(np.pi / formation.n) if formation.n > 1 else np.inf
+    if chord < sep:
+        field = "assigned.ring_ratio" if mission.method == "mapf-assigned" else "gains.k_r1"
+        problems.append(
+            (
+                field,
+                f"the Phase-1 gathering ring (radius {gather:.2f} m) holds {formation.n} "
+                f"vehicles gathering from one level only {chord:.2f} m apart, closer than "
+                f"failsafe.min_separation ({sep:g} m): widen it",
+            )
+        )
+    top = fl.altitude + fl.layer_step * (formation.n - 1)
+    if ceiling is not None and top > ceiling:
+        problems.append(
+            (
+                "flight.layer_step",
+                f"the highest take-off layer is at {top:.1f} m, above geofence.max_altitude "
+                f"({ceiling:g} m)",
+            )
+        )
+    return problems
+
+
+def _envelope_problems(
+    mission: Mission, formation: Formation, points: list, gather: float
+) -> list[tuple[str, str]]:
+    """The formation's lowest and highest point at each leader point, against the floor
+    (ground clearance or ``min_altitude``) and ``max_altitude``."""
     fl, ld, fence = mission.flight, mission.leader, mission.geofence
     floor, floor_why = GROUND_CLEARANCE, f"the ground clearance ({GROUND_CLEARANCE:g} m)"
     if fence is not None and fence.min_altitude is not None and fence.min_altitude > floor:
         floor, floor_why = fence.min_altitude, f"geofence.min_altitude ({fence.min_altitude:g} m)"
     ceiling = None if fence is None else fence.max_altitude
-    points = [("leader.start" if ld.start is not None else "flight.altitude", ld.start)]
-    points += [(f"leader.waypoints[{i}]", w) for i, w in enumerate(ld.waypoints or [])]
     up_off = formation.offsets[:, 2]
-    gather = gathering_radius(mission, formation)
     problems = []
     for i, (where, vec) in enumerate(points):
         centre = _up(vec, fl.altitude)
@@ -131,6 +165,13 @@ def altitude_problems(mission: Mission, formation: Formation) -> list[tuple[str,
                     f"geofence.max_altitude ({ceiling:g} m)",
                 )
             )
+    return problems
+
+
+def _climb_problems(mission: Mission, points: list) -> list[tuple[str, str]]:
+    """Each leg the leader climbs or descends faster than ``flight.max_climb`` at its speed."""
+    fl, ld = mission.flight, mission.leader
+    problems = []
     for (_, a), (where, b) in pairwise(points):
         if ld.speed is None or a is None:  # from the vehicles' centroid: its run is unknown
             continue
@@ -145,27 +186,6 @@ def altitude_problems(mission: Mission, formation: Formation) -> list[tuple[str,
                     f"above flight.max_climb ({fl.max_climb:g} m/s)",
                 )
             )
-    sep = mission.failsafe.min_separation
-    chord = 2.0 * gather * np.sin(np.pi / formation.n) if formation.n > 1 else np.inf
-    if chord < sep:
-        field = "assigned.ring_ratio" if mission.method == "mapf-assigned" else "gains.k_r1"
-        problems.append(
-            (
-                field,
-                f"the Phase-1 gathering ring (radius {gather:.2f} m) holds {formation.n} "
-                f"vehicles gathering from one level only {chord:.2f} m apart, closer than "
-                f"failsafe.min_separation ({sep:g} m): widen it",
-            )
-        )
-    top = fl.altitude + fl.layer_step * (formation.n - 1)
-    if ceiling is not None and top > ceiling:
-        problems.append(
-            (
-                "flight.layer_step",
-                f"the highest take-off layer is at {top:.1f} m, above geofence.max_altitude "
-                f"({ceiling:g} m)",
-            )
-        )
     return problems
 
 

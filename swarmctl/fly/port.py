@@ -18,19 +18,23 @@ key, and a place to report their own figures (:meth:`FlightPort.report`).
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, NamedTuple, Protocol
 
 import numpy as np
 
 from swarmctl.control.formations import Formation
-from swarmctl.fly.events import Event, FlightStatus, Level
+from swarmctl.fly.events import Event, EventBus, FlightStatus, Level
 from swarmctl.fly.plan_view import route_of
 from swarmctl.fly.states import CONTROL_PHASES, Outcome
 
 if TYPE_CHECKING:
-    from swarmctl.fly.flight import Flight
+    from swarmctl.fly.connect import Links
+    from swarmctl.fly.formation_control import FormationControl
+    from swarmctl.fly.plan import FlightPlan
+    from swarmctl.fly.supervisor import Supervisor
+    from swarmctl.link.vehicle import Vehicle
+    from swarmctl.mission.schema import Mission
 
 
 class Reply(NamedTuple):
@@ -47,10 +51,47 @@ class Interface(Protocol):
     async def stop(self) -> None: ...
 
 
+class FlightSide(Protocol):
+    """The port's contract with the flight: everything :class:`FlightPort` reads or
+    calls of it, all public (:class:`~swarmctl.fly.flight.Flight` is the one
+    implementation; a test may give a fake)."""
+
+    mission: Mission
+    status: FlightStatus
+    bus: EventBus
+    #: The formation's slots (the vehicles the flight expects).
+    n: int
+    vehicles: list[Vehicle]
+    supervisor: Supervisor
+    #: The links: networks, their connections, taps, signing keys, broadcast.
+    links: Links
+    #: Telemetry streams the interfaces want besides the bridge's (id → Hz).
+    extra_streams: dict[int, float]
+    #: The plan and the controller, once made (pre-flight, control start).
+    plan: FlightPlan | None
+    control: FormationControl | None
+
+    @property
+    def aborting(self) -> bool: ...
+
+    @property
+    def leader_speed_cap(self) -> float: ...
+
+    def request_abort(self) -> int: ...
+
+    def emit(
+        self, kind: str, message: str, sysid: int | str | None = None, level: Level = "info", **data
+    ) -> Event: ...
+
+    def mission_time(self, wall: float | None = None) -> float: ...
+
+    def positions(self) -> tuple[np.ndarray, np.ndarray]: ...
+
+
 class FlightPort:
     """``port = flight.port``: read the status, follow the events, steer the flight."""
 
-    def __init__(self, flight: Flight) -> None:
+    def __init__(self, flight: FlightSide) -> None:
         self._flight = flight
 
     # --- what it shows ------------------------------------------------------------------
@@ -90,19 +131,19 @@ class FlightPort:
     @property
     def networks(self) -> list[str]:
         """The MAVLink networks' names, in mission order (one network: ``["1"]``)."""
-        return [net.name for net in self._flight.networks]
+        return [net.name for net in self._flight.links.networks]
 
     def signing_key(self, network: str) -> bytes | None:
         """The network's MAVLink 2 signing key (None: unsigned, or the links not open yet)."""
-        f = self._flight
+        keys = self._flight.links.signing_keys
         names = self.networks
-        if network not in names or not f.signing_keys:
+        if network not in names or not keys:
             return None
-        return f.signing_keys[names.index(network)]
+        return keys[names.index(network)]
 
     def sysids(self, network: str) -> list[int]:
         """The system ids of the vehicles heard so far on ``network``."""
-        return sorted({s for conn in self._connections(network) for s in conn.channels})
+        return sorted({s for conn in self._flight.links.of(network) for s in conn.channels})
 
     def request_streams(self, streams: dict[int, float]) -> None:
         """Telemetry an interface needs from every vehicle besides what the bridge asks
@@ -116,34 +157,18 @@ class FlightPort:
         """``listener(network, frame)`` for every frame any vehicle sends: whole, CRC- and
         signature-checked, of every message id (those the bridge itself never reads
         too), our own echo excepted. It runs in the receive path: it must not block."""
-        f = self._flight
-        f.frame_taps.append(listener)
-        for net, conns in zip(f.networks, f.network_connections, strict=False):
-            for conn in conns:
-                conn.taps.append(functools.partial(listener, net.name))
+        self._flight.links.add_tap(listener)
 
     def send_frame(self, network: str, frame: bytes, target: int | None = None) -> int:
         """Send a whole frame as it is to vehicle ``target`` of ``network`` (None: all of
         them); the number of destinations (0: not heard yet). The caller signs it for
         the network (:meth:`signing_key`)."""
-        return sum(conn.send_raw(frame, target) for conn in self._connections(network))
+        return sum(conn.send_raw(frame, target) for conn in self._flight.links.of(network))
 
     def broadcast(self, msg) -> int:
         """Send one message to every vehicle of every network, packed and signed per
         network by the bridge's own links; the number of links it went out on."""
-        sent = 0
-        for conn in self._flight.connections:
-            if conn.transport is not None or conn.stream is not None:
-                conn.send(msg)
-                sent += 1
-        return sent
-
-    def _connections(self, network: str) -> list:
-        f = self._flight
-        for net, conns in zip(f.networks, f.network_connections, strict=False):
-            if net.name == network:
-                return conns
-        return []
+        return self._flight.links.broadcast(msg)
 
     # --- the operator's verbs -----------------------------------------------------------
     def _not_controlling(self) -> str | None:

@@ -2,12 +2,19 @@
 
 from __future__ import annotations
 
+import asyncio
+from collections.abc import Sequence
+
 import numpy as np
 
+from swarmctl.fly.arming import Arming
+from swarmctl.fly.clock import VehicleClock
+from swarmctl.fly.errors import PreflightFailed
 from swarmctl.fly.plan import FlightPlan
 from swarmctl.link.frames import SharedFrame
 from swarmctl.link.vehicle import Vehicle
 from swarmctl.mission.flight import FailsafeSpec
+from swarmctl.mission.schema import Mission
 
 #: The shortest take-off climb (m) to a layer from a vehicle's home.
 MIN_CLIMB = 2.0
@@ -57,3 +64,36 @@ def preflight_problems(
                 if b.kind.horizontal:
                     problems.append((vehicles[k].id, f"starts {b}"))
     return problems
+
+
+async def wait_until_armable(
+    vehicles: Sequence[Vehicle],
+    clock: VehicleClock,
+    arming: Arming,
+    mission: Mission,
+    extra: dict[int, float],
+) -> None:
+    """Ask for the telemetry (the bridge's, and ``extra`` for the interfaces), then
+    wait, as a pilot would, until every vehicle is armable and the vehicles' clock is
+    learnt; PreflightFailed past ``vehicles.ready_timeout``, naming each one's reason.
+
+    Readiness is judged per dialect in the mode the vehicle will be armed in
+    (ArduCopter: GUIDED, whose pre-arm checks need the EKF's absolute position,
+    ~40 s after power-on on real firmware). Meanwhile each vehicle shows
+    "waiting: <why>" (its autopilot's own latest reason where it gave one).
+    """
+    rate = mission.flight.telemetry_rate or mission.flight.rate
+    await asyncio.gather(*(v.request_streams(position_rate=rate, extra=extra) for v in vehicles))
+    loop = asyncio.get_running_loop()
+    arming.ready_by = deadline = loop.time() + mission.vehicles.ready_timeout
+    mode_tried: dict[int, float] = {}
+    while not clock.calibrated or not all(v.ready for v in vehicles):
+        await arming.into_arm_mode(mode_tried)
+        arming.show_waiting()
+        if loop.time() > deadline:
+            problems = [(v.id, v.not_ready) for v in vehicles if not v.ready]
+            if not clock.calibrated:
+                problems.append((vehicles[0].id, "no position timestamps to learn its clock from"))
+            raise PreflightFailed(problems)
+        await asyncio.sleep(0.05)
+    arming.show_waiting()

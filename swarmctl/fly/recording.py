@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -26,6 +27,43 @@ from swarmctl.mission.schema import Mission
 INTERFACES_PERIOD = 1.0
 #: Wall seconds over which the link quality (share of expected positions) is counted.
 QUALITY_WINDOW = 1.0
+
+
+@dataclass(frozen=True)
+class TickRecord:
+    """One control tick as the recorder logs it."""
+
+    t: float  # mission time (vehicle seconds)
+    wall: float  # when the tick began (timebase)
+    phase: Phase
+    vehicles: Sequence[Vehicle]
+    states: Sequence[VehicleState]
+    commanded: Sequence[int]
+    ned: np.ndarray
+    step: Any = None  # the controller's step, if it ran
+    #: When its last setpoint went out (None: none was sent), for the latency.
+    sent: float | None = None
+    separation: float | None = None
+    rate: float = 1.0  # the vehicles' clock rate
+
+
+def _per_vehicle(
+    vehicles: Sequence[Vehicle], commanded: list[int], errs: list
+) -> tuple[list, list[bool], list]:
+    """Each vehicle's velocity, whether it is commanded, and its error (None: not
+    commanded), in slot order from the commanded vehicles' ``errs``."""
+    n = len(vehicles)
+    if commanded == list(range(n)):  # every vehicle, in slot order (the usual case)
+        return [list(veh.velocity) for veh in vehicles], [True] * n, errs + [None] * (n - len(errs))
+    v: list = [None] * n
+    errors: list = [None] * n
+    active = [False] * n
+    for k in commanded:
+        v[k] = list(vehicles[k].velocity)
+        active[k] = True
+    for k, e in zip(commanded, errs, strict=False):
+        errors[k] = e
+    return v, active, errors
 
 
 class FlightRecorder:
@@ -76,72 +114,35 @@ class FlightRecorder:
         if self.log is not None:
             self.log.close(summary)
 
-    def tick(
-        self,
-        t: float,
-        wall: float,
-        phase: Phase,
-        vehicles: Sequence[Vehicle],
-        states: Sequence[VehicleState],
-        commanded: Sequence[int],
-        ned: np.ndarray,
-        step: Any = None,
-        sent: float | None = None,
-        separation: float | None = None,
-        rate: float = 1.0,
-    ) -> None:
-        """Log one tick; ``sent``: when its last setpoint went out (for the latency)."""
-        latency = ((timebase.now() if sent is None else sent) - wall) * 1000.0
+    def tick(self, r: TickRecord) -> None:
+        """Log one tick: its figures, the status (at the views' rate), its log line."""
+        latency = ((timebase.now() if r.sent is None else r.sent) - r.wall) * 1000.0
         self.ticks += 1
-        n = len(vehicles)
-        unknown = np.isnan(ned).any(axis=1)
-        x = (ned * [1, 1, -1]).tolist()
+        unknown = np.isnan(r.ned).any(axis=1)
+        x = (r.ned * [1, 1, -1]).tolist()
         if unknown.any():
             x = [None if u else p for u, p in zip(unknown.tolist(), x, strict=True)]
-        commanded = list(commanded)
+        commanded = list(r.commanded)
         errs: list = []
-        if step is not None:
+        if r.step is not None:
             # The errors of the commanded vehicles (in their order), as Python floats.
-            errs = np.asarray(step.errors[: len(commanded)], dtype=float).tolist()
-        if commanded == list(range(n)):  # every vehicle, in slot order (the usual case)
-            v: list = [list(veh.velocity) for veh in vehicles]
-            active = [True] * n
-            errors: list = errs + [None] * (n - len(errs))
-        else:
-            v = [None] * n
-            errors = [None] * n
-            active = [False] * n
-            for k in commanded:
-                v[k] = list(vehicles[k].velocity)
-                active[k] = True
-            for k, e in zip(commanded, errs, strict=False):
-                errors[k] = e
-        if step is not None and phase in TRACKED_PHASES:  # figures: independent of order
-            self.tracking.add(str(phase), np.asarray(errs, dtype=float))
-        if step is not None and getattr(step, "route_time", None) is not None:
-            self.tracking.route = step.route_time
-        sep = separation
+            errs = np.asarray(r.step.errors[: len(commanded)], dtype=float).tolist()
+        v, active, errors = _per_vehicle(r.vehicles, commanded, errs)
+        if r.step is not None and r.phase in TRACKED_PHASES:  # independent of order
+            self.tracking.add(str(r.phase), np.asarray(errs, dtype=float))
+        if r.step is not None and getattr(r.step, "route_time", None) is not None:
+            self.tracking.route = r.step.route_time
+        sep = r.separation
         if sep is None:
-            pts = ned[~unknown]
+            pts = r.ned[~unknown]
             sep = float(min_separation(pts * [1, 1, -1])) if len(pts) > 1 else None
-        st = self.status
-        st.t, st.ticks = t, self.ticks
-        if step is not None:
-            st.formation_error = step.formation_error
-            st.leader = (float(step.leader[0]), float(step.leader[1]))
-        st.min_separation = sep
-        # The views read the status a few times a second: no need to rebuild it per tick.
-        if wall - self._status_at >= self.status_period:
-            self._status_at = wall
-            self.vehicle_rows(vehicles, states, ned, v, errors, rate)
-            self._targets(step, commanded, ned)
-            if self.on_rebuild is not None:
-                self.on_rebuild(t)
+        self._tick_status(r, sep, v, errors, commanded)
         if self.log is not None:
+            step = r.step
             self.log.tick(
-                t=t,
+                t=r.t,
                 wall=time.time(),
-                phase=str(phase),
+                phase=str(r.phase),
                 ctrl_phase=0 if step is None else step.ctrl_phase,
                 active=active,
                 x=x,
@@ -152,13 +153,32 @@ class FlightRecorder:
                 formation_error=None if step is None else step.formation_error,
                 min_separation=sep,
                 latency_ms=latency,
-                modes=[veh.mode for veh in vehicles],
+                modes=[veh.mode for veh in r.vehicles],
             )
-            if st.interfaces and wall - self._interfaces_at >= INTERFACES_PERIOD:
-                self._interfaces_at = wall
-                self.log.interfaces(t, st.interfaces)
+            st = self.status
+            if st.interfaces and r.wall - self._interfaces_at >= INTERFACES_PERIOD:
+                self._interfaces_at = r.wall
+                self.log.interfaces(r.t, st.interfaces)
         for tlog in self.tlogs:
             tlog.flush()
+
+    def _tick_status(
+        self, r: TickRecord, sep: float | None, v: list, errors: list, commanded: list[int]
+    ) -> None:
+        """The status's figures of this tick; its vehicle rows at the views' rate."""
+        st = self.status
+        st.t, st.ticks = r.t, self.ticks
+        if r.step is not None:
+            st.formation_error = r.step.formation_error
+            st.leader = (float(r.step.leader[0]), float(r.step.leader[1]))
+        st.min_separation = sep
+        # The views read the status a few times a second: no need to rebuild it per tick.
+        if r.wall - self._status_at >= self.status_period:
+            self._status_at = r.wall
+            self.vehicle_rows(r.vehicles, r.states, r.ned, v, errors, r.rate)
+            self._targets(r.step, commanded, r.ned)
+            if self.on_rebuild is not None:
+                self.on_rebuild(r.t)
 
     # --- the status ---------------------------------------------------------------------
     def vehicle_rows(

@@ -2,7 +2,7 @@
 
 A fault study (``swarmctl sweep --flight``, docs/sweep.md) sweeps these fields; a
 mission flown with ``swarmctl fly`` and a ``sitl:`` section gets them too. They act on
-every vehicle of the stand-in from its start (``swarmctl.fly.sitl_launch``), except
+every vehicle of the stand-in from its start (``swarmctl.standin``), except
 ``cut``, which silences one vehicle's link for a while.
 
 Units are the stand-in's: seconds (not milliseconds), metres, fractions (not percent).

@@ -212,9 +212,11 @@ def _events(events: Iterable[Any]) -> list[dict]:
 async def _fly(mission: Any, source: str, out_dir: Path) -> FlightFacts:
     from swarmctl.fly.events import EventBus
     from swarmctl.fly.flight import Flight
+    from swarmctl.standin import BundledStandIn
 
     bus = EventBus()
-    flight = Flight(mission, Path(source), use_sitl=True, out_dir=out_dir, bus=bus)
+    standin = BundledStandIn.of(mission)
+    flight = Flight(mission, Path(source), standin=standin, out_dir=out_dir, bus=bus)
     lost_at: dict[int, float] = {}
     control_at: list[float] = []
 

@@ -1,4 +1,10 @@
-"""The bundled SITL, spawned in-process for a mission with a ``sitl:`` section.
+"""The bundled SITL as a plug-in of the flight: started in-process for a mission with a
+``sitl:`` section by whoever builds the flight (``swarmctl fly``, the sweep, the tests'
+helpers), on the flight's own links (:class:`swarmctl.fly.connect.StandIn`).
+
+It lives outside ``swarmctl.fly`` so that the flight imports neither the simulator
+(``swarmctl.sim``, for the random starts) nor the stand-in; the one mapping of a
+mission to the stand-in's configuration is :func:`sitl_config`.
 
 Its vehicles stand where the mission's ``start`` puts them (explicit positions, or
 random in the box with the mission's seed) about ``sitl.home``, which is then the
@@ -15,6 +21,7 @@ dynamics. The vehicles that differ (``sitl.power_on``, ``home_altitudes``, ``cli
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 
@@ -24,6 +31,45 @@ from swarmctl.sim.scenario import StartBox
 from swarmctl.sim.starts import random_starts
 from swarmctl_sitl.config import SitlConfig
 from swarmctl_sitl.fleet import Dynamics
+from swarmctl_sitl.server import Sitl
+
+
+class BundledStandIn:
+    """The bundled stand-in of a mission: one :class:`~swarmctl_sitl.server.Sitl` per
+    MAVLink network, in this process, each sending to its network's listening link."""
+
+    def __init__(self, mission: Mission) -> None:
+        self.mission = mission
+        #: Each network's server, in network order, once started.
+        self.servers: list[Sitl] = []
+
+    @classmethod
+    def of(cls, mission: Mission) -> BundledStandIn | None:
+        """The stand-in of ``mission`` (None: it has no ``sitl:`` section)."""
+        return cls(mission) if mission.sitl is not None else None
+
+    async def start(
+        self, port: int, key: bytes | None, first: int, count: int, sysids: list[int] | None
+    ) -> str:
+        cfg = sitl_config(self.mission, port, first, count, sysids)
+        if key is not None:
+            cfg.signing_key = key
+        sitl = Sitl(cfg)
+        self.servers.append(sitl)
+        await sitl.start()
+        return f"bundled SITL: {cfg.count} {cfg.autopilot} vehicles, speedup {cfg.speedup:g}"
+
+    def stall_reports(self) -> list[str]:
+        return [s for sitl in self.servers if (s := sitl.host_stall_summary()) is not None]
+
+    async def stop(self) -> None:
+        for sitl in self.servers:
+            await sitl.stop()
+
+    @property
+    def sitl(self) -> Any:
+        """The first network's server (None before it started)."""
+        return self.servers[0] if self.servers else None
 
 
 def sitl_config(

@@ -1,0 +1,108 @@
+"""What the flight derives from its mission and its vehicles once they are known: the
+supervisor's policy, the shared frame, the vehicles' velocity loop, the log header."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from swarmctl.control.tracking import VelocityLoop
+from swarmctl.fly.end_plan import EndRules
+from swarmctl.fly.plan import FlightPlan
+from swarmctl.fly.supervisor import Policy
+from swarmctl.link.frames import SharedFrame
+from swarmctl.link.vehicle import Vehicle
+from swarmctl.mission.schema import Mission
+
+
+def policy(
+    mission: Mission,
+    vehicles: Sequence[Vehicle],
+    plan: FlightPlan | None,
+    launch: np.ndarray | None,
+) -> Policy:
+    """The supervisor's policy for the vehicles known so far (and the plan, once made)."""
+    m, fl, vs = mission, mission.flight, vehicles
+    return Policy(
+        failsafe=m.failsafe,
+        sysids=tuple(v.id for v in vs),
+        velocity_mode=tuple(v.dialect.velocity_mode for v in vs),
+        setpoint_timeout=np.array([v.dialect.setpoint_timeout for v in vs], dtype=float),
+        altitudes=np.zeros(len(vs)) if plan is None else plan.altitudes,
+        rate=fl.rate,
+        max_time=fl.max_time,
+        altitude_gain=fl.altitude_gain,
+        max_climb=fl.max_climb,
+        geofence=None if plan is None else plan.geofence,
+        dim=2 if plan is None else plan.dim,
+        launch=launch,
+        layout_speed=layout_speed(mission, plan),
+        tolerance=m.tolerance,
+    )
+
+
+def layout_speed(mission: Mission, plan: FlightPlan | None) -> float:
+    """A 3D formation flies to its landing layout at the leader's speed (within its cap)."""
+    if plan is None:
+        return 1.0
+    cap = plan.setup.leader.speed_cap
+    return min(mission.leader.speed or cap, cap)
+
+
+def column_radius(mission: Mission) -> float:
+    """Horizontal distance within which one vehicle is above another (take-off, landing)."""
+    return max(mission.failsafe.min_separation, 1.0)
+
+
+def end_rules(mission: Mission) -> EndRules:
+    """What the end's plan takes of the mission."""
+    fs = mission.failsafe
+    return EndRules(
+        mission.flight.end, fs.after_hold, fs.hold_time, fs.link_timeout, column_radius(mission)
+    )
+
+
+def velocity_loop(mission: Mission, vehicles: Sequence[Vehicle], standin: bool) -> VelocityLoop:
+    """The vehicles' velocity loop, for the tracking law: their autopilot's (the
+    slowest if they differ), or ideal for the stand-in flying the paper's plant."""
+    sitl = mission.sitl
+    if standin and sitl is not None and sitl.dynamics == "plant":
+        return VelocityLoop(source="the stand-in's plant (an ideal velocity loop)")
+    loops = [v.dialect.velocity_loop for v in vehicles]
+    return max(loops, key=lambda lp: lp.delay + lp.lag)
+
+
+def shared_frame(mission: Mission, vehicles: Sequence[Vehicle], standin: bool) -> SharedFrame:
+    """The mission's origin; on the stand-in, its home; else the first vehicle's home."""
+    origin = mission.flight.origin
+    if origin is None and standin:
+        origin = mission.sitl.home
+    if origin is not None:
+        return SharedFrame(*origin)
+    return SharedFrame.at_home(vehicles[0].telemetry.home)
+
+
+def log_header(
+    mission: Mission,
+    vehicles: Sequence[Vehicle],
+    plan: FlightPlan,
+    frame: SharedFrame,
+    networks: list[dict[str, Any]],
+) -> dict[str, Any]:
+    """The flight log's first line."""
+    m = mission
+    return {
+        "mission": m.name,
+        "method": m.method,
+        "units": m.units,
+        "sysids": [v.id for v in vehicles],
+        "networks": networks,
+        "autopilots": [v.dialect.name for v in vehicles],
+        "offsets": plan.setup.formation.offsets.tolist(),
+        "tolerance": m.tolerance,
+        "origin": [frame.lat, frame.lon, frame.alt],
+        "obstacles": [o.model_dump() for o in m.obstacles],
+        "rate": m.flight.rate,
+    }
