@@ -34,7 +34,7 @@ def formation_from_header(header: dict[str, Any]) -> Formation:
 
 def obstacles_from_header(header: dict[str, Any], where: str = "flight log") -> list[Obstacle]:
     """The header's obstacle specs, validated as the mission file's, as obstacles."""
-    from swarmctl.sim.scenario import obstacle_from_spec
+    from swarmctl.mission.setup import obstacle_from_spec
 
     try:
         specs = _OBSTACLES.validate_python(header.get("obstacles") or [])
