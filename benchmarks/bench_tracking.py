@@ -8,7 +8,8 @@ around the 30 m square (leader from (10, 7.5) to (40, 7.5), (40, 37.5), (10, 37.
 back), held 5 s, landed. Each mission is generated here (not read from ``configs/``, so
 that the benchmark stays the same when those files change) with a ``sitl:`` section:
 the autopilot of the flavour, ``boot: fast`` (armable after 0.5 simulated s, no 41 s
-ArduCopter boot), ``--speedup`` (4), the vehicles standing at the configs' ``start``
+ArduCopter boot), ``--speedup`` (4), vehicles that differ (powered on up to 2 s apart,
+take-off climbs up to 30 % slower, both drawn from the run's seed), the vehicles standing at the configs' ``start``
 (0, 0), (0, 5), (0, 10), (0, 15). Only loopback: the bridge's in-process SITL link is a
 UDP socket on 127.0.0.1; the configs' real links are replaced by a loopback one that is
 never opened. No tlog, no plots.
@@ -175,6 +176,11 @@ def mission_data(
         "boot": "fast",
         "ready_after": 0.5,
         "seed": seed,  # the stand-in's draws (PX4's estimator error): one per run
+        # Vehicles that differ (no clones): powered on up to 2 s apart and climbing at up
+        # to 30 % below the model's rate, both drawn from the seed, so that every run is
+        # another flight on both flavours (ArduCopter's loop has no random part).
+        "power_on": [round(float(x), 2) for x in np.random.default_rng(seed).uniform(0, 2, 4)],
+        "climb_spread": 0.3,
     }
     if tracking:  # e.g. {"velocity_filter": False}: issue 23's parts one at a time
         d["tracking"] = dict(tracking)
