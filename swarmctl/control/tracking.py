@@ -35,25 +35,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
+# VelocityLoop lives in control/loop.py (the link names it without the tracking law);
+# importing it from here goes on working.
+from swarmctl.control.loop import VelocityLoop
 from swarmctl.control.tasks import Array
 
 #: Phase margin the proportional gain is chosen for (T1 with its delay predicted away).
 PHASE_MARGIN_DEG = 60.0
 #: The integral's corner frequency as a share of the crossover (a PI zero well below it).
 INTEGRAL_SHARE = 0.25
-
-
-@dataclass(frozen=True)
-class VelocityLoop:
-    """An autopilot's velocity loop as eq. T1: ``delay`` L (s), ``lag`` τ (s), steady
-    ``ratio`` ρ of the command, and its acceleration limit (m/s²)."""
-
-    delay: float = 0.0
-    lag: float = 0.0
-    ratio: float = 1.0
-    max_accel: float = math.inf
-    #: Where the numbers come from.
-    source: str = "ideal (velocity followed at once)"
 
 
 @dataclass(frozen=True)

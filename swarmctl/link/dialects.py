@@ -13,7 +13,7 @@ from typing import ClassVar
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from swarmctl.control.tracking import VelocityLoop
+from swarmctl.control.loop import VelocityLoop
 from swarmctl.link.errors import UnknownAutopilot
 from swarmctl.link.telemetry import Telemetry
 
