@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 import pymap3d
 from pymavlink.dialects.v20 import common as mavlink
 
+from swarmctl.link.fastpath import VELOCITY_MASK
 from swarmctl_sitl.config import SitlConfig
 from swarmctl_sitl.server import Sitl
 
@@ -28,9 +29,8 @@ Predicate = Callable[[Message], bool]
 
 GCS_SYSID = 255
 GCS_COMPID = M.MAV_COMP_ID_MISSIONPLANNER
-#: SET_POSITION_TARGET type masks: velocity only (as a real ArduCopter SITL flew with
-#: here), position only, and position with a yaw setpoint.
-VELOCITY_MASK = 0x0DC7
+#: SET_POSITION_TARGET type masks: velocity only (the bridge's own, as a real ArduCopter
+#: SITL flew with here), position only, and position with a yaw setpoint.
 POSITION_MASK = 0x0DF8
 POSITION_YAW_MASK = 0x09F8
 FORCE_MAGIC = 21196

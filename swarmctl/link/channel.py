@@ -87,6 +87,11 @@ class Channel:
         self.check()
         self.connection.send(msg, self.address)
 
+    def send_frame(self, frame: bytes) -> None:
+        """One frame already packed with the connection's codec (a setpoint), to this vehicle."""
+        self.check()
+        self.connection.send_frames([frame], [self.address])
+
     async def wait_for(self, kind: str, pred: Predicate | None = None, timeout: float = 5.0):
         """The next ``kind`` message satisfying ``pred`` (TimeoutError after ``timeout`` s)."""
         fut: asyncio.Future = asyncio.get_running_loop().create_future()

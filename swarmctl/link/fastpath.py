@@ -235,7 +235,38 @@ def encode_velocity_setpoints_from(
     """:func:`encode_velocity_setpoints` for frames of several senders in one pass: frame
     i is sent by ``senders[sender[i]]`` (each link has its own sequence numbers and
     signing key and clock: a bridge with a port per vehicle has a sender per vehicle).
-    Each sender advances as if its frames, in order, had been packed by it alone."""
+    Each sender advances as if its frames, in order, had been packed by it alone.
+
+    Every input is checked before any sender is touched (:func:`_checked`); then the
+    headers and payloads of all frames are one numpy record array (:func:`_records`),
+    the senders' sequence numbers move on, and each frame gets its CRC (and signature)
+    in one Python loop (:func:`_finish`)."""
+    target, ms, who, v32 = _checked(sender, target_system, time_boot_ms, velocity)
+    n = len(v32)
+    if n == 0:
+        return []
+    rank, count, used = _ranks(who, len(senders))
+    keys = [mav.signing.secret_key if mav.signing.sign_outgoing else None for mav in senders]
+    signed = np.array([k is not None for k in keys])[who]
+    rec = _records(senders, who, rank, signed, ms, v32, target)
+    rec["type_mask"] = type_mask
+    rec["target_component"] = target_component
+    rec["coordinate_frame"] = coordinate_frame
+    starts, ends = _frame_bounds(rec, coordinate_frame)
+    flat = rec.tobytes()
+    for j in used:
+        senders[j].seq = (senders[j].seq + int(count[j])) & 0xFF
+    if not signed.any():
+        return _finish(flat, starts, ends)
+    prefixes = _signing_prefixes(senders, keys, who, rank, count, used)
+    return _finish(flat, starts, ends, prefixes, [keys[j] for j in who.tolist()])
+
+
+def _checked(
+    sender: np.ndarray, target_system: np.ndarray, time_boot_ms: np.ndarray, velocity: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The inputs as the wire takes them (target, ms, sender, float32 velocity), or the
+    error the caller gets before any sender has moved on."""
     velocity = np.asarray(velocity)
     n = len(velocity)
     if velocity.shape != (n, 3):
@@ -245,25 +276,34 @@ def encode_velocity_setpoints_from(
     who = np.asarray(sender, dtype=np.int64)
     if target.shape != (n,) or ms.shape != (n,) or who.shape != (n,):
         raise ValueError("target_system, time_boot_ms and sender must be (n,) like velocity")
-    v32 = _float32(velocity)
-    if n == 0:
-        return []
-    # Each frame's rank among its sender's frames (the order they are packed in).
+    return target, ms, who, _float32(velocity)
+
+
+def _ranks(who: np.ndarray, senders: int) -> tuple[np.ndarray, np.ndarray, list[int]]:
+    """Each frame's rank among its sender's frames (the order they are packed in), the
+    number of frames of each sender and the senders that have any."""
+    n = len(who)
     order = np.argsort(who, kind="stable")
     sorted_who = who[order]
     first = np.searchsorted(sorted_who, sorted_who, side="left")
     rank = np.empty(n, dtype=np.int64)
     rank[order] = np.arange(n) - first
-    used = np.unique(who).tolist()
-    count = np.bincount(who, minlength=len(senders))
-    keys = []
-    for mav in senders:
-        sig = mav.signing
-        keys.append(sig.secret_key if sig.sign_outgoing else None)
-    signed = np.array([keys[j] is not None for j in range(len(senders))])[who]
-    base_seq = np.array([mav.seq for mav in senders], dtype=np.int64)
+    return rank, np.bincount(who, minlength=senders), np.unique(who).tolist()
 
-    rec = np.zeros(n, dtype=_SETPOINT_RECORD)
+
+def _records(
+    senders: Sequence[mavlink.MAVLink],
+    who: np.ndarray,
+    rank: np.ndarray,
+    signed: np.ndarray,
+    ms: np.ndarray,
+    v32: np.ndarray,
+    target: np.ndarray,
+) -> np.ndarray:
+    """The frames' headers and payloads (no CRC yet), one record each; the fields that
+    are the same in every frame (mask, component, coordinate frame) are the caller's."""
+    rec = np.zeros(len(who), dtype=_SETPOINT_RECORD)
+    base_seq = np.array([mav.seq for mav in senders], dtype=np.int64)
     rec["stx"] = codec.STX_V2
     rec["len"] = SETPOINT_LEN
     rec["incompat"] = np.where(signed, codec.SIGNED, 0)
@@ -276,37 +316,39 @@ def encode_velocity_setpoints_from(
     rec["vx"] = v32[:, 0]
     rec["vy"] = v32[:, 1]
     rec["vz"] = v32[:, 2]
-    rec["type_mask"] = type_mask
     rec["target_system"] = target
-    rec["target_component"] = target_component
-    rec["coordinate_frame"] = coordinate_frame
+    return rec
 
+
+def _frame_bounds(rec: np.ndarray, coordinate_frame: int) -> tuple[list[int], list[int]]:
+    """Where each frame's header and payload start and end in ``rec.tobytes()``: MAVLink 2
+    strips a payload's trailing zero bytes (keeping at least one, as pymavlink does),
+    which with a non-zero last field (the bridge's coordinate frame) strips nothing."""
+    n = len(rec)
     size = _SETPOINT_RECORD.itemsize
     starts = np.arange(n) * size
     if coordinate_frame:
-        ends = starts + size  # the last payload byte is not zero: nothing stripped
+        ends = starts + size
     else:
-        # Trailing-zero truncation, per frame: payload up to its last non-zero byte,
-        # at least one byte (as pymavlink keeps).
         payload = rec.view(np.uint8).reshape(n, size)[:, _HEADER:]
         nonzero = payload != 0
         last = SETPOINT_LEN - np.argmax(nonzero[:, ::-1], axis=1)
         plen = np.where(nonzero.any(axis=1), last, 1)
         rec["len"] = plen
         ends = starts + _HEADER + plen
-    flat = rec.tobytes()
-    for j in used:
-        senders[j].seq = (senders[j].seq + int(count[j])) & 0xFF
+    return starts.tolist(), ends.tolist()
 
-    extra = _SETPOINT_EXTRA
-    crc16 = _crc16
-    if not signed.any():
-        out = []
-        for a, b in zip(starts.tolist(), ends.tolist(), strict=True):
-            body = flat[a:b]
-            out.append(body + crc16(body[1:] + extra).to_bytes(2, "little"))
-        return out
 
+def _signing_prefixes(
+    senders: Sequence[mavlink.MAVLink],
+    keys: list[bytes | None],
+    who: np.ndarray,
+    rank: np.ndarray,
+    count: np.ndarray,
+    used: list[int],
+) -> bytes:
+    """The 7-byte signing prefix (link id, low 48 bits of the timestamp) of every frame,
+    joined; each signing sender's clock moves on past its frames (wall time read once)."""
     now = codec.signing_timestamp()
     stamp0 = np.zeros(len(senders), dtype=np.uint64)
     link = np.zeros(len(senders), dtype=np.uint8)
@@ -317,17 +359,35 @@ def encode_velocity_setpoints_from(
         stamp = max(sig.timestamp, now)
         sig.timestamp = stamp + int(count[j])
         stamp0[j], link[j] = stamp, sig.link_id
-    prefix = np.zeros(n, dtype=_SIGN_PREFIX)
+    prefix = np.zeros(len(who), dtype=_SIGN_PREFIX)
     prefix["link_id"] = link[who]
     # The wire keeps the low 48 bits (codec.pack: struct "<BQ" cut to 7 bytes).
     prefix["timestamp"] = (stamp0[who] + rank.astype(np.uint64)) & 0xFFFF_FFFF_FFFF
-    prefixes = prefix.view(np.uint8).reshape(n, _SIGN_PREFIX.itemsize)[:, :7].tobytes()
+    return prefix.view(np.uint8).reshape(len(who), _SIGN_PREFIX.itemsize)[:, :7].tobytes()
+
+
+def _finish(
+    flat: bytes,
+    starts: list[int],
+    ends: list[int],
+    prefixes: bytes | None = None,
+    keys: list[bytes | None] | None = None,
+) -> list[bytes]:
+    """Each frame of ``flat`` with its CRC and, where its sender has a key, its signature
+    (``prefixes``: 7 bytes per frame, ``keys``: each frame's key or None)."""
+    extra = _SETPOINT_EXTRA
+    crc16 = _crc16
+    if keys is None:
+        out = []
+        for a, b in zip(starts, ends, strict=True):
+            body = flat[a:b]
+            out.append(body + crc16(body[1:] + extra).to_bytes(2, "little"))
+        return out
     sha256 = hashlib.sha256
     out = []
-    for i, (a, b, j) in enumerate(zip(starts.tolist(), ends.tolist(), who.tolist(), strict=True)):
+    for i, (a, b, key) in enumerate(zip(starts, ends, keys, strict=True)):
         body = flat[a:b]
         frame = body + crc16(body[1:] + extra).to_bytes(2, "little")
-        key = keys[j]
         if key is None:
             out.append(frame)
             continue

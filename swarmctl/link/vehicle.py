@@ -16,6 +16,7 @@ from collections import deque
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from swarmctl import timebase
+from swarmctl.link import fastpath
 from swarmctl.link.channel import Channel
 from swarmctl.link.connection import GCS_COMPID, GCS_SYSID
 from swarmctl.link.dialects import Dialect, dialect_for
@@ -25,8 +26,6 @@ from swarmctl.link.streamer import SetpointStreamer
 from swarmctl.link.telemetry import Telemetry
 
 M = mavlink
-#: SET_POSITION_TARGET_LOCAL_NED: velocity only (ignore position, acceleration, yaw, yaw rate).
-VELOCITY_MASK = 0x0DC7
 FORCE = 21196
 #: Vehicle seconds a command waits for its ACK before it is sent again (MAVSDK's 0.5 s).
 #: In vehicle time: under a SITL speedup the vehicle's own timers run as fast as its
@@ -388,29 +387,14 @@ class Vehicle:
         return int((self.telemetry.boot_time or 0.0) * 1000)
 
     def send_setpoint(self) -> None:
-        t = self.telemetry.boot_time or 0.0
+        """Send the current velocity once, encoded as every setpoint of the bridge is
+        (:func:`fastpath.encode_velocity_setpoints`, the streamer's batches too), with
+        this connection's sequence numbers and signing."""
         self.note_sent(timebase.now())
-        n, e, d = self.velocity
-        self.ch.send(
-            M.MAVLink_set_position_target_local_ned_message(
-                int(t * 1000),
-                self.sysid,
-                1,
-                M.MAV_FRAME_LOCAL_NED,
-                VELOCITY_MASK,
-                0,
-                0,
-                0,
-                n,
-                e,
-                d,
-                0,
-                0,
-                0,
-                0,
-                0,
-            )
+        (frame,) = fastpath.encode_velocity_setpoints(
+            self.ch.connection.codec, [self.sysid], [self.setpoint_time_ms], [self.velocity]
         )
+        self.ch.send_frame(frame)
 
     async def start_velocity_control(self) -> None:
         """Stream setpoints and enter the mode that follows them (PX4 OFFBOARD, ArduPilot GUIDED).
