@@ -22,6 +22,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+from fastcrc.crc16 import mcrf4xx as _crc16
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from swarmctl import timebase
@@ -141,7 +142,7 @@ class Connection(asyncio.DatagramProtocol):
         #: ``tap(frame)`` for every checked frame received (see the class docstring).
         self.taps: list[Callable[[bytes], None]] = []
         self.stream: StreamTransport | None = None
-        self._splitter = FrameSplitter(self._decode)
+        self._splitter = FrameSplitter(self._intact)
         self._ever_up = False
         #: On a stream: sequence numbers per (sysid, compid), evidence times per sysid.
         self._sequences: dict[tuple[int, int], _Sequence] = {}
@@ -245,138 +246,113 @@ class Connection(asyncio.DatagramProtocol):
         pass
 
     def datagram_received(self, data: bytes, addr: Address) -> None:
+        when = time.time() if self.tlog is not None else 0.0
         if (
-            self.fast_positions
-            and data[:1] == b"\xfd"
-            and data[7:10] == _POSITION_ID
-            and len(data) == codec.frame_length(data, 0)
-            and fastpath.position_crc_ok(data)
+            data[:1] == b"\xfd"
+            and len(data) >= 10
+            and codec.frame_length(data, 0) == len(data)
+            and self._intact(data)
         ):
             # The commonest datagram by far (PX4 sends each message in its own): one
-            # whole position frame, straight to its vehicle. (A bad CRC takes the
-            # general path: resynchronised byte by byte, a frame inside is not lost.)
-            self._one_position(data, addr)
+            # whole, intact MAVLink 2 frame, which is all codec.split would find in it.
+            # (A bad CRC takes the general path: resynchronised byte by byte, a frame
+            # inside is not lost.)
+            self._ingest(data, addr, when)
             return
-        if self.accept is not None:
-            data = self._drop_unused(data)
-            if not data:
-                return
-        frames, _used, _junk, garbage = codec.split(data, self._decode, unknown_ids=True)
-        c = self.counters
-        c.garbage += garbage
-        if not frames:
-            return
-        tlog = self.tlog
-        when = time.time() if tlog is not None else 0.0
-        taps = self.taps
-        for frame, m in frames:
-            if self.signing_key is not None and not self._accept(frame, m):
-                continue
-            c.received += 1
-            if m is POSITION:
-                if tlog is not None:
-                    tlog.write(frame, when)
-                if taps and not _is_own_frame(frame):
-                    self._tap(frame)
-                self._route_position(frame, addr)
-                continue
-            if _is_own(m):
-                continue
-            if tlog is not None:
-                tlog.write(frame, when)
-            if taps:
-                self._tap(frame)
-            self._route(m, addr)
+        frames, _used, _junk, garbage = codec.split(data, self._intact, unknown_ids=True)
+        self.counters.garbage += garbage
+        for frame, _ in frames:
+            self._ingest(frame, addr, when)
 
-    def _drop_unused(self, data: bytes) -> bytes:
-        """``data`` without its whole, delimited frames of ids not in ``accept`` (counted).
+    def _intact(self, frame: bytes) -> bool | None:
+        """What :func:`codec.split` asks of the bytes it cut off: True when they are a
+        frame (a matching CRC; an id the dialect does not know has none and is taken on
+        its length, as pymavlink takes it), None to resynchronise one byte on.
 
-        A datagram usually holds one frame: that case costs a header read. Bytes that are
-        not such a frame are left for :func:`codec.split` (garbage, a truncated frame).
+        Only the CRC (fastcrc): no message is decoded before :meth:`_ingest` has passed
+        the frame's id. With ``fast_positions`` a GLOBAL_POSITION_INT must also have the
+        payload the fast path can unpack (at most 28 bytes).
         """
-        accept, n = self.accept, len(data)
-        if n < 10:
-            return data
-        keep: list[bytes] | None = None
-        i = start = 0
-        while i + 10 <= n and data[i] in (codec.STX_V2, codec.STX_V1):
-            length = codec.frame_length(data, i)
-            end = i + length
-            if length < 0 or end > n or (end < n and data[end] not in (codec.STX_V2, codec.STX_V1)):
-                break
-            if codec.message_id(data, i) not in accept:
-                self.counters.unused += 1
-                if self.taps:
-                    self._tap_unused(data[i:end])
-                if keep is None:
-                    keep = []
-                keep.append(data[start:i])
-                start = end
-            i = end
-        if keep is None:
-            return data
-        keep.append(data[start:])
-        return b"".join(keep)
+        if self.fast_positions and frame[0] == codec.STX_V2 and frame[7:10] == _POSITION_ID:
+            return True if fastpath.position_crc_ok(frame) else None
+        cls = _MESSAGES.get(codec.message_id(frame, 0))
+        if cls is None:
+            return True
+        return True if _crc_matches(frame, cls.crc_extra) else None
+
+    def _ingest(self, frame: bytes, addr: Address, when: float, stream: bool = False) -> None:
+        """One whole, intact frame from ``addr`` (received at ``when``, Unix seconds),
+        through the one order that UDP, TCP and serial share:
+
+        1. **id filter** (``accept``): a frame of an id the bridge does not use is
+           counted ``unused`` and goes no further: never decoded, never logged; only
+           when someone taps the link is it checked (a MAVLink 2 frame of a known id,
+           not our own echo, its signature with a key) and tapped;
+        2. **signature** (with a key): a refused frame is counted and dropped, it
+           changes no state;
+        3. ``received`` counts it;
+        4. **our own echo** (our system and component id, sent back by a radio or a
+           router) is dropped: not logged, not tapped, not routed;
+        5. the **tlog**, 6. the **taps** get the frame;
+        7. on a byte stream (``stream``) its **sequence number** is checked for a
+           shared system id;
+        8. **decoded** and routed: a GLOBAL_POSITION_INT with ``fast_positions`` by
+           :mod:`swarmctl.link.fastpath` straight into the vehicle's telemetry, any
+           other frame by pymavlink into its vehicle's channel.
+        """
+        if frame[0] == codec.STX_V2:
+            mid = frame[7] | frame[8] << 8 | frame[9] << 16
+            own = frame[5] == GCS_SYSID and frame[6] == GCS_COMPID
+        else:
+            mid = frame[5]
+            own = frame[3] == GCS_SYSID and frame[4] == GCS_COMPID
+        c = self.counters
+        if self.accept is not None and mid not in self.accept:
+            c.unused += 1
+            if self.taps and not own:
+                self._tap_unused(frame, mid)
+            return
+        if self.signing_key is not None and not self._signature_ok(frame):
+            return
+        c.received += 1
+        if own:
+            return
+        if self.tlog is not None:
+            self.tlog.write(frame, when)
+        if self.taps:
+            self._tap(frame)
+        if stream:
+            self._check_sequence(frame, when)
+        if mid == fastpath.POSITION_ID and self.fast_positions and frame[0] == codec.STX_V2:
+            self._route_position(frame, addr)
+            return
+        try:
+            m = self.parser.decode(bytearray(frame))
+        except Exception:  # not after a matching CRC; were it to happen, no frame
+            c.garbage += 1
+            return
+        if self.signing_key is not None:
+            codec.mark_signed(m, frame)
+        self._route(m, addr)
+
+    def _tap_unused(self, frame: bytes, mid: int) -> None:
+        """A frame the bridge does not read, tapped if it is what a tap expects: MAVLink
+        2 of a known id (its CRC is checked), its signature good when there is a key."""
+        if frame[0] != codec.STX_V2 or mid not in _MESSAGES:
+            return
+        if self.signing_key is None or self._signature_ok(frame):
+            self._tap(frame)
 
     def _tap(self, frame: bytes) -> None:
         for tap in self.taps:
             with contextlib.suppress(Exception):  # a broken listener must never stop the link
                 tap(frame)
 
-    def _tap_unused(self, frame: bytes) -> None:
-        """A frame the hot path drops unread, checked as any other before it is tapped:
-        its CRC (MAVLink 2, a known id), its signature with a key; never our own echo."""
-        if frame[0] != codec.STX_V2 or _is_own_frame(frame):
-            return
-        cls = mavlink.mavlink_map.get(codec.message_id(frame, 0))
-        if cls is None or not fastpath.crc_ok(frame, cls.crc_extra):
-            self.counters.garbage += 1
-            return
-        if self.signing_key is not None and not self._signature_ok(frame):
-            return
-        self._tap(frame)
-
-    def _decode(self, frame: bytes) -> mavlink.MAVLink_message | object | None:
-        """The message of one frame (CRC, payload; no signing); raises if it is none.
-
-        With ``fast_positions`` a GLOBAL_POSITION_INT is only CRC-checked here (POSITION,
-        or None when its CRC fails): it is unpacked once accepted.
-        """
-        if self.fast_positions and frame[0] == codec.STX_V2 and frame[7:10] == _POSITION_ID:
-            return POSITION if fastpath.position_crc_ok(frame) else None
-        return self.parser.decode(bytearray(frame))
-
-    def _one_position(self, frame: bytes, addr: Address) -> None:
-        """A datagram that is one GLOBAL_POSITION_INT frame with a good CRC: what
-        :func:`codec.split` and the loop of :meth:`datagram_received` would do with it,
-        without them (signature, counters, tlog, the vehicle's telemetry)."""
-        c = self.counters
-        if self.signing_key is not None and not self._accept(frame, POSITION):
-            return
-        c.received += 1
-        if self.tlog is not None:
-            self.tlog.write(frame, time.time())
-        if self.taps:
-            self._tap(frame)
-        self._route_position(frame, addr)
-
     def _route_position(self, frame: bytes, addr: Address) -> None:
         """A CRC- and signature-checked GLOBAL_POSITION_INT into its vehicle's telemetry."""
-        sysid, compid = frame[5], frame[6]
-        if sysid == GCS_SYSID and compid == GCS_COMPID:
-            return  # our own echo
-        ch = self.channels.get(sysid)
+        ch = self.channels.get(frame[5])
         if ch is not None and addr == ch.address:
             ch.deliver_position(fastpath.unpack_position(frame), frame)
-
-    def _accept(self, frame: bytes, m: mavlink.MAVLink_message) -> bool:
-        """Whether a frame's signature and timestamp are good (the message then marked
-        signed, as pymavlink does); counts the refused."""
-        if not self._signature_ok(frame):
-            return False
-        if m is not POSITION:
-            codec.mark_signed(m, frame)
-        return True
 
     def _signature_ok(self, frame: bytes) -> bool:
         """:func:`codec.verify` with this link's key and replay state; a refusal counted."""
@@ -390,43 +366,16 @@ class Connection(asyncio.DatagramProtocol):
 
     # --- receiving on a byte stream (TCP, serial) --------------------------------------------
     def _stream_received(self, data: bytes) -> None:
-        sp, c = self._splitter, self.counters
+        sp = self._splitter
         before = sp.garbage
         frames = sp.feed(data)
-        c.garbage += sp.garbage - before
+        self.counters.garbage += sp.garbage - before
         if not frames:
             return
         addr = self.stream.address
-        tlog = self.tlog
         when = time.time()
-        taps = self.taps
-        for frame, m in frames:
-            if self.accept is not None and codec.message_id(frame, 0) not in self.accept:
-                c.unused += 1
-                if taps:
-                    self._tap_unused(frame)
-                continue
-            if self.signing_key is not None and not self._accept(frame, m):
-                continue
-            c.received += 1
-            if m is POSITION:
-                if _is_own_frame(frame):
-                    continue
-                if tlog is not None:
-                    tlog.write(frame, when)
-                if taps:
-                    self._tap(frame)
-                self._check_sequence(frame, when)
-                self._route_position(frame, addr)
-                continue
-            if _is_own(m):
-                continue
-            if tlog is not None:
-                tlog.write(frame, when)
-            if taps:
-                self._tap(frame)
-            self._check_sequence(frame, when)
-            self._route(m, addr)
+        for frame, _ in frames:
+            self._ingest(frame, addr, when, stream=True)
 
     def _stream_state(self, up: bool) -> None:
         if up:
@@ -472,7 +421,7 @@ class Connection(asyncio.DatagramProtocol):
             )
 
     def _route(self, m: mavlink.MAVLink_message, addr: Address) -> None:
-        """A checked message (never our own echo: both receive paths drop it first) to its
+        """A checked message (never our own echo: :meth:`_ingest` drops it first) to its
         vehicle's channel; a first autopilot HEARTBEAT makes the channel."""
         sysid = m.get_srcSystem()
         ch = self.channels.get(sysid)
@@ -630,8 +579,8 @@ class Connection(asyncio.DatagramProtocol):
             await asyncio.sleep(self.heartbeat_period)
 
 
-#: What :meth:`Connection._decode` returns for a position frame left to the fast path.
-POSITION = object()
+#: The message classes of the dialect, by id (CRC extras for :meth:`Connection._intact`).
+_MESSAGES = mavlink.mavlink_map
 _POSITION_ID = fastpath.POSITION_ID.to_bytes(3, "little")
 #: Socket buffers asked for (the kernel caps them at net.core.rmem_max / wmem_max): a
 #: link that carries hundreds of vehicles receives bursts (a vehicle's unasked streams
@@ -648,11 +597,13 @@ def _grow_buffers(sock) -> None:
             sock.setsockopt(socket.SOL_SOCKET, opt, SOCKET_BUFFER)
 
 
-def _is_own_frame(frame: bytes) -> bool:
-    """:func:`_is_own` of a MAVLink 2 frame, from its header."""
-    return frame[5] == GCS_SYSID and frame[6] == GCS_COMPID
-
-
-def _is_own(m: mavlink.MAVLink_message) -> bool:
-    """A frame with our identity: our own, echoed back by the link (radios do)."""
-    return m.get_srcSystem() == GCS_SYSID and m.get_srcComponent() == GCS_COMPID
+def _crc_matches(frame: bytes, crc_extra: int) -> bool:
+    """Whether a whole frame's X.25 CRC (seeded with its message's ``crc_extra``)
+    matches: MAVLink 2 by :func:`fastpath.crc_ok`, MAVLink 1 (6-byte header, never
+    signed) here."""
+    if frame[0] == codec.STX_V2:
+        return fastpath.crc_ok(frame, crc_extra)
+    end = 6 + frame[1]
+    if len(frame) != end + 2:
+        return False
+    return _crc16(frame[1:end] + bytes([crc_extra])) == frame[end] | frame[end + 1] << 8
