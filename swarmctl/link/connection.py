@@ -9,9 +9,11 @@ The connection owns the socket (UDP), or the byte stream (TCP, serial: see
 Incoming signatures are checked by the codec, not by pymavlink: pymavlink's
 ``check_signature`` stores a stream's timestamp before it verifies the HMAC, so one
 forged frame with a far-future timestamp would lock the bridge out of a signed
-vehicle. Frames are split by the codec, decoded (CRC, payload) by a pymavlink
-MAVLink that has no signing configured, and verified by the codec (with a key) before
-anything else sees them; a refused frame changes no state.
+vehicle. Frames are split by the codec (their CRC checked), and each goes through
+:meth:`Connection._ingest`, the one receive path of UDP, TCP and serial: id filter,
+signature (the codec's, with a key), our own echo, tlog, taps, decoding (a pymavlink
+MAVLink that has no signing configured, or the fast path); a refused frame changes
+no state.
 """
 
 from __future__ import annotations
@@ -81,8 +83,8 @@ class Counters:
     #: correctly signed but not newer than its stream's last frame (a replay), or a
     #: new stream more than a minute older than our clock.
     replayed: int = 0
-    #: Frames of message ids the bridge does not use, dropped by their header before any
-    #: decoding (only with ``Connection(accept=...)``).
+    #: Frames of message ids the bridge does not use, dropped by their header (after the
+    #: CRC, before any decoding; only with ``Connection(accept=...)``).
     unused: int = 0
     #: TCP/serial: times the stream came back after it was lost.
     reconnects: int = 0
@@ -117,8 +119,8 @@ class Connection(asyncio.DatagramProtocol):
 
     The bridge's hot path (``accept``, ``fast_positions``): with ``accept`` (message ids),
     a frame of any other id is dropped by its header (counted ``unused``) before any
-    decoding, provided the frame is whole and delimited (the next byte starts a frame or
-    the datagram ends), so garbage still resynchronises byte by byte. With
+    decoding, once its CRC has shown it is a frame (so garbage still resynchronises
+    byte by byte, on a datagram as on a stream). With
     ``fast_positions`` a GLOBAL_POSITION_INT is checked (CRC, then signature) and
     unpacked by :mod:`swarmctl.link.fastpath` straight into the vehicle's telemetry,
     with no pymavlink object (one is built only while someone waits for one).

@@ -5,7 +5,7 @@ which frames may be split across reads and garbage (line noise, a half frame fro
 before a reconnect) may sit between frames. :class:`FrameSplitter` cuts such a stream
 into frames with :func:`swarmctl.link.codec.split` (as the SITL stand-in does): it
 reads the length from each header, waits for the rest of the frame, lets the caller
-decode it (CRC, payload) and, when that fails, moves on by one byte, so that a valid
+check it (its CRC) and, when that fails, moves on by one byte, so that a valid
 frame hidden behind a false start byte is not lost.
 
 Both transports reconnect by themselves with a growing delay (TCP when the peer closes
@@ -33,16 +33,14 @@ RECONNECT_MAX = 2.0
 #: A link that stayed up this long (s) resets the delay to RECONNECT_FIRST.
 STABLE_AFTER = 5.0
 
-#: What a decode callback may return for a well-formed frame refused by signing.
-REJECTED = object()
-Decoded = object  # a MAVLink message, REJECTED, or None (not a frame)
+Decoded = object  # what the callback says of a frame: anything but None (not a frame)
 
 
 class FrameSplitter:
     """Cuts a MAVLink byte stream into frames, keeping a partial frame for the next read.
 
     ``feed(data)`` returns ``[(frame_bytes, decoded), ...]`` for every frame that
-    ``decode`` accepted (a message) or refused for its signature (``REJECTED``);
+    ``decode`` accepted (did not return None: the connection's only checks the CRC);
     ``garbage`` counts the stretches of bytes that were no frame (one per stretch, even
     when a stretch spans several reads).
 
