@@ -9,6 +9,7 @@ trajectory, eq. 2) and the phase is kept, so a formed swarm does not gather agai
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -20,6 +21,7 @@ from swarmctl.control.methods import FormationController, make_controller
 from swarmctl.control.metrics import formation_status
 from swarmctl.control.obstacles import Ball, Obstacle
 from swarmctl.control.pacing import RoutePace
+from swarmctl.control.progress import MissionProgress
 from swarmctl.control.reference import SmoothedTrajectory, smooth
 from swarmctl.control.setup import FormationSetup
 from swarmctl.control.tasks import Array
@@ -27,6 +29,8 @@ from swarmctl.control.velocity_estimator import VelocityEstimator
 
 #: Builds of a new route at most, to start its reference where the one flown is.
 ROUTE_FITS = 4
+#: The flight's one swarm, as :class:`MissionProgress` addresses it.
+_SWARM = np.zeros(1, dtype=np.int64)
 
 
 @dataclass(frozen=True)
@@ -64,14 +68,31 @@ class FormationControl:
             setup.leader,
             self.ctrl.lam,
         )
-        self.released_at: float | None = 0.0 if setup.leader_start == "start" else None
-        self.formed_at: float | None = None
+        #: Formed → released → trajectory over, as the simulator keeps it (one swarm).
+        self.progress = MissionProgress.start(1, setup.leader_start == "start")
         self.held_since: float | None = None
         self.t_prev: float | None = None
         #: The vehicles' velocity estimate (eqs. V1-V5) and the route's pace (P1-P5).
         self.estimator = VelocityEstimator() if setup.velocity_filter else None
         self.pace = RoutePace(setup.pacing) if setup.pacing is not None else None
         self._errors: np.ndarray | None = None  # the last tick's slot errors
+
+    @property
+    def released_at(self) -> float | None:
+        """Vehicle time at which the route started (moved later by a pause and by the
+        pace), None while it waits for the formation."""
+        t = float(self.progress.released_at[0])
+        return None if t == math.inf else t
+
+    @released_at.setter
+    def released_at(self, t: float | None) -> None:
+        self.progress.released_at[0] = math.inf if t is None else t
+
+    @property
+    def formed_at(self) -> float | None:
+        """Vehicle time at which the formation was first reached (None: not yet)."""
+        t = float(self.progress.formed_at[0])
+        return None if math.isnan(t) else t
 
     def _fly_slots(self, slots: np.ndarray, lam: float | None, phase2: bool) -> None:
         """Fly the formation's ``slots`` (indices into ``sc.formation``) with a new controller."""
@@ -183,21 +204,9 @@ class FormationControl:
         """
         dt = 0.0 if self.t_prev is None else max(t - self.t_prev, 0.0)
         self.t_prev = t
-        obstacles: list[Obstacle] = list(self.sc.obstacles)
-        if foreign is not None:
-            obstacles += [Ball(np.asarray(p, float), self.foreign_radius) for p in foreign]
-        self.leader.obstacles = obstacles
-        released = self.released_at is not None and t >= self.released_at
-        rate, rate_dot = 1.0, 0.0
-        route = self.leader.trajectory
-        if self.pace is not None and released and self.formed_at is not None:
-            sigma = t - dt - self.released_at  # the route time at the last tick
-            if sigma < route.duration and dt > 0:
-                speed = float(np.linalg.norm(route.velocity_at(max(sigma, 0.0))))
-                errors = np.zeros(0) if self._errors is None else self._errors
-                rate = self.pace.update(dt, self._cannot_follow(errors), speed)
-                self.released_at += (1.0 - rate) * dt  # σ̇ = r (eq. P5)
-            rate, rate_dot = self.pace.rate, self.pace.rate_dot
+        self._see_foreign(foreign)
+        released = bool(self.progress.released(t, _SWARM)[0])
+        rate, rate_dot = self._pace_route(t, dt, released)
         tau = 0.0 if self.released_at is None else t - self.released_at
         xr = self.leader.position.copy()
         if dt > 0:
@@ -207,43 +216,15 @@ class FormationControl:
         if self.estimator is not None and velocity is not None:
             velocity = self.estimator.update(dt, x, velocity, 0.0 if age is None else age)
         v = self.ctrl.velocity(x, xr, vr, t, self.leader.acceleration, velocity, age, dt)
-        # Errors at the instant of each position: the slots where they were then, i.e.
-        # the position carried forward by the leader's motion over its age (and compared
-        # with the slots of this tick's leader, not of the one just stepped ahead).
-        x_now = x if age is None else x + np.asarray(age, float)[:, None] * vr
-        slots = self.formation.slots(xr)
-        errors, reached = formation_status(x_now, slots, self.sc.tolerance)
-        self._errors = np.asarray(errors, float)
-        reached = bool(reached) and int(self.ctrl.phase) == 2
-        if reached and self.formed_at is None:
-            self.formed_at = t
-            if self.released_at is None:
-                self.released_at = t
-        trajectory_over = (
-            self.released_at is not None
-            and t - self.released_at >= self.leader.trajectory.duration
-            and np.linalg.norm(self.leader.velocity) < 1e-3 * self.sc.control.s_max
-        )
-        if reached and trajectory_over:
-            self.held_since = t if self.held_since is None else self.held_since
-        else:
-            self.held_since = None
-        done = self.held_since is not None and t - self.held_since >= self.hold_at_end
-        if int(self.ctrl.phase) == 1:
-            phase = "gather"
-        elif self.released_at is None or (not reached and self.formed_at is None):
-            phase = "form"
-        elif trajectory_over:
-            phase = "hold"
-        else:
-            phase = "trajectory"
+        errors, reached, slots = self._slot_errors(x, xr, vr, age)
+        trajectory_over, done = self._progress_at(t, reached)
         nominal = self.leader.nominal(max(tau, 0.0) if released else 0.0)
         return Step(
             v=np.asarray(v),
             errors=np.asarray(errors),
             formation_error=float(errors.sum()),
             reached=reached,
-            phase=phase,
+            phase=self._phase(reached, trajectory_over),
             ctrl_phase=int(self.ctrl.phase),
             leader=self.leader.position.copy(),
             nominal=np.asarray(nominal),
@@ -252,6 +233,68 @@ class FormationControl:
             route_rate=rate,
             route_time=self._route_time(),
         )
+
+    def _see_foreign(self, foreign: Array | None) -> None:
+        """The leader's obstacles this tick: the mission's and each foreign vehicle."""
+        obstacles: list[Obstacle] = list(self.sc.obstacles)
+        if foreign is not None:
+            obstacles += [Ball(np.asarray(p, float), self.foreign_radius) for p in foreign]
+        self.leader.obstacles = obstacles
+
+    def _pace_route(self, t: float, dt: float, released: bool) -> tuple[float, float]:
+        """The route clock's rate and its derivative (eqs. P1-P5; 1 and 0 unpaced). A
+        released, formed route is slowed while the vehicles cannot follow: its release
+        time moves later by what its clock lost (σ̇ = r, eq. P5)."""
+        if self.pace is None or not released or self.formed_at is None:
+            return 1.0, 0.0
+        route = self.leader.trajectory
+        sigma = t - dt - self.released_at  # the route time at the last tick
+        if sigma < route.duration and dt > 0:
+            speed = float(np.linalg.norm(route.velocity_at(max(sigma, 0.0))))
+            errors = np.zeros(0) if self._errors is None else self._errors
+            rate = self.pace.update(dt, self._cannot_follow(errors), speed)
+            self.released_at += (1.0 - rate) * dt
+        return self.pace.rate, self.pace.rate_dot
+
+    def _slot_errors(
+        self, x: Array, xr: Array, vr: Array, age: Array | None
+    ) -> tuple[np.ndarray, bool, Array]:
+        """Each vehicle's distance to its slot, whether all are in (in Phase 2), and the
+        slots. Errors at the instant of each position: the slots where they were then,
+        i.e. the position carried forward by the leader's motion over its age (and
+        compared with the slots of this tick's leader, not of the one just stepped
+        ahead)."""
+        x_now = x if age is None else x + np.asarray(age, float)[:, None] * vr
+        slots = self.formation.slots(xr)
+        errors, reached = formation_status(x_now, slots, self.sc.tolerance)
+        self._errors = np.asarray(errors, float)
+        return errors, bool(reached) and int(self.ctrl.phase) == 2, slots
+
+    def _progress_at(self, t: float, reached: bool) -> tuple[bool, bool]:
+        """Formed → released → trajectory over (:class:`MissionProgress`), then the hold
+        at the end: whether the route is over, and whether the formation has held on
+        its end for ``hold_at_end`` (the mission is done)."""
+        self.progress.formed(np.array([reached]), t, _SWARM)
+        speed = np.array([np.linalg.norm(self.leader.velocity)])
+        over = bool(
+            self.progress.trajectory_over(
+                t, _SWARM, self.leader.trajectory.duration, speed, self.sc.control.s_max
+            )[0]
+        )
+        if reached and over:
+            self.held_since = t if self.held_since is None else self.held_since
+        else:
+            self.held_since = None
+        done = self.held_since is not None and t - self.held_since >= self.hold_at_end
+        return over, done
+
+    def _phase(self, reached: bool, trajectory_over: bool) -> str:
+        """The phase the flight shows: gather, form, trajectory or hold."""
+        if int(self.ctrl.phase) == 1:
+            return "gather"
+        if self.released_at is None or (not reached and self.formed_at is None):
+            return "form"
+        return "hold" if trajectory_over else "trajectory"
 
     def _cannot_follow(self, errors: np.ndarray) -> np.ndarray:
         """The errors of eq. P1 that count: of the vehicles that cannot follow, whose
