@@ -23,6 +23,7 @@ from swarmctl.control.metrics import (
     slots_uniquely_held,
 )
 from swarmctl.control.obstacles import inside_any
+from swarmctl.control.progress import MissionProgress
 from swarmctl.control.reference import smooth
 from swarmctl.control.tasks import Array
 from swarmctl.sim.scenario import Scenario
@@ -106,6 +107,40 @@ class Outcome:
         return self.converged & ~self.obstacle_entry & ~self.deadlocked
 
 
+@dataclass
+class _Run:
+    """The state of one :func:`run`: the batch's controller, leader and plant, the active
+    swarms (``idx``: their indices into the batch; ``x`` their positions) and what is
+    recorded of each swarm over the whole batch (arrays of ``B``)."""
+
+    sc: Scenario
+    method: str
+    ctrl: FormationController
+    leader: ModifiedLeader
+    single: bool
+    progress: MissionProgress
+    idx: np.ndarray
+    x: Array
+    switch_time: Array
+    end_time: Array
+    final_errors: Array
+    final_positions: Array
+    final_leader: Array
+    min_sep: Array
+    entered: np.ndarray
+    deadlocked: np.ndarray
+    final_phase: np.ndarray
+    history: History | None
+    #: Stall rule: a Phase-2 swarm whose formation error fell by less than STALL_GAIN
+    #: over a formation-crossing time λ/S_max is stuck at (or creeping towards) an
+    #: equilibrium that is not the formation; it is ended early as a failure.
+    stall_window: int
+    checkpoint_error: Array
+    stalled: np.ndarray
+    finished_at: Array
+    done_count: int = 0
+
+
 def run(
     scenario: Scenario,
     starts: Array,
@@ -119,133 +154,181 @@ def run(
 
     A swarm is done once it has reached the formation and its leader has finished its
     trajectory (at once for a still leader), or once it has stalled (see the stall rule
-    below; ``stop_stalled=False`` runs every failure to the horizon instead).
+    of :class:`_Run`; ``stop_stalled=False`` runs every failure to the horizon instead).
     ``settle`` keeps a finished swarm flying that much longer, so that the record shows
     it holding the formation. ``on_step(done, total)`` reports progress.
     """
-    method = method or scenario.method
-    sc = scenario
+    r = _start(scenario, starts, method or scenario.method, record)
+    sc = r.sc
+    steps = round(sc.horizon / sc.dt)
+    for k in range(steps):
+        t = k * sc.dt
+        v, phase = _advance(r, t)
+        t1 = t + sc.dt
+        errors, reached = _observe(r, t, t1, phase)
+        if r.history is not None:
+            _record(r, t1, v, phase, errors)
+        done = _done(r, k, t1, reached, errors, phase, stop_stalled, settle)
+        last = k == steps - 1
+        if (k % COMPACT_EVERY == 0 and done.any()) or last:
+            _retire(r, done | last, t1, errors, phase)
+            if on_step is not None:
+                on_step(r.done_count, len(starts))
+            if r.idx.size == 0:
+                break
+    return _outcome(r)
+
+
+def _start(sc: Scenario, starts: Array, method: str, record: bool) -> _Run:
+    """Every swarm of the batch at t = 0, and the controller and leader that fly them."""
     B, n, d = starts.shape
-    formation = sc.formation
-    ctrl = make_controller(method, formation, sc.control)
+    ctrl = make_controller(method, sc.formation, sc.control)
     single = _unbatched(n, B)
     ctrl.reset(() if single else (B,))
     trajectory = smooth(sc.trajectory, sc.setup.reference)
-    leader = ModifiedLeader(trajectory, sc.obstacles, sc.leader, ctrl.lam, (B,))
-    F, G, F_hat, G_pinv = sc.plant.F, sc.plant.G, sc.plant.F_hat, sc.plant.G_pinv
-    eps = sc.tolerance
-    finish = trajectory.duration
-
-    idx = np.arange(B)  # batch index of each active swarm
     x = starts.astype(float).copy()
-    release = np.zeros(B) if sc.leader_start == "start" else np.full(B, np.inf)
-    converge_time = np.full(B, np.nan)
-    switch_time = np.full(B, np.nan)
-    end_time = np.full(B, np.nan)
-    final_errors = np.full((B, n), np.nan)
-    final_positions = np.full((B, n, d), np.nan)
-    final_leader = np.full((B, d), np.nan)
-    min_sep = _min_separation(single, x) if n > 1 else np.full(B, np.inf)
-    entered = inside_any(x, sc.obstacles, 0.0).any(axis=-1)
-    deadlocked = np.zeros(B, dtype=bool)
-    final_phase = np.ones(B, dtype=np.int8)
-    history = History() if record else None
-    # Stall rule: a Phase-2 swarm whose formation error fell by less than STALL_GAIN
-    # over a formation-crossing time λ/S_max is stuck at (or creeping towards) an
-    # equilibrium that is not the formation; it is ended early as a failure.
-    stall_window = max(1, round(ctrl.lam / sc.control.s_max / sc.dt))
-    checkpoint_error = np.full(B, np.inf)
-    stalled = np.zeros(B, dtype=bool)
-    finished_at = np.full(B, np.nan)
+    return _Run(
+        sc=sc,
+        method=method,
+        ctrl=ctrl,
+        leader=ModifiedLeader(trajectory, sc.obstacles, sc.leader, ctrl.lam, (B,)),
+        single=single,
+        progress=MissionProgress.start(B, sc.leader_start == "start"),
+        idx=np.arange(B),
+        x=x,
+        switch_time=np.full(B, np.nan),
+        end_time=np.full(B, np.nan),
+        final_errors=np.full((B, n), np.nan),
+        final_positions=np.full((B, n, d), np.nan),
+        final_leader=np.full((B, d), np.nan),
+        min_sep=_min_separation(single, x) if n > 1 else np.full(B, np.inf),
+        entered=inside_any(x, sc.obstacles, 0.0).any(axis=-1),
+        deadlocked=np.zeros(B, dtype=bool),
+        final_phase=np.ones(B, dtype=np.int8),
+        history=History() if record else None,
+        stall_window=max(1, round(ctrl.lam / sc.control.s_max / sc.dt)),
+        checkpoint_error=np.full(B, np.inf),
+        stalled=np.zeros(B, dtype=bool),
+        finished_at=np.full(B, np.nan),
+    )
 
-    steps = round(sc.horizon / sc.dt)
-    done_count = 0
-    for k in range(steps):
-        t = k * sc.dt
-        released = release[idx] <= t
-        tau = t - release[idx]
-        xr = leader.position.copy()
-        vr = leader.step(tau, t, sc.dt, released)
-        v = _velocity(ctrl, single, x, xr, vr, t, leader.acceleration)
-        phase = np.atleast_1d(ctrl.phase)  # (batch,) also for a single swarm
-        u = lti_control(v, F_hat, G_pinv)
-        x = x + (F + u @ G.T) * sc.dt
-        t1 = t + sc.dt
 
-        slots = formation.slots(leader.position)
-        errors, reached = _status(single, x, slots, eps)
-        newly = reached & np.isnan(converge_time[idx])
-        converge_time[idx[newly]] = t1
-        release[idx[newly & (release[idx] == np.inf)]] = t1
-        switched = (phase == 2) & np.isnan(switch_time[idx])
-        switch_time[idx[switched]] = t
-        if n > 1:
-            min_sep[idx] = np.minimum(min_sep[idx], _min_separation(single, x))
-        if sc.obstacles:
-            entered[idx] |= inside_any(x, sc.obstacles, t1).any(axis=-1)
-        if history is not None:
-            history.t.append(t1)
-            history.x.append(x[0].copy())
-            history.v.append(v[0].copy())
-            history.leader.append(leader.position[0].copy())
-            history.nominal.append(leader.nominal(np.maximum(t1 - release[0], 0.0)))
-            history.phase.append(int(phase[0]))
-            history.errors.append(errors[0].copy())
+def _advance(r: _Run, t: float) -> tuple[Array, np.ndarray]:
+    """One step of the active swarms from ``t``: the leader, the controller's command
+    and the plant (``x`` moves on); the command and each swarm's phase."""
+    sc, leader = r.sc, r.leader
+    released = r.progress.released(t, r.idx)
+    tau = t - r.progress.released_at[r.idx]
+    xr = leader.position.copy()
+    vr = leader.step(tau, t, sc.dt, released)
+    v = _velocity(r.ctrl, r.single, r.x, xr, vr, t, leader.acceleration)
+    phase = np.atleast_1d(r.ctrl.phase)  # (batch,) also for a single swarm
+    u = lti_control(v, sc.plant.F_hat, sc.plant.G_pinv)
+    r.x = r.x + (sc.plant.F + u @ sc.plant.G.T) * sc.dt
+    return v, phase
 
-        trajectory_over = (t1 - release[idx] >= finish) & (
-            np.linalg.norm(leader.velocity, axis=-1) < 1e-3 * sc.control.s_max
-        )
-        finished = reached & ~np.isnan(converge_time[idx]) & trajectory_over
-        finished_at[idx[finished & np.isnan(finished_at[idx])]] = t1
-        # Leave the batch only while in formation: an agent may drift briefly out of ε on
-        # its way to the equilibrium after the first arrival.
-        done = reached & (t1 >= finished_at[idx] + settle)
-        if stop_stalled and k % stall_window == stall_window - 1:
-            err = np.where(phase == 2, errors.sum(axis=-1), np.inf)
-            stalled[idx] = ~reached & (err > (1 - STALL_GAIN) * checkpoint_error[idx])
-            checkpoint_error[idx] = err
-        done |= stalled[idx] | leader.deadlocked
-        last = k == steps - 1
-        if (k % COMPACT_EVERY == 0 and done.any()) or last:
-            out = done | last
-            ids = idx[out]
-            end_time[ids] = t1
-            final_errors[ids] = errors[out]
-            final_positions[ids] = x[out]
-            final_leader[ids] = leader.position[out]
-            deadlocked[ids] = leader.deadlocked[out]
-            final_phase[ids] = phase[out]
-            keep = ~out
-            idx, x = idx[keep], x[keep]
-            if not single:  # a single swarm is kept whole or the run ends here
-                ctrl.keep(keep)
-            leader.keep(keep)
-            done_count += int(out.sum())
-            if on_step is not None:
-                on_step(done_count, B)
-            if idx.size == 0:
-                break
 
-    converged = ~np.isnan(converge_time)
+def _observe(r: _Run, t: float, t1: float, phase: np.ndarray) -> tuple[Array, np.ndarray]:
+    """What the step did: each agent's slot error, which swarms are in formation (their
+    progress noted), the switch to Phase 2, the separation and any obstacle entered."""
+    sc, idx, x = r.sc, r.idx, r.x
+    slots = sc.formation.slots(r.leader.position)
+    errors, reached = _status(r.single, x, slots, sc.tolerance)
+    r.progress.formed(reached, t1, idx)
+    switched = (phase == 2) & np.isnan(r.switch_time[idx])
+    r.switch_time[idx[switched]] = t
+    if x.shape[1] > 1:
+        r.min_sep[idx] = np.minimum(r.min_sep[idx], _min_separation(r.single, x))
+    if sc.obstacles:
+        r.entered[idx] |= inside_any(x, sc.obstacles, t1).any(axis=-1)
+    return errors, reached
+
+
+def _record(r: _Run, t1: float, v: Array, phase: np.ndarray, errors: Array) -> None:
+    """The first swarm's step, in its history."""
+    h, leader = r.history, r.leader
+    h.t.append(t1)
+    h.x.append(r.x[0].copy())
+    h.v.append(v[0].copy())
+    h.leader.append(leader.position[0].copy())
+    h.nominal.append(leader.nominal(np.maximum(t1 - r.progress.released_at[0], 0.0)))
+    h.phase.append(int(phase[0]))
+    h.errors.append(errors[0].copy())
+
+
+def _done(
+    r: _Run,
+    k: int,
+    t1: float,
+    reached: np.ndarray,
+    errors: Array,
+    phase: np.ndarray,
+    stop_stalled: bool,
+    settle: float,
+) -> np.ndarray:
+    """Which active swarms are done after step ``k``: finished (formed, route over)
+    and held ``settle`` in formation, stalled (the rule of :class:`_Run`), or with
+    their leader deadlocked."""
+    idx, sc, leader = r.idx, r.sc, r.leader
+    speed = np.linalg.norm(leader.velocity, axis=-1)
+    over = r.progress.trajectory_over(t1, idx, leader.trajectory.duration, speed, sc.control.s_max)
+    finished = reached & ~np.isnan(r.progress.formed_at[idx]) & over
+    r.finished_at[idx[finished & np.isnan(r.finished_at[idx])]] = t1
+    # Leave the batch only while in formation: an agent may drift briefly out of ε on
+    # its way to the equilibrium after the first arrival.
+    done = reached & (t1 >= r.finished_at[idx] + settle)
+    if stop_stalled and k % r.stall_window == r.stall_window - 1:
+        err = np.where(phase == 2, errors.sum(axis=-1), np.inf)
+        r.stalled[idx] = ~reached & (err > (1 - STALL_GAIN) * r.checkpoint_error[idx])
+        r.checkpoint_error[idx] = err
+    return done | r.stalled[idx] | leader.deadlocked
+
+
+def _retire(r: _Run, out: np.ndarray, t1: float, errors: Array, phase: np.ndarray) -> None:
+    """Record the final state of the active swarms ``out`` and drop them from the batch."""
+    ids = r.idx[out]
+    r.end_time[ids] = t1
+    r.final_errors[ids] = errors[out]
+    r.final_positions[ids] = r.x[out]
+    r.final_leader[ids] = r.leader.position[out]
+    r.deadlocked[ids] = r.leader.deadlocked[out]
+    r.final_phase[ids] = phase[out]
+    keep = ~out
+    r.idx, r.x = r.idx[keep], r.x[keep]
+    if not r.single:  # a single swarm is kept whole or the run ends here
+        r.ctrl.keep(keep)
+    r.leader.keep(keep)
+    r.done_count += int(out.sum())
+
+
+def _outcome(r: _Run) -> Outcome:
+    """Each swarm's outcome, once every one is done (or the horizon reached)."""
+    converged = ~np.isnan(r.progress.formed_at)
     # A swarm that reached the formation but lost it again has not converged.
-    final_slots = formation.slots(final_leader)
-    converged &= formation_reached(final_positions, final_slots, eps)
+    final_slots = r.sc.formation.slots(r.final_leader)
+    converged &= formation_reached(r.final_positions, final_slots, r.sc.tolerance)
     failure = _classify(
-        converged, entered, deadlocked, final_phase, final_positions, final_slots, method
+        converged,
+        r.entered,
+        r.deadlocked,
+        r.final_phase,
+        r.final_positions,
+        final_slots,
+        r.method,
     )
     return Outcome(
-        method=method,
+        method=r.method,
         converged=converged,
-        converge_time=np.where(converged, converge_time, np.nan),
-        switch_time=switch_time,
-        end_time=end_time,
-        final_errors=final_errors,
-        min_separation=min_sep,
-        obstacle_entry=entered,
-        deadlocked=deadlocked,
+        converge_time=np.where(converged, r.progress.formed_at, np.nan),
+        switch_time=r.switch_time,
+        end_time=r.end_time,
+        final_errors=r.final_errors,
+        min_separation=r.min_sep,
+        obstacle_entry=r.entered,
+        deadlocked=r.deadlocked,
         failure=failure,
-        final_positions=final_positions,
-        history=history,
+        final_positions=r.final_positions,
+        history=r.history,
     )
 
 
