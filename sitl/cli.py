@@ -240,6 +240,14 @@ def _vehicle_arguments(p: argparse.ArgumentParser) -> None:
         help="take-off climb rates differ by up to this fraction (seeded; default 0)",
     )
     p.add_argument(
+        "--battery-capacity",
+        type=float,
+        default=None,
+        metavar="S",
+        help="a battery that drains with flight time and load: S seconds of hover from"
+        " full, reported as the firmware does (default: the old fixed drain)",
+    )
+    p.add_argument(
         "--px4-takeoff-race",
         type=float,
         default=0.0,
@@ -330,6 +338,7 @@ def config_from_args(a: argparse.Namespace) -> SitlConfig:
         climb_spread=a.climb_spread,
         px4_takeoff_race=a.px4_takeoff_race,
         radio=_radio_config(a),
+        battery=None if a.battery_capacity is None else {"capacity_s": a.battery_capacity},
     )
 
 

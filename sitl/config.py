@@ -6,6 +6,7 @@ import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 
+from swarmctl_sitl.battery import BatteryConfig
 from swarmctl_sitl.fleet import DYNAMICS_MODELS, RESPONSES, Dynamics
 from swarmctl_sitl.radio import RadioConfig
 
@@ -103,10 +104,16 @@ class SitlConfig:
     #: a mapping of ``RadioConfig``'s fields is taken too, as a mission's ``sitl.radio``
     #: gives it). None: no radio, unlimited links as before.
     radio: RadioConfig | Mapping | None = None
+    #: A battery that drains with flight time and load, reported as the firmware does
+    #: (:mod:`swarmctl_sitl.battery`; a mapping of ``BatteryConfig``'s fields is taken
+    #: too). None: the old drain (1800 s armed) and reports, unchanged.
+    battery: BatteryConfig | Mapping | None = None
 
     def __post_init__(self) -> None:
         if isinstance(self.radio, Mapping):
             self.radio = RadioConfig(**self.radio)
+        if isinstance(self.battery, Mapping):
+            self.battery = BatteryConfig(**self.battery)
         # The fleet's velocity response follows dynamics_model and the flavour.
         if self.dynamics_model not in DYNAMICS_MODELS:
             raise ValueError(f"dynamics_model must be one of {DYNAMICS_MODELS}")

@@ -59,6 +59,11 @@ class Faults:
     #: (SET_POSITION_TARGET_*) the vehicle receives, i.e. after its offboard control
     #: starts, which no fixed time can say: they join ``cuts`` then (:meth:`on_target`).
     cuts_after_target: list[tuple[float, float]] = field(default_factory=list)
+    #: The battery set to ``percent`` ``at`` seconds after the first target, as
+    #: ``cuts_after_target`` counts (``(at, percent)`` pairs; :meth:`on_target`).
+    battery_after_target: list[tuple[float, float]] = field(default_factory=list)
+    #: The battery settings due, ``(simulated s, percent)``; :meth:`battery_due`.
+    battery_sets: list[tuple[float, float]] = field(default_factory=list)
     #: Standard deviation (m) of the GPS position error on each axis (north, east, down).
     gps_noise: float = 0.0
     #: Its correlation time (s): the error is a first-order Gauss–Markov process
@@ -125,6 +130,16 @@ class Faults:
         if self.cuts_after_target:
             pending, self.cuts_after_target = self.cuts_after_target, []
             self.cuts = [*self.cuts, *((t + a, t + b) for a, b in pending)]
+        if self.battery_after_target:
+            pending, self.battery_after_target = self.battery_after_target, []
+            self.battery_sets = sorted([*self.battery_sets, *((t + a, p) for a, p in pending)])
+
+    def battery_due(self, t: float) -> float | None:
+        """The charge (percent) a battery fault sets by simulated time ``t``, once."""
+        due = None
+        while self.battery_sets and self.battery_sets[0][0] <= t:
+            due = float(self.battery_sets.pop(0)[1])
+        return due
 
     def drops(self, rng: random.Random, t: float) -> bool:
         """Whether a datagram at simulated time ``t`` is lost (either direction)."""
@@ -230,7 +245,7 @@ _NON_NEGATIVE = {
     "burst",
     "arm_refused_for",
 }
-_WINDOWS = {"cuts", "cuts_after_target"}
+_WINDOWS = {"cuts", "cuts_after_target", "battery_after_target", "battery_sets"}
 _SETTABLE = {f.name for f in fields(Faults) if not f.name.startswith("_")} - {"schedule"}
 _HEALTHY: dict[str, Any] = {
     f.name: ([] if f.name in _WINDOWS else f.default) for f in fields(Faults) if f.name in _SETTABLE

@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from swarmctl_sitl.battery import BatteryModel
 from swarmctl_sitl.modes import Mode
 
 GRAVITY = 9.81
@@ -281,6 +282,8 @@ class Fleet:
         self.rtl_alt = np.full(n, 15.0)
         self.falling = np.zeros(n, dtype=bool)
         self.battery = np.ones(n)
+        #: The packs' drain and reports (``SitlConfig.battery``); None: the old drain.
+        self.battery_model: BatteryModel | None = None
         self.commanded = np.zeros((n, 3))  # velocity setpoint of the last step
         self.response = ResponseState(n)  # state of the calibrated velocity response
         #: The estimator's velocity error (``VelocityResponse.report``): its deterministic
@@ -429,7 +432,12 @@ class Fleet:
             self.response.reset(touched)
             self.in_air[touched] = False
             self.falling[touched] = False
-        self.battery = np.maximum(0.0, self.battery - self.armed * dt / 1800.0)
+        if self.battery_model is None:
+            self.battery = np.maximum(0.0, self.battery - self.armed * dt / 1800.0)
+        else:
+            self.battery = self.battery_model.drain(
+                self.battery, self.armed, self.in_air, self.vel, dt
+            )
         return np.flatnonzero(touched)
 
     def _turn(self, dt: float) -> None:

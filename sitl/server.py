@@ -25,6 +25,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from swarmctl_sitl import rtk as rtk_rx
 from swarmctl_sitl import telemetry as tm
 from swarmctl_sitl.autopilots import ACCEPTED, AUTOPILOTS, DENIED, UNSUPPORTED
+from swarmctl_sitl.battery import BatteryModel, BatteryReading
 from swarmctl_sitl.config import SitlConfig
 from swarmctl_sitl.faults import apply_schedule, estimator_smoothing, gauss_markov
 from swarmctl_sitl.fleet import Fleet
@@ -117,6 +118,8 @@ class Sitl:
         for v, t_on in zip(self.vehicles, self.power_on.tolist(), strict=True):
             v.power_on = t_on
             v.takeoff_race = config.px4_takeoff_race
+        if config.battery is not None:
+            self.fleet.battery_model = BatteryModel(config.count, config.battery)
         if config.climb_spread:
             u = np.random.default_rng([config.seed, 0x636C]).random(config.count)
             self.fleet.climb_factor = 1.0 - config.climb_spread * u
@@ -338,6 +341,10 @@ class Sitl:
         for v in self.vehicles:
             if v.faults.schedule:
                 v.faults.advance(self.sim_time)
+            if v.faults.battery_sets:
+                percent = v.faults.battery_due(self.sim_time)
+                if percent is not None:
+                    f.battery[v.index] = percent / 100.0
             if v.faults.failure == "falls" and not f.falling[v.index] and f.in_air[v.index]:
                 f.falling[v.index] = True
         touched = f.step(v_sp, dt)
@@ -348,6 +355,11 @@ class Sitl:
             v.on_touchdown(v.clock(self.sim_time))
 
     # --- telemetry ------------------------------------------------------------------------
+    def _battery(self, i: int) -> BatteryReading | None:
+        """Vehicle ``i``'s modelled pack as the firmware reports it (None: no model)."""
+        model = self.fleet.battery_model
+        return None if model is None else model.reading(i, float(self.fleet.battery[i]))
+
     #: Build the position streams (GLOBAL_POSITION_INT, LOCAL_POSITION_NED, ATTITUDE) of
     #: all due vehicles from the fleet's arrays at once (``tm.FastStream``) instead of one
     #: pymavlink message each; the frames are byte for byte the same. Only unsigned, and
@@ -524,7 +536,7 @@ class Sitl:
         if msg_id == M.MAVLINK_MSG_ID_ATTITUDE:
             return tm.attitude(i, f, ms)
         if msg_id == M.MAVLINK_MSG_ID_SYS_STATUS:
-            return tm.sys_status(fix, v.ready(t), float(f.battery[i]))
+            return tm.sys_status(fix, v.ready(t), float(f.battery[i]), self._battery(i))
         if msg_id == M.MAVLINK_MSG_ID_GPS_RAW_INT:
             return tm.gps_raw(lla, i, f, int(t * 1e6), fix, self.rtk[i].fresh(self.sim_time))
         if msg_id == M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
@@ -533,7 +545,7 @@ class Sitl:
             ok = v.boot.home(t) and not v.faults.gps_lost
             return tm.home_position(self.homes[i]) if ok else None
         if msg_id == M.MAVLINK_MSG_ID_BATTERY_STATUS:
-            return tm.battery_status(float(f.battery[i]))
+            return tm.battery_status(float(f.battery[i]), self._battery(i))
         if msg_id == M.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
             return tm.autopilot_version(v.sysid, self.autopilot.firmware_version)
         return None
@@ -686,11 +698,11 @@ class Sitl:
         if kind == "HEARTBEAT":
             v.on_heartbeat(m, t)
         elif kind == "SET_POSITION_TARGET_LOCAL_NED":
-            if v.faults.cuts_after_target:  # a cut timed from offboard control's start
-                v.faults.on_target(self.sim_time)
+            if v.faults.cuts_after_target or v.faults.battery_after_target:
+                v.faults.on_target(self.sim_time)  # timed from offboard control's start
             v.on_local_target(m, t)
         elif kind == "SET_POSITION_TARGET_GLOBAL_INT":
-            if v.faults.cuts_after_target:
+            if v.faults.cuts_after_target or v.faults.battery_after_target:
                 v.faults.on_target(self.sim_time)
             v.on_global_target(m, t)
         elif kind in ("COMMAND_LONG", "COMMAND_INT"):

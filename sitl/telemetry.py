@@ -10,6 +10,7 @@ import pymap3d
 from pymavlink.dialects.v20 import ardupilotmega as apm
 from pymavlink.dialects.v20 import common as mavlink
 
+from swarmctl_sitl.battery import BatteryReading
 from swarmctl_sitl.fleet import Fleet
 from swarmctl_sitl.rtk import RTK_EPH, RTK_EPV, RTK_H_ACC, RTK_V_ACC
 
@@ -182,14 +183,20 @@ def attitude(i: int, fleet: Fleet, ms: int) -> M.MAVLink_message:
     )
 
 
-def sys_status(healthy_gps: bool, ready: bool, battery: float) -> M.MAVLink_message:
+def sys_status(
+    healthy_gps: bool, ready: bool, battery: float, reading: BatteryReading | None = None
+) -> M.MAVLink_message:
+    """SYS_STATUS: sensors, the pre-arm bit and the battery (a modelled pack's
+    ``reading`` when the stand-in has one, ``swarmctl_sitl.battery``)."""
     health = SENSORS if healthy_gps else SENSORS & ~M.MAV_SYS_STATUS_SENSOR_GPS
     present = SENSORS | PREARM
     if ready:
         health |= PREARM
-    voltage = int(14800 + 2000 * battery)
+    voltage, current, remaining = int(14800 + 2000 * battery), 1000, int(battery * 100)
+    if reading is not None:
+        voltage, current, remaining = reading.voltage_mv, reading.current_ca, reading.remaining
     return M.MAVLink_sys_status_message(
-        present, present, health, 200, voltage, 1000, int(battery * 100), 0, 0, 0, 0, 0, 0
+        present, present, health, 200, voltage, current, remaining, 0, 0, 0, 0, 0, 0
     )
 
 
@@ -253,18 +260,23 @@ def home_position(home: np.ndarray) -> M.MAVLink_message:
     )
 
 
-def battery_status(battery: float) -> M.MAVLink_message:
+def battery_status(battery: float, reading: BatteryReading | None = None) -> M.MAVLink_message:
+    """BATTERY_STATUS: per-cell voltages, current, mAh drawn and the remaining %."""
     cells = [4200 - int(600 * (1 - battery))] * 4 + [65535] * 6
+    current, consumed, remaining = 1000, -1, int(battery * 100)
+    if reading is not None:
+        cells, current = reading.cells_mv, reading.current_ca
+        consumed, remaining = reading.consumed_mah, reading.remaining
     return M.MAVLink_battery_status_message(
         0,
         M.MAV_BATTERY_FUNCTION_ALL,
         M.MAV_BATTERY_TYPE_LIPO,
         2500,
         cells,
-        1000,
+        current,
+        consumed,
         -1,
-        -1,
-        int(battery * 100),
+        remaining,
     )
 
 

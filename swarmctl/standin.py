@@ -163,4 +163,8 @@ def fault_schedule(faults: SitlFaultsSpec, first: int = 0, count: int = 1) -> li
     if refused is not None and first <= refused.vehicle - 1 < first + count:
         k = refused.vehicle - 1 - first
         events.append({"t": 0.0, "vehicle": k, "arm_refused_for": refused.duration})
+    low = faults.battery
+    if low is not None and first <= low.vehicle - 1 < first + count:
+        k = low.vehicle - 1 - first
+        events.append({"t": 0.0, "vehicle": k, "battery_after_target": [[low.at, low.percent]]})
     return events

@@ -46,6 +46,15 @@ class ArmRefusedSpec(Section):
     duration: PositiveFloat = Field(alias="for")
 
 
+class BatteryFaultSpec(Section):
+    """One vehicle's battery set to ``percent`` ``at`` vehicle seconds after formation
+    control starts (timed as ``cut`` is): a pack that runs low mid-flight."""
+
+    vehicle: Annotated[int, Field(ge=1)]
+    at: NonNegFloat
+    percent: Annotated[float, Field(ge=0, le=100)]
+
+
 class SitlFaultsSpec(Section):
     """Link and sensor faults of every stand-in vehicle (sitl/faults.py ``Faults``)."""
 
@@ -73,6 +82,8 @@ class SitlFaultsSpec(Section):
     cut: CutSpec | None = None
     #: One vehicle's arming refused for a while (the window an abort during arming hits).
     arm_refused: ArmRefusedSpec | None = None
+    #: One vehicle's battery set low mid-flight.
+    battery: BatteryFaultSpec | None = None
 
     @model_validator(mode="before")
     @classmethod
@@ -100,6 +111,7 @@ class SitlFaultsSpec(Section):
             or self.gps_noise
             or self.cut
             or self.arm_refused
+            or self.battery
         ) or any(self.wind)
 
 
@@ -126,4 +138,6 @@ def cut_errors(faults: SitlFaultsSpec, n: int) -> list[tuple[str, str]]:
         errors.append(
             ("sitl.faults.arm_refused.vehicle", f"vehicle {faults.arm_refused.vehicle} of {n}")
         )
+    if faults.battery is not None and faults.battery.vehicle > n:
+        errors.append(("sitl.faults.battery.vehicle", f"vehicle {faults.battery.vehicle} of {n}"))
     return errors

@@ -266,6 +266,19 @@ class RadioSpec(Section):
     shared: bool = True
 
 
+class BatterySpec(Section):
+    """The stand-in's battery (``sitl.battery``; docs/sitl.md, "Battery"): it drains with
+    flight time and load and is reported as PX4 and ArduPilot report a LiPo."""
+
+    #: Seconds of hover from full to empty.
+    capacity_s: PositiveFloat = 1200.0
+    #: Drain armed on the ground, as a share of the hover drain.
+    idle_share: Annotated[float, Field(ge=0, le=1)] = 0.1
+    #: Extra drain per m/s of horizontal speed, as a share of the hover drain.
+    load: Annotated[float, Field(ge=0, le=10)] = 0.05
+    cells: Annotated[int, Field(ge=1, le=10)] = 4
+
+
 class SitlSpec(Section):
     """Spawn the bundled SITL stand-in in-process, one vehicle per slot.
 
@@ -311,6 +324,8 @@ class SitlSpec(Section):
     px4_takeoff_race: Annotated[float, Field(ge=0, le=10)] = 0.0
     #: A SiK telemetry radio between the vehicles and the bridge; None: unlimited links.
     radio: RadioSpec | None = None
+    #: A battery that drains with flight time and load; None: the old fixed drain.
+    battery: BatterySpec | None = None
 
     def standin_options(self, first: int = 0, count: int | None = None) -> dict:
         """The ``SitlConfig`` keywords of the fields above for the stand-in of vehicles
@@ -328,6 +343,7 @@ class SitlSpec(Section):
             "climb_spread": self.climb_spread,
             "px4_takeoff_race": self.px4_takeoff_race,
             "radio": None if self.radio is None else self.radio.model_dump(),
+            "battery": None if self.battery is None else self.battery.model_dump(),
         }
 
     def vehicle_list_errors(self, n: int) -> list[tuple[str, str]]:
