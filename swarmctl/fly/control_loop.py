@@ -9,6 +9,7 @@ vehicles retired, notices as events, the phase, the tick's log line.
 from __future__ import annotations
 
 import asyncio
+from functools import partial
 from typing import Any, Protocol
 
 from swarmctl import timebase
@@ -20,7 +21,7 @@ from swarmctl.fly.plan_view import geofence_of, obstacles_of, route_of
 from swarmctl.fly.recording import FlightRecorder, TickRecord
 from swarmctl.fly.sensing import SwarmSensor
 from swarmctl.fly.states import Outcome, Phase
-from swarmctl.fly.supervisor import Notice, Supervisor
+from swarmctl.fly.supervisor import Decision, Notice, Supervisor
 from swarmctl.fly.takeoff import all_of
 from swarmctl.link.streamer import SetpointStreamer
 from swarmctl.link.vehicle import Vehicle
@@ -58,6 +59,7 @@ class ControlLoop:
     def __init__(self, crew: ControlCrew) -> None:
         self.crew = crew
         self._last_tick_wall = 0.0
+        self._tasks: set[asyncio.Task] = set()  # the heal's commands on their way
 
     async def start(self) -> None:
         """Every vehicle into its velocity mode, the controller built, mission time 0."""
@@ -105,6 +107,26 @@ class ControlLoop:
             if outcome is not None:
                 return outcome
 
+    def heal(self, d: Decision) -> None:
+        """Issue 24: vehicles reclaimed go back into the velocity mode (streaming first,
+        :meth:`Vehicle.start_velocity_control`), vehicles on a low battery land; each in
+        a task of its own, so the tick never waits for a vehicle's answer."""
+        c = self.crew
+        for k, verb, what in [(k, "start_velocity_control", "rejoin") for k in d.reclaim] + [
+            (k, "land", "land") for k in d.land
+        ]:
+            v = c.vehicles[k]
+            task = asyncio.ensure_future(getattr(v, verb)())
+            self._tasks.add(task)
+            task.add_done_callback(partial(self._healed, v, what))
+
+    def _healed(self, v: Vehicle, what: str, task: asyncio.Task) -> None:
+        self._tasks.discard(task)
+        if not task.cancelled() and task.exception() is not None:
+            self.crew.emit(
+                "command-failed", f"vehicle {v.id}: {what}: {task.exception()}", v.id, "warning"
+            )
+
     def tick(self) -> Outcome | None:
         """One control tick for the whole swarm; an outcome ends the loop."""
         c = self.crew
@@ -117,6 +139,8 @@ class ControlLoop:
         d = sv.decide(snap)
         for k in d.retired:
             c.streamer.remove(c.vehicles[k])
+        if d.reclaim or d.land:
+            self.heal(d)
         if len(d.targets):
             c.streamer.send_many([c.vehicles[k] for k in d.targets], d.velocity)
         sent = timebase.now() if len(d.targets) else None

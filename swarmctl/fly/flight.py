@@ -277,6 +277,7 @@ class Flight:
         result = FlightResult(
             outcome, formed_at is not None, formed_at, landed, self.out_dir, self.bus.history,
             ends, self.late_ticks, self.link_counters(), self.ticks, self.recorder.tracking,
+            self._rejoins(),
         )  # fmt: skip
         self.recorder.close(result.summary())
         await self.links.close()
@@ -285,6 +286,11 @@ class Flight:
         if self.standin is not None:
             await self.standin.stop()
         return result
+
+    def _rejoins(self) -> dict[str, int]:
+        """Rejoins per vehicle name (issue 24), for the summary."""
+        sv = self.supervisor
+        return {str(sv.policy.sysids[k]): n for k, n in sorted(sv.rejoins.items())}
 
     async def _connect(self) -> None:
         self.set_phase(Phase.CONNECT)

@@ -82,8 +82,9 @@ class FormationControl:
         if phase2:
             self.ctrl.phase = np.full((), 2, dtype=np.int8)
 
-    def retire(self, index: int, x: Array) -> None:
-        """Drop the ``index``-th commanded vehicle; ``x`` are all commanded positions now."""
+    def retire(self, index: int, x: Array) -> int | None:
+        """Drop the ``index``-th commanded vehicle; ``x`` are all commanded positions now.
+        Returns the slot dropped (None: the last vehicle left)."""
         keep = np.delete(np.arange(len(x)), index)
         if self.estimator is not None:
             mask = np.zeros(len(x), dtype=bool)
@@ -92,11 +93,40 @@ class FormationControl:
         self._errors = None
         if len(keep) == 0:
             self.slots = self.slots[:0]
-            return
+            return None
+        old = self.slots
         chosen = optimal_assignment(x[keep], self.formation.slots(self.leader.position))
         # λ stays the full formation's: a subset (one slot, at worst) may have none.
         phase2 = int(self.ctrl.phase) == 2 and len(keep) > 1
         self._fly_slots(self.slots[np.sort(chosen)], self.ctrl.lam, phase2)
+        dropped = np.setdiff1d(old, self.slots)
+        return int(dropped[0]) if len(dropped) == 1 else None
+
+    # --- vehicles coming back (issue 24: rejoin, spares) ----------------------------------
+    def free_slots(self) -> np.ndarray:
+        """The formation's slots no vehicle flies (dropped when their vehicles left)."""
+        return np.setdiff1d(np.arange(self.sc.formation.n), self.slots)
+
+    def slot_position(self, slot: int) -> np.ndarray:
+        """Where free ``slot`` is now, in the formation it would make once flown again
+        (the formation re-centres on the leader with every slot it gains or loses)."""
+        slots = np.union1d(self.slots, [slot])
+        offsets = Formation(self.sc.formation.offsets[slots]).offsets
+        return self.leader.position + offsets[int(np.searchsorted(slots, slot))]
+
+    def slot_velocity(self) -> np.ndarray:
+        """How fast every slot moves now: the leader's velocity."""
+        return np.asarray(self.leader.velocity, dtype=float).copy()
+
+    def admit(self, slot: int, x: Array) -> None:
+        """Fly ``slot`` again, by a vehicle appended to the commanded ones; ``x`` are all
+        commanded positions now (the new vehicle last). As :meth:`retire`, a new
+        controller in the same phase, whose first step assigns the slots anew."""
+        self._errors = None
+        if self.estimator is not None:
+            self.estimator.reset()
+        phase2 = int(self.ctrl.phase) == 2 or len(self.slots) == 0
+        self._fly_slots(np.union1d(self.slots, [slot]), self.ctrl.lam, phase2)
 
     # --- operator commands ---------------------------------------------------------------
     def hold(self, t: float) -> None:

@@ -29,6 +29,8 @@ class FlightResult:
     ticks: int = 0
     #: Per-phase tracking error (each commanded vehicle's distance to its slot).
     tracking: TrackingFigures = field(default_factory=TrackingFigures)
+    #: Rejoins per vehicle name (issue 24); empty: none, and the summary says nothing.
+    rejoins: dict[str, int] = field(default_factory=dict)
 
     @property
     def success(self) -> bool:
@@ -36,7 +38,7 @@ class FlightResult:
 
     def summary(self) -> dict[str, Any]:
         """What the flight log's last line and ``--json``'s summary both say."""
-        return {
+        out = {
             "outcome": self.outcome,
             "formed": self.formed,
             "formed_at": self.formed_at,
@@ -47,3 +49,6 @@ class FlightResult:
             "link": self.link,
             "tracking": self.tracking.summary(),
         }
+        if self.rejoins:  # only flights that had some: the others' bytes are unchanged
+            out["rejoins"] = dict(self.rejoins)
+        return out

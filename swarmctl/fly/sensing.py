@@ -115,6 +115,7 @@ class SwarmSensor:
             relative_altitude=rows[:, 3].copy(),
             stream_gap=np.array([v.stream_gap(lookback, wall) * rate for v in self.vehicles]),
             silence=np.array([t.silence_since(quiet_since, wall, merge) for t in tels]) * rate,
+            battery=np.array([_NAN if t.battery is None else t.battery for t in tels], float),
             velocity=rows[:, 4:7].copy(),
         )
 

@@ -40,6 +40,9 @@ def policy(
         launch=launch,
         layout_speed=layout_speed(mission, plan),
         tolerance=m.tolerance,
+        hold_mode=tuple(v.dialect.hold_mode for v in vs),
+        column_radius=column_radius(mission),
+        approach_speed=1.0 if plan is None else float(plan.setup.control.s_max),
     )
 
 

@@ -58,6 +58,10 @@ class VehicleState(StrEnum):
     BACK = "back"
     #: Left the velocity mode by a pilot's hand: no longer commanded.
     TAKEN_OVER = "taken-over"
+    #: Lost to its link, heard again, on its way back into the formation (issue 24).
+    REJOINING = "rejoining"
+    #: Leaving the formation (a low battery): climbing to a free layer, then landing.
+    LEAVING = "leaving"
 
 
 #: States in which the bridge flies a vehicle or brings it down at the end.
@@ -68,6 +72,8 @@ OURS = frozenset(
         VehicleState.HOLDING,
         VehicleState.LANDING,
         VehicleState.RETURNING,
+        VehicleState.REJOINING,
+        VehicleState.LEAVING,
     }
 )
 

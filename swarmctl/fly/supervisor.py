@@ -40,6 +40,17 @@ from scipy.spatial import cKDTree
 
 from swarmctl.control.assignment import optimal_assignment
 from swarmctl.fly.geofence import Geofence
+from swarmctl.fly.heal import (
+    RECLAIM_TIMEOUT,
+    Approach,
+    Departure,
+    RejoinStep,
+    approach_command,
+    departure_command,
+    free_layer,
+    layer_is_free,
+    push_away,
+)
 from swarmctl.fly.states import OURS, Outcome, Phase, VehicleState
 from swarmctl.mission.flight import FailsafeSpec
 
@@ -56,7 +67,7 @@ GAP_SHARE = 0.5
 #: it either (a cut link), so the autopilot's own failsafe took it, not a pilot.
 SILENCE_SHARE = 0.9
 #: What the swarm does when a vehicle is lost to its link (``failsafe.on_link_loss``);
-#: "continue" is absent: the others fly on.
+#: "continue" and "rejoin" are absent: the others fly on.
 LINK_LOSS_OUTCOME = {"hold": Outcome.FAILSAFE_HOLD, "land": Outcome.LAND_ALL}
 #: Vehicle seconds within which two vehicles leaving the velocity mode count as together.
 TOGETHER = 3.0
@@ -104,6 +115,8 @@ class Snapshot:
     #: Longest recent silence of each vehicle's link, no position (vehicle s); None:
     #: unknown for every vehicle.
     silence: np.ndarray | None = None
+    #: (n,) each vehicle's battery (percent, NaN unknown); None: unknown for all.
+    battery: np.ndarray | None = None
 
     @property
     def n(self) -> int:
@@ -143,6 +156,13 @@ class Policy:
     #: place every vehicle must come (m).
     layout_speed: float = 1.0
     tolerance: float = 0.5
+    #: Per vehicle: its autopilot's hold mode (a vehicle lost to its link is reclaimed
+    #: only from it or the velocity mode); empty: not known, any mode but a pilot's.
+    hold_mode: tuple[str, ...] = ()
+    #: Horizontal distance within which one vehicle is above another (landing order).
+    column_radius: float = 1.0
+    #: Fastest a rejoining or departing vehicle is flown (m/s): the controller's S_max.
+    approach_speed: float = 2.0
 
     def late_after(self, clock_rate: float) -> float:
         """Wall seconds between ticks beyond which a tick is late."""
@@ -166,7 +186,16 @@ class Controller(Protocol):
     def hold(self, t: float) -> None:
         """Time up to ``t`` is not the controller's to integrate (a pause)."""
 
-    def retire(self, index: int, x: np.ndarray) -> None: ...
+    def retire(self, index: int, x: np.ndarray) -> int | None: ...
+
+    # Vehicles coming back (issue 24); FormationControl has them.
+    def free_slots(self) -> np.ndarray: ...
+
+    def slot_position(self, slot: int) -> np.ndarray: ...
+
+    def slot_velocity(self) -> np.ndarray: ...
+
+    def admit(self, slot: int, x: np.ndarray) -> None: ...
 
 
 @dataclass
@@ -201,6 +230,10 @@ class Decision:
     velocity: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     #: Vehicles no longer commanded from now on (they leave the setpoint stream).
     retired: list[int] = field(default_factory=list)
+    #: Vehicles to put back into the velocity mode (streaming first): they rejoin.
+    reclaim: list[int] = field(default_factory=list)
+    #: Vehicles to land now, one by one (a low battery), out of the setpoint stream.
+    land: list[int] = field(default_factory=list)
     notices: list[Notice] = field(default_factory=list)
     #: The flight's phase from now on (None: unchanged).
     phase: Phase | None = None
@@ -249,6 +282,13 @@ class Supervisor:
         self.layout: LandingLayout | None = None
         #: The outcome once the landing layout is reached (done, or max-time).
         self.layout_ending = Outcome.DONE
+        #: Vehicles on their way back into the formation, and leaving it (issue 24).
+        self.approaches: dict[int, Approach] = {}
+        self.departures: dict[int, Departure] = {}
+        #: Each vehicle's slot when it left the formation, and its rejoins so far.
+        self.left_slot: dict[int, int] = {}
+        self.rejoins: dict[int, int] = {}
+        self._given_up: dict[int, float] = {}  # when a reclaim last failed, per vehicle
 
     @property
     def n(self) -> int:
@@ -310,10 +350,13 @@ class Supervisor:
         if outcome is not None:
             d.outcome = outcome
             return d
+        self._judge_healing(s, d)
         if not self.commanded:
             d.outcome = Outcome.NO_VEHICLES
             return d
         self._control(s, d)
+        if d.outcome is None:
+            self._fly_healing(s, d)
         return d
 
     def _control(self, s: Snapshot, d: Decision) -> None:
@@ -384,7 +427,11 @@ class Supervisor:
         if self.layout is not None:  # a 3D formation on its way to the landing layout
             c.v_ne, c.v_up = self.layout.command(s.t, c.x[idx], p.max_climb)
             return None
-        foreign = np.flatnonzero(self._visible(s, c.commanded))
+        # A vehicle on its way back is no obstacle for the leader (it comes to the
+        # formation); the separation check still sees it.
+        coming = np.zeros(s.n, dtype=bool)
+        coming[list(self.approaches)] = True
+        foreign = np.flatnonzero(self._visible(s, c.commanded) & ~coming)
         c.step = d.step = self.control.step(
             s.t,
             c.x[idx],
@@ -563,7 +610,8 @@ class Supervisor:
                 back.append(k)
                 d.notice(
                     "vehicle-back",
-                    f"vehicle {p.sysids[k]} is heard again; it is not re-used",
+                    f"vehicle {p.sysids[k]} is heard again"
+                    + ("" if fs.on_link_loss == "rejoin" else "; it is not re-used"),
                     "warning",
                     sysid=p.sysids[k],
                 )
@@ -669,7 +717,243 @@ class Supervisor:
         self.states[k] = state
         d.retired.append(k)
         if self.commanded and self.control is not None:
-            self.control.retire(j, x)
+            slot = self.control.retire(j, x)
+            if slot is not None:
+                self.left_slot[k] = int(slot)
+
+    # --- a swarm that heals (issue 24; the paths flown: swarmctl.fly.heal) --------------
+    def _judge_healing(self, s: Snapshot, d: Decision) -> None:
+        """Vehicles on their way back or out judged again (silent, out of the velocity
+        mode), batteries below ``min_battery_flight``, and vehicles to reclaim."""
+        for k in list(self.approaches):
+            self._judge_approach(k, s, d)
+        for k in list(self.departures):
+            if not (s.in_velocity_mode[k] and s.armed[k]):
+                del self.departures[k]
+                self.states[k] = self._left_mode_state(s, k)
+                d.retired.append(k)
+        self._judge_batteries(s, d)
+        self._reclaim(s, d)
+
+    def _left_mode_state(self, s: Snapshot, k: int) -> VehicleState:
+        """A vehicle out of the velocity mode we did not command it out of: lost to its
+        link (silent for long enough, :data:`SILENCE_SHARE`) or a pilot's."""
+        limit = SILENCE_SHARE * self.policy.setpoint_timeout[k]
+        if s.silence is not None and s.silence[k] >= limit:
+            return VehicleState.BACK
+        return VehicleState.TAKEN_OVER
+
+    def _judge_approach(self, k: int, s: Snapshot, d: Decision) -> None:
+        p, ap = self.policy, self.approaches[k]
+        if s.position_age[k] > p.failsafe.link_timeout:
+            self._end_approach(k, d, VehicleState.LOST, RejoinStep.LOST, "its link is silent")
+        elif s.in_velocity_mode[k] and s.armed[k]:
+            ap.in_mode = True
+        elif ap.in_mode:
+            state = self._left_mode_state(s, k)
+            why = f"it left {p.velocity_mode[k]} (now {s.mode[k] or 'unknown'}): {state}"
+            self._end_approach(k, d, state, RejoinStep.LOST, why)
+        elif s.t - ap.since > RECLAIM_TIMEOUT:
+            why = f"not in {p.velocity_mode[k]} {RECLAIM_TIMEOUT:g} s after it was reclaimed"
+            self._end_approach(k, d, VehicleState.BACK, RejoinStep.FAILED, why)
+            self._given_up[k] = s.t  # tried again only a reclaim's wait later
+
+    def _end_approach(
+        self, k: int, d: Decision, state: VehicleState, step: RejoinStep, why: str
+    ) -> None:
+        del self.approaches[k]
+        self.states[k] = state
+        d.retired.append(k)
+        sid = self.policy.sysids[k]
+        d.notice(
+            "rejoin", f"vehicle {sid} does not rejoin: {why}", "warning", sysid=sid, step=str(step)
+        )
+
+    def _judge_batteries(self, s: Snapshot, d: Decision) -> None:
+        """A flown vehicle below ``min_battery_flight`` leaves: off the controller (its
+        slot is dropped), up to a free layer, then it lands in the landing's order."""
+        p, fs = self.policy, self.policy.failsafe
+        if fs.min_battery_flight <= 0 or s.battery is None:
+            return
+        with np.errstate(invalid="ignore"):
+            low = [k for k in self.commanded if s.battery[k] < fs.min_battery_flight]
+        for k in low:
+            self._retire(k, s, d, VehicleState.LEAVING)
+            d.retired.remove(k)  # still streamed: it climbs before it lands
+            layer = free_layer(self._flown_altitudes(s, k), self._layer_gap())
+            self.departures[k] = Departure(s.ned[k, :2].copy(), layer)
+            sid = p.sysids[k]
+            d.notice(
+                "battery",
+                f"vehicle {sid}: battery {s.battery[k]:.0f} % < {fs.min_battery_flight:g} %: "
+                f"leaves the formation, climbs to {layer:.1f} m, lands when nothing is below it",
+                "warning",
+                sysid=sid,
+                step="leave",
+                battery=float(s.battery[k]),
+            )
+
+    def _layer_gap(self) -> float:
+        """How far above the others a free layer is: twice the separation (at least 2 m)."""
+        return max(2.0 * self.policy.failsafe.min_separation, 2.0)
+
+    def _flown_altitudes(self, s: Snapshot, exclude: int) -> np.ndarray:
+        """The altitudes others fly at: the layers of the flown vehicles, the layers the
+        ones coming back or leaving cross at, and where any other airborne one is."""
+        p = self.policy
+        with np.errstate(invalid="ignore"):
+            flying = s.relative_altitude > AIRBORNE_ABOVE
+        ours = set(self.commanded) | set(self.approaches) | set(self.departures)
+        seen = [j for j in range(s.n) if j != exclude and flying[j] and j not in ours]
+        layers = [float(p.altitudes[j]) for j in self.commanded if j != exclude]
+        layers += [a.cross_at for j, a in self.approaches.items() if j != exclude]
+        layers += [dep.layer for j, dep in self.departures.items() if j != exclude]
+        return np.concatenate([-s.ned[seen, 2], np.asarray(layers, dtype=float)])
+
+    def _reclaimable(self, s: Snapshot, k: int) -> bool:
+        """Heard again, fresh, armed in the air, in the velocity or the hold mode (not a
+        pilot's mode, not landing or returning by its own failsafe), battery enough."""
+        p, fs = self.policy, self.policy.failsafe
+        fresh = s.position_age[k] < fs.stale_after and bool(s.has_fix[k])
+        airborne = bool(s.armed[k]) and s.relative_altitude[k] > AIRBORNE_ABOVE
+        modes = (p.velocity_mode[k], p.hold_mode[k]) if p.hold_mode else None
+        mode_ok = modes is None or s.mode[k] in modes
+        battery_ok = not (
+            fs.min_battery_flight > 0
+            and s.battery is not None
+            and s.battery[k] < fs.min_battery_flight
+        )
+        rested = s.t - self._given_up.get(k, -np.inf) >= RECLAIM_TIMEOUT
+        return fresh and airborne and mode_ok and battery_ok and rested
+
+    def _reclaim(self, s: Snapshot, d: Decision) -> None:
+        """``on_link_loss: rejoin``: each vehicle lost to its link and heard again that
+        can be (:meth:`_reclaimable`) is put back into the velocity mode and given its
+        old slot, or the free slot nearest it; never during the end."""
+        p, fs = self.policy, self.policy.failsafe
+        if fs.on_link_loss != "rejoin" or p.dim != 2 or self.control is None:
+            return
+        if self.layout is not None or self.land_requested or self.requested is not None:
+            return
+        for k in [k for k, st in enumerate(self.states) if st == VehicleState.BACK]:
+            if not self._reclaimable(s, k):
+                continue
+            slot = self._free_slot_for(k, s)
+            if slot is None:
+                return
+            layer = float(p.altitudes[k])
+            others = self._flown_altitudes(s, k)
+            free = layer_is_free(layer, others, fs.min_separation)
+            cross = layer if free else free_layer(others, self._layer_gap())
+            hold = s.ned[k, :2].copy()
+            self.approaches[k] = Approach(slot, s.t, RejoinStep.RECLAIM, cross, layer, hold=hold)
+            self.states[k] = VehicleState.REJOINING
+            d.reclaim.append(k)
+            d.notice(
+                "rejoin",
+                f"vehicle {p.sysids[k]} is heard again: back into {p.velocity_mode[k]}, to "
+                f"slot {slot}, crossing at {cross:.1f} m",
+                sysid=p.sysids[k],
+                step=str(RejoinStep.RECLAIM),
+                slot=slot,
+            )
+
+    def _free_slot_for(self, k: int, s: Snapshot) -> int | None:
+        """The slot ``k`` left if still free, else the free slot nearest it (none taken
+        by another vehicle on its way back)."""
+        taken = {a.slot for a in self.approaches.values()}
+        free = [int(f) for f in self.control.free_slots() if int(f) not in taken]
+        if not free:
+            return None
+        if self.left_slot.get(k) in free:
+            return self.left_slot[k]
+        where = np.array([self.control.slot_position(f)[:2] for f in free])
+        return free[int(np.argmin(np.linalg.norm(where - s.ned[k, :2], axis=1)))]
+
+    def _fly_healing(self, s: Snapshot, d: Decision) -> None:
+        """The velocities of the vehicles coming back or leaving, after the controller's."""
+        if not self.approaches and not self.departures:
+            return
+        rows: list[tuple[int, np.ndarray]] = []
+        for k in list(self.approaches):
+            rows.append((k, self._approach(k, s, d)))
+        for k in list(self.departures):
+            v = self._depart(k, s, d)
+            if v is not None:
+                rows.append((k, v))
+        if rows:
+            d.targets = np.concatenate([d.targets, [k for k, _ in rows]]).astype(int)
+            d.velocity = np.vstack([d.velocity.reshape(-1, 3), [v for _, v in rows]])
+
+    def _others_ne(self, s: Snapshot, k: int) -> np.ndarray:
+        """[north, east] of every other vehicle we fly or see flying."""
+        with np.errstate(invalid="ignore"):
+            flying = s.relative_altitude > AIRBORNE_ABOVE
+        near = [j for j in range(s.n) if j != k and (flying[j] or j in self.commanded)]
+        return s.ned[near, :2]
+
+    def _approach(self, k: int, s: Snapshot, d: Decision) -> np.ndarray:
+        """One tick of vehicle ``k`` on its way back (NED velocity); it joins on arrival."""
+        p, ap = self.policy, self.approaches[k]
+        if not ap.in_mode:
+            return np.zeros(3)  # streaming zero while the mode change goes
+        radius = 2.0 * max(p.failsafe.min_separation, 1.0)
+        ne, up = s.ned[k, :2], -float(s.ned[k, 2])
+        push = push_away(ne, self._others_ne(s, k), radius, p.approach_speed)
+        goal = self.control.slot_position(ap.slot)[:2]
+        v, v_up, step = approach_command(
+            ap, ne, up, goal, self.control.slot_velocity()[:2], push,
+            p.approach_speed, p.max_climb,
+        )  # fmt: skip
+        if step == RejoinStep.JOINED:
+            self._admit(k, s, d)
+        elif step != ap.step:
+            ap.step = step
+            d.notice(
+                "rejoin",
+                f"vehicle {p.sysids[k]}: {step} (to slot {ap.slot})",
+                sysid=p.sysids[k],
+                step=str(step),
+                slot=ap.slot,
+            )
+        return np.array([v[0], v[1], -v_up])
+
+    def _admit(self, k: int, s: Snapshot, d: Decision) -> None:
+        """Vehicle ``k`` is at its slot: the controller flies it again."""
+        ap = self.approaches.pop(k)
+        self.commanded.append(k)
+        self.control.admit(ap.slot, self._frame(s)[0][self.commanded])
+        self.states[k] = VehicleState.CONTROLLED
+        self.rejoins[k] = self.rejoins.get(k, 0) + 1
+        self.left_slot.pop(k, None)
+        d.notice(
+            "rejoin",
+            f"vehicle {self.policy.sysids[k]} rejoined the formation in slot {ap.slot}, "
+            f"{s.t - ap.since:.1f} s after it was heard again",
+            sysid=self.policy.sysids[k],
+            step=str(RejoinStep.JOINED),
+            slot=ap.slot,
+            took=round(s.t - ap.since, 3),
+        )
+
+    def _depart(self, k: int, s: Snapshot, d: Decision) -> np.ndarray | None:
+        """One tick of vehicle ``k`` leaving: its NED velocity, or None once it lands."""
+        p, dep = self.policy, self.departures[k]
+        ne, up = s.ned[k, :2], -float(s.ned[k, 2])
+        v, v_up, up_there = departure_command(dep, ne, up, p.approach_speed, p.max_climb)
+        if up_there and not clear_to_land(s.ned, [k], p.column_radius)[1]:
+            del self.departures[k]
+            self.states[k] = VehicleState.LANDING
+            d.land.append(k)
+            d.retired.append(k)
+            d.notice(
+                "battery",
+                f"vehicle {p.sysids[k]} lands from {dep.layer:.1f} m (nothing below it)",
+                sysid=p.sysids[k],
+                step="land",
+            )
+            return None
+        return np.array([v[0], v[1], -v_up])
 
 
 #: Above this many points :func:`closest_pair` finds its candidates with a k-d tree.

@@ -227,8 +227,10 @@ class FailsafeSpec(Section):
     #: A vehicle is lost after this long (vehicle seconds) without a position (its
     #: HEARTBEATs alone do not keep it: a link that passes only those is lost too).
     link_timeout: PositiveFloat = 3.0
-    #: Lost vehicle: fly on without it (slots reassigned), hold everyone, or land everyone.
-    on_link_loss: Literal["continue", "hold", "land"] = "continue"
+    #: Lost vehicle: fly on without it (slots reassigned), hold everyone, or land
+    #: everyone; "rejoin": fly on without it and, once heard again, fly it back into a
+    #: free slot (docs/fly.md, "Rejoin").
+    on_link_loss: Literal["continue", "rejoin", "hold", "land"] = "continue"
     #: A position older than this makes the swarm hold until fresh again (then link loss).
     stale_after: PositiveFloat = 0.5
     #: Hold when two vehicles (3D distance) come closer than this (m); 0 disables it.
@@ -238,6 +240,9 @@ class FailsafeSpec(Section):
     hold_time: NonNegFloat = 5.0
     #: Pre-flight: refuse to arm below this battery charge (percent; 0 disables it).
     min_battery: Annotated[float, Field(ge=0, le=100)] = 20.0
+    #: In flight: a vehicle whose battery falls below this (percent) leaves the formation
+    #: and lands (docs/fly.md, "Batteries in flight"); 0 disables it.
+    min_battery_flight: Annotated[float, Field(ge=0, le=100)] = 0.0
     #: Largest distance (m) a vehicle may be from its home at pre-flight.
     max_home_distance: PositiveFloat = 1000.0
 
