@@ -227,8 +227,10 @@ class FailsafeSpec(Section):
     #: A vehicle is lost after this long (vehicle seconds) without a position (its
     #: HEARTBEATs alone do not keep it: a link that passes only those is lost too).
     link_timeout: PositiveFloat = 3.0
-    #: Lost vehicle: fly on without it (slots reassigned), hold everyone, or land everyone.
-    on_link_loss: Literal["continue", "hold", "land"] = "continue"
+    #: Lost vehicle: fly on without it (slots reassigned), hold everyone, or land
+    #: everyone; "rejoin": fly on without it and, once heard again, fly it back into a
+    #: free slot (docs/fly.md, "Rejoin").
+    on_link_loss: Literal["continue", "rejoin", "hold", "land"] = "continue"
     #: A position older than this makes the swarm hold until fresh again (then link loss).
     stale_after: PositiveFloat = 0.5
     #: Hold when two vehicles (3D distance) come closer than this (m); 0 disables it.
@@ -238,6 +240,9 @@ class FailsafeSpec(Section):
     hold_time: NonNegFloat = 5.0
     #: Pre-flight: refuse to arm below this battery charge (percent; 0 disables it).
     min_battery: Annotated[float, Field(ge=0, le=100)] = 20.0
+    #: In flight: a vehicle whose battery falls below this (percent) leaves the formation
+    #: and lands (docs/fly.md, "Batteries in flight"); 0 disables it.
+    min_battery_flight: Annotated[float, Field(ge=0, le=100)] = 0.0
     #: Largest distance (m) a vehicle may be from its home at pre-flight.
     max_home_distance: PositiveFloat = 1000.0
 
@@ -264,6 +269,19 @@ class RadioSpec(Section):
     max_window_ms: Annotated[float, Field(gt=0, le=1000)] = 131.0
     #: One radio for the network (multipoint or one ground modem); False: one per vehicle.
     shared: bool = True
+
+
+class BatterySpec(Section):
+    """The stand-in's battery (``sitl.battery``; docs/sitl.md, "Battery"): it drains with
+    flight time and load and is reported as PX4 and ArduPilot report a LiPo."""
+
+    #: Seconds of hover from full to empty.
+    capacity_s: PositiveFloat = 1200.0
+    #: Drain armed on the ground, as a share of the hover drain.
+    idle_share: Annotated[float, Field(ge=0, le=1)] = 0.1
+    #: Extra drain per m/s of horizontal speed, as a share of the hover drain.
+    load: Annotated[float, Field(ge=0, le=10)] = 0.05
+    cells: Annotated[int, Field(ge=1, le=10)] = 4
 
 
 class SitlSpec(Section):
@@ -311,6 +329,8 @@ class SitlSpec(Section):
     px4_takeoff_race: Annotated[float, Field(ge=0, le=10)] = 0.0
     #: A SiK telemetry radio between the vehicles and the bridge; None: unlimited links.
     radio: RadioSpec | None = None
+    #: A battery that drains with flight time and load; None: the old fixed drain.
+    battery: BatterySpec | None = None
 
     def standin_options(self, first: int = 0, count: int | None = None) -> dict:
         """The ``SitlConfig`` keywords of the fields above for the stand-in of vehicles
@@ -328,6 +348,7 @@ class SitlSpec(Section):
             "climb_spread": self.climb_spread,
             "px4_takeoff_race": self.px4_takeoff_race,
             "radio": None if self.radio is None else self.radio.model_dump(),
+            "battery": None if self.battery is None else self.battery.model_dump(),
         }
 
     def vehicle_list_errors(self, n: int) -> list[tuple[str, str]]:
