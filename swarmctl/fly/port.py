@@ -24,6 +24,7 @@ from typing import TYPE_CHECKING, Any, NamedTuple, Protocol
 import numpy as np
 
 from swarmctl.control.formations import Formation
+from swarmctl.control.frames import controller_frame
 from swarmctl.fly.events import Event, EventBus, FlightStatus, Level
 from swarmctl.fly.plan_view import route_of
 from swarmctl.fly.states import CONTROL_PHASES, Outcome
@@ -279,7 +280,7 @@ class FlightPort:
         if formation.n != f.n:
             return Reply(False, f"the formation has {formation.n} slots; this flight has {f.n}")
         ned = f.positions()[0]
-        x = ned * [1.0, 1.0, -1.0] if dim == 3 else ned[:, :2]
+        x = controller_frame(ned, dim)
         f.control.set_formation(formation, x[f.supervisor.commanded])
         f.emit("formation", f"operator: new formation of {formation.n} slots (reassigned)")
         return Reply(True, "new formation")

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from swarmctl import timebase
+from swarmctl.control.frames import flip_vertical
 from swarmctl.control.metrics import min_separation, nearest_slot_distance
 from swarmctl.fly.events import Event, FlightStatus
 from swarmctl.fly.states import Phase, VehicleState
@@ -119,7 +120,7 @@ class FlightRecorder:
         latency = ((timebase.now() if r.sent is None else r.sent) - r.wall) * 1000.0
         self.ticks += 1
         unknown = np.isnan(r.ned).any(axis=1)
-        x = (r.ned * [1, 1, -1]).tolist()
+        x = flip_vertical(r.ned).tolist()
         if unknown.any():
             x = [None if u else p for u, p in zip(unknown.tolist(), x, strict=True)]
         commanded = list(r.commanded)
@@ -135,7 +136,7 @@ class FlightRecorder:
         sep = r.separation
         if sep is None:
             pts = r.ned[~unknown]
-            sep = float(min_separation(pts * [1, 1, -1])) if len(pts) > 1 else None
+            sep = float(min_separation(flip_vertical(pts))) if len(pts) > 1 else None
         self._tick_status(r, sep, v, errors, commanded)
         if self.log is not None:
             step = r.step
@@ -203,8 +204,8 @@ class FlightRecorder:
             ned = np.asarray(ned, dtype=float)
             unknown = np.isnan(ned).any(axis=1).tolist()
             positions = [
-                None if u else (p[0], p[1], -p[2])
-                for u, p in zip(unknown, ned.tolist(), strict=True)
+                None if u else tuple(p)
+                for u, p in zip(unknown, flip_vertical(ned).tolist(), strict=True)
             ]
         for k, r in enumerate(rows):
             tel = vehicles[k].telemetry
@@ -230,7 +231,7 @@ class FlightRecorder:
         if slots is None or not commanded:
             return
         slots = np.asarray(slots, dtype=float)
-        x = np.asarray(ned, dtype=float)[commanded] * [1.0, 1.0, -1.0]
+        x = flip_vertical(ned)[commanded]
         x = x[:, : slots.shape[1]]
         known = ~np.isnan(x).any(axis=1)
         if not known.any():

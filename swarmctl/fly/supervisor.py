@@ -39,6 +39,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from swarmctl.control.assignment import optimal_assignment
+from swarmctl.control.frames import controller_frame, up
 from swarmctl.fly.geofence import Geofence
 from swarmctl.fly.heal import (
     RECLAIM_TIMEOUT,
@@ -219,7 +220,7 @@ class _Tick:
     def of(cls, s: Snapshot, idx: np.ndarray, x: np.ndarray, vel: np.ndarray) -> _Tick:
         commanded = np.zeros(s.n, dtype=bool)
         commanded[idx] = True
-        return cls(s, idx, commanded, s.ned[:, :2], -s.ned[:, 2], x, vel)
+        return cls(s, idx, commanded, s.ned[:, :2], up(s.ned), x, vel)
 
 
 @dataclass
@@ -531,11 +532,8 @@ class Supervisor:
     def _frame(self, s: Snapshot) -> tuple[np.ndarray, np.ndarray]:
         """Every vehicle's position and measured velocity in the controller's frame:
         [north, east] in 2D, [north, east, up] in 3D."""
-        ned, vel = s.ned, s.measured_velocity()
-        if self.policy.dim == 3:
-            flip = np.array([1.0, 1.0, -1.0])
-            return ned * flip, vel * flip
-        return ned[:, :2], vel[:, :2]
+        dim = self.policy.dim
+        return controller_frame(s.ned, dim), controller_frame(s.measured_velocity(), dim)
 
     def _start_layout(
         self, s: Snapshot, idx: np.ndarray, x: np.ndarray, d: Decision, ending: Outcome
@@ -1089,15 +1087,15 @@ def clear_to_land(
     lands: the ones above it are held, and the end says so. (A normal end of a 3D
     formation flies the landing layout first, where no two share a column.)
     """
-    up = -np.asarray(ned, dtype=float)[:, 2]
+    height = up(ned)
     near = _horizontal_neighbours(ned, radius)
     clear: list[int] = []
     blocked: dict[int, int] = {}
     for k in candidates:
         with np.errstate(invalid="ignore"):
-            below = np.flatnonzero(near[k] & (up < up[k] - BELOW_MARGIN))
+            below = np.flatnonzero(near[k] & (height < height[k] - BELOW_MARGIN))
         if len(below):
-            blocked[k] = int(below[np.argmax(up[below])])
+            blocked[k] = int(below[np.argmax(height[below])])
         else:
             clear.append(k)
     return clear, blocked

@@ -25,6 +25,8 @@ from typing import Any
 
 import numpy as np
 
+from swarmctl.control.frames import controller_frame
+
 #: Version of the line format; a reader refuses a log of another version.
 VERSION = 1
 
@@ -254,7 +256,7 @@ class FlightRecord:
         figures.
         """
         d = self.dim
-        v = self.v[..., :2] if d == 2 else self.v * [1.0, 1.0, -1.0]
+        v = controller_frame(self.v, d)
         return {
             "t": self.t.copy(),
             "x": self.x[..., :d].copy(),
