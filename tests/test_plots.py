@@ -15,7 +15,7 @@ from swarmctl.control.leader import ConstantVelocity, LeaderParams, Waypoints
 from swarmctl.control.methods import ControlConfig
 from swarmctl.control.obstacles import Ball, Box, Polygon
 from swarmctl.control.setup import FormationSetup
-from swarmctl.sim.engine import Outcome, run
+from swarmctl.sim.engine import BatchResult, run
 from swarmctl.sim.scenario import Plant, Scenario
 
 SQUARE = Formation(np.array([[-2, -2], [-2, 2], [2, -2], [2, 2]], float))
@@ -51,19 +51,19 @@ def _scenario(plant: Plant | None = None, horizon: float = 150, **kw) -> Scenari
 
 
 @pytest.fixture(scope="module")
-def paper() -> tuple[Scenario, Outcome]:
+def paper() -> tuple[Scenario, BatchResult]:
     sc = _scenario()
     return sc, run(sc, PAPER_STARTS, "mapf", record=True)
 
 
 @pytest.fixture(scope="module")
-def other() -> tuple[Scenario, Outcome]:
+def other() -> tuple[Scenario, BatchResult]:
     sc = _scenario()
     return sc, run(sc, OTHER_STARTS, "mapf", record=True)
 
 
 @pytest.fixture(scope="module")
-def with_obstacle() -> tuple[Scenario, Outcome]:
+def with_obstacle() -> tuple[Scenario, BatchResult]:
     sc = _scenario(
         trajectory=Waypoints(np.array([[0.0, 0.0], [0.0, 25.0]]), 0.05),
         leader=LeaderParams(speed_cap=0.09),
@@ -74,7 +74,7 @@ def with_obstacle() -> tuple[Scenario, Outcome]:
 
 
 @pytest.fixture(scope="module")
-def in_3d() -> tuple[Scenario, Outcome]:
+def in_3d() -> tuple[Scenario, BatchResult]:
     sc = _scenario(
         formation=cube(2, 4.0),
         plant=Plant(np.array([2.0, 4.0, 1.0]), 2 * np.eye(3)),

@@ -44,7 +44,7 @@ def starts(sc: Scenario) -> np.ndarray:
     return random_starts(sc.start_box, 1, sc.formation.n, np.random.default_rng(3))
 
 
-def both_paths(sc: Scenario, monkeypatch) -> tuple[engine.Outcome, engine.Outcome, int]:
+def both_paths(sc: Scenario, monkeypatch) -> tuple[engine.BatchResult, engine.BatchResult, int]:
     """(neighbour-list run, all-pairs run, agent_pairs calls of the first)."""
     calls = 0
     real = methods.agent_pairs
@@ -67,7 +67,7 @@ def both_paths(sc: Scenario, monkeypatch) -> tuple[engine.Outcome, engine.Outcom
     return sparse, dense, seen
 
 
-def same_outcome(a: engine.Outcome, b: engine.Outcome) -> None:
+def same_outcome(a: engine.BatchResult, b: engine.BatchResult) -> None:
     assert a.failure == b.failure
     np.testing.assert_array_equal(a.converged, b.converged)
     np.testing.assert_array_equal(a.converge_time, b.converge_time)

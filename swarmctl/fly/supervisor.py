@@ -33,13 +33,14 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
-from typing import Any, Literal, Protocol
+from typing import Any, Protocol
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from swarmctl.control.assignment import optimal_assignment
 from swarmctl.control.frames import controller_frame, up
+from swarmctl.fly.events import Level
 from swarmctl.fly.geofence import Geofence
 from swarmctl.fly.heal import (
     RECLAIM_TIMEOUT,
@@ -54,8 +55,6 @@ from swarmctl.fly.heal import (
 )
 from swarmctl.fly.states import OURS, Outcome, Phase, VehicleState
 from swarmctl.mission.flight import FailsafeSpec
-
-Level = Literal["info", "warning", "error"]
 
 #: Wall seconds between two ticks beyond which our own loop was late.
 LATE_TICK = 0.25

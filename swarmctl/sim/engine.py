@@ -85,7 +85,7 @@ class History:
 
 
 @dataclass
-class Outcome:
+class BatchResult:
     """What happened to each swarm of a batch (arrays over the batch)."""
 
     method: str
@@ -149,7 +149,7 @@ def run(
     on_step: Callable[[int, int], None] | None = None,
     stop_stalled: bool = True,
     settle: float = 0.0,
-) -> Outcome:
+) -> BatchResult:
     """Integrate every swarm in ``starts`` (``(B, n, d)``) until done or the horizon.
 
     A swarm is done once it has reached the formation and its leader has finished its
@@ -301,7 +301,7 @@ def _retire(r: _Run, out: np.ndarray, t1: float, errors: Array, phase: np.ndarra
     r.done_count += int(out.sum())
 
 
-def _outcome(r: _Run) -> Outcome:
+def _outcome(r: _Run) -> BatchResult:
     """Each swarm's outcome, once every one is done (or the horizon reached)."""
     converged = ~np.isnan(r.progress.formed_at)
     # A swarm that reached the formation but lost it again has not converged.
@@ -316,7 +316,7 @@ def _outcome(r: _Run) -> Outcome:
         final_slots,
         r.method,
     )
-    return Outcome(
+    return BatchResult(
         method=r.method,
         converged=converged,
         converge_time=np.where(converged, r.progress.formed_at, np.nan),

@@ -9,7 +9,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 
 from swarmctl.control.methods import METHODS
-from swarmctl.sim.engine import Outcome, run
+from swarmctl.sim.engine import BatchResult, run
 from swarmctl.sim.scenario import Scenario, StartBox
 from swarmctl.sim.starts import random_starts
 
@@ -19,7 +19,7 @@ def _stat(values: np.ndarray, q: float) -> float | None:
     return float(np.percentile(values, q)) if values.size else None
 
 
-def summarise(outcome: Outcome, wall_time: float) -> dict:
+def summarise(outcome: BatchResult, wall_time: float) -> dict:
     """The figures ``swarmctl compare`` prints and writes for one method."""
     ok = outcome.success
     times = outcome.converge_time[ok]
