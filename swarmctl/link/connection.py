@@ -323,8 +323,8 @@ class Connection(asyncio.DatagramProtocol):
             self.tlog.write(frame, when)
         if self.taps:
             self._tap(frame)
-        if stream:
-            self._check_sequence(frame, when)
+        if stream:  # its evidence is timed on the loop's clock; ``when`` is the tlog's wall
+            self._check_sequence(frame, timebase.now())
         if mid == fastpath.POSITION_ID and self.fast_positions and frame[0] == codec.STX_V2:
             self._route_position(frame, addr)
             return
