@@ -165,6 +165,10 @@ def _receive(transport: str, frames: dict[str, bytes], tmp: Path, key: bytes | N
     return asyncio.run(main())
 
 
+# A pseudo-terminal hands bytes over from a kernel worker, not inside the write: on
+# simulated time the loop could jump past the wait before they are readable
+# (tests/test_link_transports.py, PTY). These keep the wall's clock.
+@pytest.mark.realtime
 @pytest.mark.parametrize("key", [None, KEY], ids=["unsigned", "signed"])
 def test_udp_tcp_and_serial_see_the_same_frames_the_same_way(tmp_path, key) -> None:
     frames = _frames(key)
@@ -189,6 +193,7 @@ def test_udp_tcp_and_serial_see_the_same_frames_the_same_way(tmp_path, key) -> N
         assert got == want, transport
 
 
+@pytest.mark.realtime  # a pseudo-terminal among the transports (above)
 def test_a_corrupted_frame_of_an_unused_id_is_garbage_on_every_transport(tmp_path) -> None:
     """The id filter comes after the CRC on UDP as on a stream: a damaged frame is no
     frame, whatever its id (a stream must resynchronise on it; a datagram now agrees)."""

@@ -330,8 +330,15 @@ def test_duplicate_system_ids_on_one_tcp_stream_are_detected(ahead: int) -> None
 
 
 # --- serial through a pseudo-terminal ----------------------------------------------------
+#: A pseudo-terminal is a device with its own timing: the kernel hands what is written to
+#: one side to the other from a worker thread (the tty flip buffer), not inside the
+#: write as loopback UDP does, so on simulated time the loop could jump past a timeout
+#: before the bytes are readable (seen: 1 run in 8-12 of this file, more with the machine
+#: busy: "0 of 1 vehicles seen", nothing received). These tests keep the wall's clock.
+PTY = pytest.mark.realtime
 
 
+@PTY
 @pytest.mark.integration
 def test_fly_one_vehicle_over_a_serial_pseudo_terminal() -> None:
     """The test copies bytes between the pty's master side and the SITL's UDP link, as a
@@ -386,6 +393,7 @@ def test_fly_one_vehicle_over_a_serial_pseudo_terminal() -> None:
     asyncio.run(main())
 
 
+@PTY
 def test_serial_reopens_its_device_after_a_failure(tmp_path) -> None:
     """As a USB radio that is unplugged and plugged in again behind a /dev/serial/by-id
     link: the first pty goes away, the link is pointed at a second one."""
