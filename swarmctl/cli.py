@@ -378,7 +378,12 @@ def _print_flight(mission: Mission, result, out: Path, written: list[Path], as_j
 
 
 def cmd_fly(args: argparse.Namespace) -> int:
-    from swarmctl.fly.errors import FlightError, MissingVehicles, PreflightFailed
+    from swarmctl.fly.errors import (
+        FlightError,
+        LinkBudgetTooSmall,
+        MissingVehicles,
+        PreflightFailed,
+    )
     from swarmctl.fly.plan import prepare_flight
     from swarmctl.fly.states import Outcome
     from swarmctl.link.errors import LinkOpenError
@@ -400,6 +405,8 @@ def cmd_fly(args: argparse.Namespace) -> int:
         print(f"swarmctl fly: {exc}", file=sys.stderr)
         if isinstance(exc, MissingVehicles):
             return EXIT_NO_VEHICLES
+        if isinstance(exc, LinkBudgetTooSmall):
+            return EXIT_BAD_INPUT  # the mission asks more than its link carries
         return EXIT_PREFLIGHT if isinstance(exc, PreflightFailed) else EXIT_FAILED
     _print_flight(mission, result, out, _flight_plots(mission, args, out), args.json)
     if result.outcome == Outcome.ABORT:

@@ -42,6 +42,8 @@ class ControlCrew(Protocol):
     control: FormationControl | None
     t0: float
     column_radius: float
+    #: Control ticks per vehicle second: ``flight.rate``, or what the link allows.
+    setpoint_rate: float
 
     def emit(self, kind: str, message: str, *args: Any, **data: Any) -> Any: ...
 
@@ -89,7 +91,6 @@ class ControlLoop:
     async def run(self, abort: asyncio.Event) -> Outcome:
         """Tick once per control period of vehicle time until an outcome."""
         c = self.crew
-        period = 1.0 / c.mission.flight.rate
         t_next = c.mission_time()
         while True:
             if abort.is_set():
@@ -98,6 +99,7 @@ class ControlLoop:
             if now < t_next:
                 await asyncio.sleep(c.clock.wall_seconds(t_next - now))
                 continue
+            period = 1.0 / c.setpoint_rate  # the link may change it in flight
             t_next += period
             if t_next < now:
                 t_next = now + period

@@ -29,3 +29,9 @@ class PreflightFailed(FlightError):
 
 class Aborted(FlightError):
     """The operator aborted (Ctrl-C, SIGTERM)."""
+
+
+class LinkBudgetTooSmall(FlightError):
+    """A connection's budget cannot carry even the floors (4 Hz setpoints, 2 Hz
+    positions): refused before any command, the budget and the need named
+    (``swarmctl fly`` exits 2, as for a mission it cannot fly)."""

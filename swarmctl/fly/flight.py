@@ -32,6 +32,7 @@ from swarmctl.fly.end import EndExecutor
 from swarmctl.fly.errors import Aborted, FlightError, PreflightFailed
 from swarmctl.fly.events import Event, EventBus, FlightStatus, Level
 from swarmctl.fly.formation_control import FormationControl
+from swarmctl.fly.link_rates import LinkGovernor
 from swarmctl.fly.plan import FlightPlan, build_plan, signing_keys
 from swarmctl.fly.port import FlightPort, Interface
 from swarmctl.fly.preflight import preflight_problems, wait_until_armable
@@ -77,6 +78,9 @@ class Flight:
         # Re-sends at the control rate (at least 5 Hz, at most MAVSDK's 20 Hz): a faster
         # stream than the control would send every setpoint twice.
         self.streamer = SetpointStreamer(period=min(0.2, max(0.05, 1.0 / mission.flight.rate)))
+        #: Control ticks (and setpoints) per vehicle second: the link's budget may lower it.
+        self.setpoint_rate = mission.flight.rate
+        self.link = LinkGovernor(self.emit, self.clock, self._link_rates)
         self.vehicles: list[Vehicle] = []
         self.interfaces: list[Interface] = []
         #: Telemetry streams the interfaces want besides the bridge's (id → Hz).
@@ -193,6 +197,8 @@ class Flight:
             k += 1
             if k % 5 == 0 and self.status.phase not in CONTROL_PHASES:
                 self._refresh_status()  # the control loop updates it itself
+            if k % 5 == 0 and self.link.limited:
+                self.status.interfaces["link"] = self.link.status()
             await asyncio.sleep(0.05)
 
     async def _guard(self, awaitable: Awaitable):
@@ -240,6 +246,8 @@ class Flight:
         try:
             await self._guard(self._take_off())
             await self._guard(self.controlling.start())
+            if self.link.watches and self._budgeted():
+                self.link.start()
             return await self.controlling.run(self._abort)
         except Aborted:
             return Outcome.ABORT
@@ -254,6 +262,8 @@ class Flight:
 
     async def _open(self) -> None:
         self.links.signing_keys = keys = signing_keys(self.mission, self.mission_path)
+        if self._budgeted():
+            self.links.add_tap(self.link.tap)  # RADIO_STATUS, sequence gaps, the bytes
         for interface in self.interfaces:
             interface.start()
         tlog = tlog_opener(
@@ -266,6 +276,7 @@ class Flight:
         summary says (frames still arriving while the sockets close count in neither)."""
         if self._clock_task is not None:
             self._clock_task.cancel()
+        await self.link.stop()
         with contextlib.suppress(Exception):
             self._refresh_status()  # the final states (landed) for every view
         for stalls in [] if self.standin is None else self.standin.stall_reports():
@@ -289,6 +300,9 @@ class Flight:
     async def _connect(self) -> None:
         self.set_phase(Phase.CONNECT)
         await self.links.connect(self.streamer, self.vehicles, self.status.vehicles)
+        # Before any command: a link that cannot carry the floors refuses the flight.
+        self.link.plan(self.mission, self.links, self.vehicles, self.extra_streams, self.use_sitl)
+        self._report_link_plans()
         self.supervisor = Supervisor(self._policy())
         self.sensor.identified()
         self._clock_task = asyncio.create_task(self._watch_clock(), name="vehicle-clock")
@@ -296,18 +310,52 @@ class Flight:
         self.emit("connected", "vehicles " + _vehicle_list(self.vehicles), sysids=ids)
 
     def _policy(self):
-        return setup.policy(self.mission, self.vehicles, self.plan, self.launch)
+        return setup.policy(self.mission, self.vehicles, self.plan, self.launch, self.setpoint_rate)
+
+    # --- the link's budget (swarmctl.fly.link_rates) -------------------------------------
+    def _budgeted(self) -> bool:
+        """Whether any network has a budget (``link_budget``, or the stand-in's radio)."""
+        m = self.mission
+        radio = self.use_sitl and m.sitl is not None and m.sitl.radio is not None
+        return radio or any(n.link_budget is not None for n in self.links.networks)
+
+    def _link_rates(self) -> None:
+        """Apply the rates the link allows now: the control ticks and re-sends, the
+        supervisor's late-tick limit, the expected position rate."""
+        hz = self.setpoint_rate = self.link.setpoint_hz
+        self.streamer.period = min(0.2, max(0.05, 1.0 / hz)) if hz >= 5.0 else 1.0 / hz
+        self.recorder.position_rate = self.link.position_hz
+        if self.vehicles:
+            self.supervisor.policy = self._policy()
+
+    def _report_link_plans(self) -> None:
+        for c in self.link.connections:
+            p = c.plan
+            if p is None:
+                continue
+            self.emit(
+                "link-plan",
+                f"{c.link}: {len(c.vehicles)} vehicle(s) within {p.budget.up_bps / 1000:g}/"
+                f"{p.budget.down_bps / 1000:g} kbit/s ({c.source}): setpoints {p.setpoint_hz:g} Hz, "
+                f"positions {p.position_hz:g} Hz, using {p.up_bps / 1000:.1f} up and "
+                f"{p.down_bps / 1000:.1f} down",
+                **c.row(),
+            )
 
     async def _preflight(self) -> None:
         """Wait until every vehicle is armable, make the plan, then the checks."""
         self.set_phase(Phase.PREFLIGHT)
+        quieted = await self.link.quiet()
+        if quieted:
+            self.emit("link", f"{quieted} unwanted streams turned off, unacknowledged, first")
         await wait_until_armable(
-            self.vehicles, self.clock, self.arming, self.mission, self.extra_streams
-        )
+            self.vehicles, self.clock, self.arming, self.mission, self.extra_streams,
+            self.link.streams_for(self.vehicles),
+        )  # fmt: skip
         frame = self._frame()
         ned = self.positions(frame)[0]
         self.launch = ned[:, :2].copy()  # the launch spots: take-off order, landing layout
-        loop = setup.velocity_loop(self.mission, self.vehicles, self.use_sitl)
+        loop = setup.velocity_loop(self.mission, self.vehicles, self.use_sitl, self.setpoint_rate)
         self.plan = build_plan(self.mission, frame, ned[:, :2].mean(axis=0), loop)
         self.sensor.frame = self.plan.frame
         self.supervisor.policy = self._policy()
@@ -315,9 +363,13 @@ class Flight:
         if problems:
             raise PreflightFailed(problems)
         networks = self.links.network_rows(self.status.vehicles)
-        self.recorder.open_log(
-            setup.log_header(self.mission, self.vehicles, self.plan, frame, networks)
-        )
+        header = setup.log_header(self.mission, self.vehicles, self.plan, frame, networks)
+        if self.link.limited:
+            header["link"] = {
+                "setpoint_hz": self.setpoint_rate,
+                "connections": self.link.log_rows(),
+            }
+        self.recorder.open_log(header)
         for k in range(self.n):
             self.supervisor.set_state(k, VehicleState.READY)
         self.emit("preflight", "pre-flight checks passed")

@@ -72,8 +72,10 @@ async def wait_until_armable(
     arming: Arming,
     mission: Mission,
     extra: dict[int, float],
+    plans: Sequence[dict[int, float] | None] | None = None,
 ) -> None:
-    """Ask for the telemetry (the bridge's, and ``extra`` for the interfaces), then
+    """Ask for the telemetry (the bridge's, and ``extra`` for the interfaces; each
+    vehicle's link plan's rates, ``plans``, where its link has a budget), then
     wait, as a pilot would, until every vehicle is armable and the vehicles' clock is
     learnt; PreflightFailed past ``vehicles.ready_timeout``, naming each one's reason.
 
@@ -83,7 +85,13 @@ async def wait_until_armable(
     "waiting: <why>" (its autopilot's own latest reason where it gave one).
     """
     rate = mission.flight.telemetry_rate or mission.flight.rate
-    await asyncio.gather(*(v.request_streams(position_rate=rate, extra=extra) for v in vehicles))
+    plans = plans or [None] * len(vehicles)
+    await asyncio.gather(
+        *(
+            v.request_streams(position_rate=rate, extra=extra, plan=plan)
+            for v, plan in zip(vehicles, plans, strict=True)
+        )
+    )
     loop = asyncio.get_running_loop()
     arming.ready_by = deadline = loop.time() + mission.vehicles.ready_timeout
     mode_tried: dict[int, float] = {}

@@ -77,6 +77,8 @@ class FlightRecorder:
         self.tlogs: list[Any] = []
         self.log: Any = None
         self.ticks = 0
+        #: The position rate the link allows (None: the mission's), for link quality.
+        self.position_rate: float | None = None
         #: Wall seconds between rebuilds of the per-vehicle status (view: 4 Hz, MQTT).
         mqtt_rate = mission.mqtt.telemetry_rate if mission.mqtt is not None else 0.0
         self.status_period = 1.0 / max(4.0, mqtt_rate)
@@ -243,7 +245,7 @@ class FlightRecorder:
     def _link_quality(self, vehicles: Sequence[Vehicle], rate: float) -> None:
         wall = timebase.now()
         fl = self.mission.flight
-        expected = (fl.telemetry_rate or fl.rate) * QUALITY_WINDOW
+        expected = (self.position_rate or fl.telemetry_rate or fl.rate) * QUALITY_WINDOW
         if self._counts_at is not None and wall - self._counts_at[0] < QUALITY_WINDOW:
             return
         counts = [veh.telemetry.positions for veh in vehicles]

@@ -4,6 +4,7 @@ supervisor's policy, the shared frame, the vehicles' velocity loop, the log head
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -22,8 +23,10 @@ def policy(
     vehicles: Sequence[Vehicle],
     plan: FlightPlan | None,
     launch: np.ndarray | None,
+    rate: float | None = None,
 ) -> Policy:
-    """The supervisor's policy for the vehicles known so far (and the plan, once made)."""
+    """The supervisor's policy for the vehicles known so far (and the plan, once made);
+    ``rate``: the control rate the link allows (default ``flight.rate``)."""
     m, fl, vs = mission, mission.flight, vehicles
     return Policy(
         failsafe=m.failsafe,
@@ -31,7 +34,7 @@ def policy(
         velocity_mode=tuple(v.dialect.velocity_mode for v in vs),
         setpoint_timeout=np.array([v.dialect.setpoint_timeout for v in vs], dtype=float),
         altitudes=np.zeros(len(vs)) if plan is None else plan.altitudes,
-        rate=fl.rate,
+        rate=fl.rate if rate is None else rate,
         max_time=fl.max_time,
         altitude_gain=fl.altitude_gain,
         max_climb=fl.max_climb,
@@ -64,14 +67,36 @@ def end_rules(mission: Mission) -> EndRules:
     )
 
 
-def velocity_loop(mission: Mission, vehicles: Sequence[Vehicle], standin: bool) -> VelocityLoop:
+def velocity_loop(
+    mission: Mission, vehicles: Sequence[Vehicle], standin: bool, rate: float | None = None
+) -> VelocityLoop:
     """The vehicles' velocity loop, for the tracking law: their autopilot's (the
-    slowest if they differ), or ideal for the stand-in flying the paper's plant."""
+    slowest if they differ), or ideal for the stand-in flying the paper's plant; with
+    the link's setpoint ``rate`` below ``flight.rate``, the longer hold is delay."""
     sitl = mission.sitl
     if standin and sitl is not None and sitl.dynamics == "plant":
-        return VelocityLoop(source="the stand-in's plant (an ideal velocity loop)")
-    loops = [v.dialect.velocity_loop for v in vehicles]
-    return max(loops, key=lambda lp: lp.delay + lp.lag)
+        loop = VelocityLoop(source="the stand-in's plant (an ideal velocity loop)")
+    else:
+        loop = max((v.dialect.velocity_loop for v in vehicles), key=lambda lp: lp.delay + lp.lag)
+    return with_setpoint_rate(loop, mission.flight.rate, rate)
+
+
+def with_setpoint_rate(loop: VelocityLoop, tuned: float, rate: float | None) -> VelocityLoop:
+    """``loop`` as seen through setpoints at ``rate`` instead of ``tuned`` Hz.
+
+    A setpoint is held until the next, which delays it by half a period on average (a
+    zero-order hold). The loops were fitted, and the tracking law tuned and measured,
+    at the mission's rate, so a slower link adds ``1/(2 rate) − 1/(2 tuned)`` to the
+    delay: the law's prediction horizon (eqs. T2, T3) and gains (``derive_gains``'s cap
+    at ``1/(2L)``) follow the rate the link allows (issue 25)."""
+    if rate is None or rate >= tuned:
+        return loop
+    extra = 0.5 / rate - 0.5 / tuned
+    return replace(
+        loop,
+        delay=loop.delay + extra,
+        source=f"{loop.source}; +{1000 * extra:.0f} ms hold at {rate:g} Hz",
+    )
 
 
 def shared_frame(mission: Mission, vehicles: Sequence[Vehicle], standin: bool) -> SharedFrame:

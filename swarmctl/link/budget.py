@@ -20,7 +20,9 @@ frame carries 13 more):
   vehicle sends: its HEARTBEAT (1 Hz, not ours to change), the position stream and the
   streams the bridge reads, and what plugged interfaces asked for;
 - (B4) the plan fits when ``U ≤ share · budget_up`` and ``D ≤ share · budget_down``
-  (``share`` leaves room for command traffic, retries and the radio's own RADIO_STATUS).
+  (``share`` leaves room for command traffic, retries and the radio's own RADIO_STATUS);
+- (B5) a SiK radio's budget (:func:`sik_budget`): per direction half of its usable air
+  rate, the link being half duplex.
 
 Rates are filled in order of need (:func:`plan_rates`): first every floor (setpoints
 :data:`MIN_SETPOINT_HZ`, positions :data:`MIN_POSITION_HZ`, the streams the bridge reads at
@@ -200,6 +202,25 @@ def plan_rates(n: int, wants: Wants, budget: Budget) -> RatePlan:
         down_bps=downlink_bps(n, streams, s),
         budget=budget,
     )
+
+
+#: Payload share of a SiK radio's air rate in one direction with ECC off (ArduPilot
+#: wiki, "SiK Radio - Advanced Configuration"; the stand-in's ``sitl/radio.py`` too).
+SIK_USABLE_SHARE = 0.9
+
+
+def sik_budget(air_kbps: float, ecc: bool = False, radios: int = 1) -> Budget:
+    """(B5) A SiK radio's budget per direction: 90 % of the air rate, halved by ECC,
+    halved again because the link is half duplex and both directions are busy while
+    flying (64 kbit/s with ECC: 14.4 kbit/s each way; PX4 issue #1206 quotes ~16).
+    ``radios``: how many radios carry the connection side by side (one per vehicle)."""
+    usable = air_kbps * SIK_USABLE_SHARE / (2.0 if ecc else 1.0)
+    return Budget.kbps(radios * usable / 2.0)
+
+
+def round_rate(hz: float) -> float:
+    """A rate as the planner gives them (:func:`_round_down`): for the backoff's steps."""
+    return _round_down(hz)
 
 
 def _round_down(hz: float) -> float:

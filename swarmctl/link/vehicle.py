@@ -220,19 +220,25 @@ class Vehicle:
         return wait
 
     async def request_streams(
-        self, position_rate: float | None = None, extra: dict[int, float] | None = None
+        self,
+        position_rate: float | None = None,
+        extra: dict[int, float] | None = None,
+        plan: dict[int, float] | None = None,
     ) -> None:
         """Ask for the telemetry the controller needs (ArduPilot sends none unless asked)
         and turn off what the autopilot streams unasked that the bridge does not read.
 
         ``extra`` (message id → Hz) is what plugged interfaces want on top (a ground
         station's attitude and GPS status): each stream at the higher of the two rates.
+        ``plan`` (message id → Hz, from the link budget: ``swarmctl.link.budget``) sets
+        the rates of its streams outright, lower or higher, 0 turning one off.
         """
         streams = dict(self.dialect.streams)
         if position_rate is not None:
             streams[M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT] = position_rate
         for msg_id, rate in (extra or {}).items():
             streams[msg_id] = max(rate, streams.get(msg_id, 0.0))
+        streams.update(plan or {})
         # What is turned off first: on a link shared by hundreds of vehicles their
         # unasked streams are a flood that delays every ACK until it stops.
         for msg_id, rate in sorted(streams.items(), key=lambda item: item[1] > 0):

@@ -82,6 +82,14 @@ class _Network(Section):
     #: "auto" takes each vehicle's dialect from its HEARTBEAT; otherwise a mismatch is an error.
     autopilot: Literal["auto", "px4", "ardupilot"] = "auto"
     signing: SigningSpec | None = None
+    #: What each of its connections (each entry of ``links``) carries, kbit/s per
+    #: direction: one number for both, or ``[up, down]`` (up: to the vehicles). The
+    #: bridge fits its setpoint and telemetry rates in 70 % of it and refuses to fly when
+    #: even the floors do not fit (docs/flying-real-vehicles.md, "Link budget"). None:
+    #: unlimited, unless the stand-in has a ``sitl.radio`` (then that radio's budget).
+    link_budget: (
+        PositiveFloat | Annotated[list[PositiveFloat], Field(min_length=2, max_length=2)] | None
+    ) = None
 
     @field_validator("links")
     @classmethod
