@@ -151,7 +151,7 @@ def test_swarmctl_fly_exits_2_naming_the_budget_and_the_need(tmp_path, capsys) -
 
 
 def test_a_burst_that_fills_the_radio_s_buffer_backs_off_and_recovers(tmp_path) -> None:
-    """A ground station's parameter reads (a burst of 200 requests up, their answers
+    """A ground station's parameter reads (400 requests up in ten bursts, their answers
     down) fill the ground radio's buffer: its RADIO_STATUS txbuf falls, the bridge
     lowers its rates, and raises them again once the buffer has drained."""
     radio = {"air_kbps": 64, "ecc": False, "shared": True}
@@ -162,13 +162,19 @@ def test_a_burst_that_fills_the_radio_s_buffer_backs_off_and_recovers(tmp_path) 
             await asyncio.sleep(0.01)
         conn = flight.links.connections[0]
         seen["txbuf_low"] = 100
-        for k in range(200):
-            conn.send(M.MAVLink_param_request_read_message(1 + k % 4, 1, b"SYSID_MYGCS", -1))
-            await asyncio.sleep(flight.clock.wall_seconds(1 / 60))
-            free = flight.sitl.radios[0].ends[Direction.UP].free_percent()
-            seen["txbuf_low"] = min(seen["txbuf_low"], free)
+        for _batch in range(10):  # a ground station reading parameters 40 at a time
+            for k in range(40):
+                conn.send(M.MAVLink_param_request_read_message(1 + k % 4, 1, b"SYSID_MYGCS", -1))
+            for _ in range(20):
+                await asyncio.sleep(flight.clock.wall_seconds(0.01))
+                free = flight.sitl.radios[0].ends[Direction.UP].free_percent()
+                seen["txbuf_low"] = min(seen["txbuf_low"], free)
 
-    result, flight = fly(rect4(radio), tmp_path, burst)
+    # At the wall's pace (speedup 1), as a radio flies: the radio reports once per
+    # ground-station HEARTBEAT, 1 Hz of the bridge's clock (4 s of the vehicles' at 4x).
+    data = rect4(radio)
+    data["sitl"]["speedup"] = 1
+    result, flight = fly(data, tmp_path, burst)
     assert result.outcome == Outcome.DONE and result.landed, kinds(result)
     assert all_down(flight)
     assert not FAILSAFES & set(kinds(result)), [e.message for e in result.events]

@@ -47,6 +47,11 @@ from swarmctl.link.streamer import SetpointStreamer
 from swarmctl.link.vehicle import Vehicle
 from swarmctl.mission.schema import Mission
 
+#: On a link with a budget the setpoint re-sender fills gaps only: it re-sends what the
+#: control ticks have not sent for this many tick periods (1.5 at the 4 Hz floor: 0.375
+#: s, within PX4's 0.5 s OFFBOARD freshness and 1 s COM_OF_LOSS_T).
+GAP_FILL = 1.5
+
 
 class Flight:
     """``result = await Flight(mission).run()``; ``request_abort()`` from a signal handler.
@@ -323,7 +328,10 @@ class Flight:
         """Apply the rates the link allows now: the control ticks and re-sends, the
         supervisor's late-tick limit, the expected position rate."""
         hz = self.setpoint_rate = self.link.setpoint_hz
-        self.streamer.period = min(0.2, max(0.05, 1.0 / hz)) if hz >= 5.0 else 1.0 / hz
+        if self.link.limited:
+            # Only what the ticks miss: a re-send period equal to the tick period would
+            # send twice whenever its phase fell just before a tick's (2x the budget).
+            self.streamer.period = GAP_FILL / hz
         self.recorder.position_rate = self.link.position_hz
         if self.vehicles:
             self.supervisor.policy = self._policy()
