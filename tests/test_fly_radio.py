@@ -18,6 +18,7 @@ from swarmctl.cli import main as swarmctl_main
 from swarmctl.fly.errors import LinkBudgetTooSmall
 from swarmctl.fly.flight import Flight, FlightResult, Outcome
 from swarmctl.link.budget import POSITION_ID, sik_budget
+from swarmctl.link.dialects import Px4
 from swarmctl.mission.load import parse_mission
 from swarmctl.standin import BundledStandIn
 from swarmctl_sitl.radio import Direction
@@ -111,6 +112,11 @@ def test_rect4_flies_through_a_shared_64_kbps_sik_with_ecc_within_its_budget(tmp
     mean_period = (ticks[-1] - ticks[0]) / (len(ticks) - 1)
     assert mean_period == pytest.approx(1 / link["setpoint_hz"], rel=0.05)
 
+    # The tracking law was told the rate: half of the longer hold is delay it predicts.
+    hold = 0.5 / link["setpoint_hz"] - 0.5 / 20
+    gains = flight.plan.setup.control.tracking
+    assert gains.lookahead == pytest.approx(Px4.velocity_loop.delay + hold)
+
     # What the radio carried while formation control ran: within 80 % of the budget
     # each way, and nothing dropped by its buffers.
     budget = sik_budget(64, ecc=True)
@@ -195,7 +201,7 @@ def test_a_burst_that_fills_the_radio_s_buffer_backs_off_and_recovers(tmp_path) 
     assert all(e.data["setpoint_hz"] >= 4 and e.data["position_hz"] >= 2 for e in changes)
     assert flight.setpoint_rate == planned.setpoint_hz
     # The live view's link row (MQTT and the dashboard show the same dict).
-    row = flight.status.interfaces["link"]["1"]
+    row = flight.status.interfaces["link"]
     assert row["setpoint_hz"] == planned.setpoint_hz and row["budget_kbps"] == "28.8/28.8"
     # The log has every change.
     logged = [json.loads(x) for x in (tmp_path / "flight.jsonl").open()]

@@ -1,10 +1,13 @@
-"""The in-flight backoff (swarmctl/link/backoff.py): pure, times given."""
+"""The in-flight backoff (swarmctl/link/backoff.py) and the tracking law told the link's rate
+(swarmctl/fly/setup.py): pure, times given."""
 
 from __future__ import annotations
 
 import pytest
 
+from swarmctl.fly.setup import with_setpoint_rate
 from swarmctl.link.backoff import BackoffRules, LinkRates, RateBackoff, SequenceLoss
+from swarmctl.link.dialects import Px4
 
 PLAN = LinkRates(setpoint_hz=12.0, position_hz=10.0)
 
@@ -69,3 +72,12 @@ def test_rules_are_checked() -> None:
         BackoffRules(step=1.0)
     with pytest.raises(ValueError, match="txbuf"):
         BackoffRules(slow_below=10, hard_below=20)
+
+
+def test_the_tracking_law_sees_a_slower_stream_as_more_delay() -> None:
+    loop = Px4.velocity_loop
+    assert with_setpoint_rate(loop, 20.0, None) is loop
+    assert with_setpoint_rate(loop, 20.0, 20.0) is loop
+    slow = with_setpoint_rate(loop, 20.0, 4.0)
+    assert slow.delay == pytest.approx(loop.delay + 0.125 - 0.025)
+    assert (slow.lag, slow.ratio) == (loop.lag, loop.ratio) and "4 Hz" in slow.source

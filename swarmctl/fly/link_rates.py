@@ -368,7 +368,9 @@ class LinkGovernor:
 
     # --- what the views show ------------------------------------------------------------
     def status(self) -> dict[str, Any]:
-        """Per network: the rates now, the budget, the use (planned up, measured down)."""
+        """The rates now, the budget, the use (planned up, measured down), the radio's
+        txbuf, the frames lost: flat, as every view shows an interface's figures (each
+        key prefixed ``"<network> "`` with several networks)."""
         t = self.now()
         out: dict[str, Any] = {}
         for w in self.watches.values():
@@ -389,5 +391,6 @@ class LinkGovernor:
                 row["txbuf"] = w.txbuf
             if w.loss.received:
                 row["lost"] = w.loss.lost
-            out[w.name] = row
+            prefix = f"{w.name} " if len(self.watches) > 1 else ""
+            out |= {prefix + k: v for k, v in row.items()}
         return out
