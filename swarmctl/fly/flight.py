@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import traceback
 from collections.abc import Awaitable
 from pathlib import Path
@@ -333,8 +334,8 @@ class Flight:
             # send twice whenever its phase fell just before a tick's (2x the budget).
             self.streamer.period = GAP_FILL / hz
         self.recorder.position_rate = self.link.position_hz
-        if self.vehicles:
-            self.supervisor.policy = self._policy()
+        # Only the rate: whatever else the supervisor's policy holds by now stays.
+        self.supervisor.policy = dataclasses.replace(self.supervisor.policy, rate=hz)
 
     def _report_link_plans(self) -> None:
         for c in self.link.connections:
