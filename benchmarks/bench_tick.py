@@ -89,9 +89,17 @@ def launch_at_slots(offsets: np.ndarray, rng: np.random.Generator) -> np.ndarray
     return ne + rng.normal(0.0, 0.3, ne.shape)
 
 
+#: The most vehicles one MAVLink network holds (system ids 1..254, the schema's limit).
+NETWORK_MAX = 250
+
+
 def _mission(n: int, rate: float, min_separation: float):
+    """bench_bridge's mission; above NETWORK_MAX vehicles, as that many networks of equal
+    size as it takes (``vehicles.networks``: the links are never opened here)."""
     links = ["udpin:127.0.0.1:24550"]
-    return parse_mission(mission_dict(n, rate, links, min_separation))
+    k = math.ceil(n / NETWORK_MAX)
+    networks = None if k == 1 else [[f"udpin:127.0.0.1:{24550 + j}"] for j in range(k)]
+    return parse_mission(mission_dict(n, rate, links, min_separation, networks))
 
 
 class Bench:
