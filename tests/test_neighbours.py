@@ -16,10 +16,10 @@ from swarmctl.control.forces import (
 from swarmctl.control.formations import cube, line, rectangle, ring
 from swarmctl.control.methods import LOCAL_WELL_RANGE, ControlConfig, make_controller
 from swarmctl.control.neighbours import (
+    NeighbourCache,
     SymmetricPairs,
     agent_pairs,
     agent_slot_pairs,
-    clear_cache,
     nearest_neighbour_distance,
     scatter_sum,
 )
@@ -27,13 +27,6 @@ from swarmctl.control.tasks import pair_quadratic_form, quadratic_form
 
 K_A2, K_R2 = 0.99, 2.30
 N = 200
-
-
-@pytest.fixture(autouse=True)
-def fresh_cache():
-    clear_cache()
-    yield
-    clear_cache()
 
 
 def swarm(rng: np.random.Generator, n: int = N, d: int = 2, side: float = 40.0) -> np.ndarray:
@@ -81,10 +74,11 @@ def test_agent_pairs_match_brute_force(radius: float, d: int) -> None:
 def test_agent_pairs_follow_the_positions_not_the_array() -> None:
     """The tree cache is keyed on content: mutating x in place gives fresh pairs."""
     rng = np.random.default_rng(2)
+    cache = NeighbourCache()
     x = swarm(rng)
-    before = as_set(*agent_pairs(x, 4.0))
+    before = as_set(*agent_pairs(x, 4.0, cache))
     x[:] = swarm(rng)
-    after = as_set(*agent_pairs(x, 4.0))
+    after = as_set(*agent_pairs(x, 4.0, cache))
     assert after == {(a, b) for a, b in brute_pairs(x, x, 4.0) if a != b}
     assert after != before
 
@@ -99,13 +93,15 @@ def test_agent_slot_pairs_match_brute_force(form, radius: float) -> None:
     rng = np.random.default_rng(3)
     # The slot grid is built once and reused while the leader moves: check several
     # leader positions with the same formation, and agents far outside it.
+    cache = NeighbourCache()
     for _ in range(4):
         leader = rng.normal(size=form.dim) * 50
         slots = form.slots(leader)
         x = slots + rng.normal(size=slots.shape) * 2.0
         x[:5] = leader + rng.normal(size=(5, form.dim)) * 1e4
-        i, j = agent_slot_pairs(x, slots, radius)
+        i, j = agent_slot_pairs(x, slots, radius, cache)
         assert as_set(i, j) == brute_pairs(x, slots, radius)
+    assert len(cache.slot_grids) == 1  # one grid served every leader position
 
 
 def test_agent_slot_pairs_for_a_new_formation_of_the_same_size() -> None:
@@ -124,8 +120,11 @@ def test_nearest_neighbour_distance_large_swarm() -> None:
     np.fill_diagonal(d, np.inf)
     expected = d.min(axis=1)
     # From a k-d tree query, and from the pair list of the same tick.
-    np.testing.assert_allclose(nearest_neighbour_distance(x), expected, rtol=1e-14)
-    agent_pairs(x, 3.0)
+    cache = NeighbourCache()
+    np.testing.assert_allclose(nearest_neighbour_distance(x, cache), expected, rtol=1e-14)
+    agent_pairs(x, 3.0, cache)
+    np.testing.assert_allclose(nearest_neighbour_distance(x, cache), expected, rtol=1e-14)
+    # And without a cache (a tree of its own, nothing kept).
     np.testing.assert_allclose(nearest_neighbour_distance(x), expected, rtol=1e-14)
 
 
@@ -247,3 +246,16 @@ def test_mapf_assigned_tick_is_the_same_sparse_and_dense(monkeypatch) -> None:
         ctrl.next_renewal = np.array(np.inf)
         out[name] = ctrl.velocity(x, leader, np.zeros(2), 0.0)
     np.testing.assert_allclose(out["sparse"], out["dense"], rtol=1e-12, atol=1e-14)
+
+
+def test_caches_are_their_owners_own() -> None:
+    """Two controllers never see each other's trees: the cache is an object each owns,
+    not a hidden per-thread one."""
+    x = swarm(np.random.default_rng(13))
+    a, b = NeighbourCache(), NeighbourCache()
+    agent_pairs(x, 4.0, a)
+    assert len(a.entries) == 1 and not b.entries
+    f = rectangle(10, 20, 2.0)
+    c1 = make_controller("mapf-assigned", f, ControlConfig())
+    c2 = make_controller("mapf-assigned", f, ControlConfig())
+    assert c1.neighbours is not c2.neighbours

@@ -49,10 +49,10 @@ def both_paths(sc: Scenario, monkeypatch) -> tuple[engine.BatchResult, engine.Ba
     calls = 0
     real = methods.agent_pairs
 
-    def counting(x, radius):
+    def counting(x, radius, cache=None):
         nonlocal calls
         calls += 1
-        return real(x, radius)
+        return real(x, radius, cache)
 
     x0 = starts(sc)
     with monkeypatch.context() as m:

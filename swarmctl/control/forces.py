@@ -18,6 +18,7 @@ import numpy as np
 from swarmctl.control.neighbours import (
     TREE_MIN,
     IndexPairs,
+    NeighbourCache,
     SymmetricPairs,
     nearest_slot_index,
     scatter_antisymmetric,
@@ -150,7 +151,9 @@ def force_phase2(
     )
 
 
-def force_nearest_slot(x: Array, slots: Array, k_g: float) -> Array:
+def force_nearest_slot(
+    x: Array, slots: Array, k_g: float, cache: NeighbourCache | None = None
+) -> Array:
     """FPF (model) global attraction: ``-k_g (x - x^d_nearest)`` (paper notes, item 9:
     docs/paper-notes.md#item-9).
 
@@ -159,7 +162,7 @@ def force_nearest_slot(x: Array, slots: Array, k_g: float) -> Array:
     """
     if x.ndim == 2 and slots.ndim == 2 and slots.shape[0] > TREE_MIN:
         # One large swarm: a k-d tree over the slots instead of all (agent, slot) pairs.
-        return -k_g * (x - slots[nearest_slot_index(x, slots)])
+        return -k_g * (x - slots[nearest_slot_index(x, slots, cache)])
     slots = np.broadcast_to(slots, x.shape[:-2] + slots.shape[-2:])
     nearest = pair_quadratic_form(x, slots).argmin(axis=-1)
     target = np.take_along_axis(slots, nearest[..., None], axis=-2)

@@ -37,7 +37,7 @@ from swarmctl.control.forces import (
     force_phase2,
 )
 from swarmctl.control.formations import Formation
-from swarmctl.control.neighbours import IndexPairs, agent_pairs, agent_slot_pairs
+from swarmctl.control.neighbours import IndexPairs, NeighbourCache, agent_pairs, agent_slot_pairs
 from swarmctl.control.switch import SwitchRule
 from swarmctl.control.tasks import Array
 from swarmctl.control.tracking import (
@@ -108,6 +108,9 @@ class FormationController(ABC):
         self.formation = formation
         self.config = config
         self.lam = config.lam if config.lam is not None else formation.covering_radius
+        #: The k-d trees and slot grids of this controller's recent ticks (its own: no
+        #: other controller, thread or test shares them).
+        self.neighbours = NeighbourCache()
         self.reset()
 
     def reset(self, batch_shape: tuple[int, ...] = ()) -> None:
@@ -139,7 +142,7 @@ class FormationController(ABC):
 
     def _pairs(self, x: Array, radius: float) -> IndexPairs | None:
         if x.ndim == 2 and x.shape[0] > DENSE_MAX:
-            return agent_pairs(x, radius)
+            return agent_pairs(x, radius, self.neighbours)
         return None
 
 
@@ -165,7 +168,7 @@ class Mapf(FormationController):
         slots = self.formation.slots(leader)
         slot_pairs = None
         if pairs is not None:
-            slot_pairs = agent_slot_pairs(x, slots, LOCAL_WELL_RANGE)
+            slot_pairs = agent_slot_pairs(x, slots, LOCAL_WELL_RANGE, self.neighbours)
         return force_phase2(x, slots, g.k_a2, g.k_r2, g.K, pairs, slot_pairs)
 
     def _by_phase(self, x: Array, leader: Array, pairs: IndexPairs | None) -> Array:
@@ -184,7 +187,7 @@ class Mapf(FormationController):
         # As in the pseudo-code, the switch is tested after the command: it acts next tick.
         # Once every swarm is in Phase 2 (latched) the test is skipped.
         if (self.phase == 1).any():
-            ready = self.rule.ready(x, leader)
+            ready = self.rule.ready(x, leader, self.neighbours)
             self.phase = np.where((self.phase == 1) & ready, 2, self.phase).astype(np.int8)
         return v
 
@@ -200,7 +203,9 @@ class Fpf(Mapf):
     def velocity(self, x, leader, leader_velocity, t, *_unused) -> Array:
         pairs = self._pairs(x, self.neighbour_radius)
         slots = self.formation.slots(leader)
-        force = self._phase2(x, leader, pairs) + force_nearest_slot(x, slots, self.config.gains.k_g)
+        force = self._phase2(x, leader, pairs) + force_nearest_slot(
+            x, slots, self.config.gains.k_g, self.neighbours
+        )
         return velocity_command(force, leader_velocity, self.config.s_max)
 
 

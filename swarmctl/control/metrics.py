@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-from swarmctl.control.neighbours import TREE_MIN, nearest_neighbour_distance
+from swarmctl.control.neighbours import TREE_MIN, NeighbourCache, nearest_neighbour_distance
 from swarmctl.control.tasks import Array
 
 #: Relative margin within which a k-d tree's nearest slot is a near tie, and the exact
@@ -109,6 +109,7 @@ def formation_error(x: Array, slots: Array) -> Array:
     return tracking_error(x, slots).sum(axis=-1)
 
 
-def min_separation(x: Array) -> Array:
-    """Smallest distance between any two agents; shape ``x.shape[:-2]``."""
-    return nearest_neighbour_distance(x).min(axis=-1)
+def min_separation(x: Array, cache: NeighbourCache | None = None) -> Array:
+    """Smallest distance between any two agents; shape ``x.shape[:-2]`` (``cache``: a
+    controller's, when ``x`` is what it will step next)."""
+    return nearest_neighbour_distance(x, cache).min(axis=-1)

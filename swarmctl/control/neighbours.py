@@ -14,10 +14,13 @@ repulsion, the (agent, slot) pairs of the local wells, the nearest neighbour of 
 agent for the switch rule and the nearest slot for ``fpf``. So that each is answered
 once:
 
-* k-d trees are kept in a small per-thread cache keyed by the *content* of the point
-  set (a copy is kept and compared, so a caller mutating its array in place cannot
-  corrupt it): the agents' tree is built once per tick, and the nearest-neighbour
-  distances come from the pair list already found rather than a second query;
+* k-d trees are kept in a small :class:`NeighbourCache` that the caller owns (a
+  controller keeps one, and hands it to whatever asks about the same positions: its
+  switch rule, the simulator's separation), keyed by the *content* of the point set (a
+  copy is kept and compared, so a caller mutating its array in place cannot corrupt it):
+  the agents' tree is built once per tick, and the nearest-neighbour distances come from
+  the pair list already found rather than a second query. Without a cache every call
+  builds what it needs and keeps nothing;
 * agent pairs are kept once per unordered pair (:class:`SymmetricPairs`), the pair
   forces being antisymmetric;
 * (agent, slot) pairs come from a grid fixed to the formation (:class:`_SlotGrid`),
@@ -26,7 +29,6 @@ once:
 
 from __future__ import annotations
 
-import threading
 from collections.abc import Iterator
 
 import numpy as np
@@ -89,45 +91,65 @@ class _Entry:
         self.pairs: dict[float, SymmetricPairs] = {}
 
 
-class _Cache(threading.local):
-    def __init__(self) -> None:
+class NeighbourCache:
+    """The k-d trees (with the pair lists found on them) and slot grids of the last few
+    questions about one swarm, most recent first.
+
+    Owned by whoever asks several questions of the same positions (a
+    :class:`~swarmctl.control.methods.FormationController` keeps one), so that nothing
+    is shared behind a caller's back: two controllers, threads or tests never see each
+    other's trees. ``size`` trees and grids are kept: one tick needs the agents' and the
+    slots'.
+    """
+
+    def __init__(self, size: int = 2) -> None:
+        self.size = size
         self.entries: list[_Entry] = []
         self.slot_grids: list[_SlotGrid] = []
 
+    def entry(self, points: Array) -> _Entry:
+        """The tree over ``points`` (same shape and values), built if missing."""
+        points = np.asarray(points)
+        entries = self.entries
+        for k, e in enumerate(entries):
+            if e.points.shape == points.shape and np.array_equal(e.points, points):
+                if k:
+                    entries.insert(0, entries.pop(k))
+                return e
+        e = _Entry(points)
+        entries.insert(0, e)
+        del entries[self.size :]
+        return e
 
-_cache = _Cache()
-#: Trees kept per thread: one tick needs the agents' and the slots' trees.
-_CACHE_SIZE = 2
+    def slot_grid(self, slots: Array, radius: float) -> _SlotGrid:
+        """The grid of ``slots`` (their layout, to its tolerance) at ``radius``."""
+        grids = self.slot_grids
+        for k, g in enumerate(grids):
+            if g.fits(slots, radius):
+                if k:
+                    grids.insert(0, grids.pop(k))
+                return g
+        g = _SlotGrid(slots, radius)
+        grids.insert(0, g)
+        del grids[self.size :]
+        return g
+
+    def clear(self) -> None:
+        self.entries.clear()
+        self.slot_grids.clear()
 
 
-def _entry(points: Array) -> _Entry:
-    """The cached tree over ``points`` (same shape and values), built if missing."""
-    points = np.asarray(points)
-    entries = _cache.entries
-    for k, e in enumerate(entries):
-        if e.points.shape == points.shape and np.array_equal(e.points, points):
-            if k:
-                entries.insert(0, entries.pop(k))
-            return e
-    e = _Entry(points)
-    entries.insert(0, e)
-    del entries[_CACHE_SIZE:]
-    return e
+def _entry(points: Array, cache: NeighbourCache | None) -> _Entry:
+    return _Entry(np.asarray(points)) if cache is None else cache.entry(points)
 
 
-def clear_cache() -> None:
-    """Forget the cached k-d trees and slot grids of this thread."""
-    _cache.entries.clear()
-    _cache.slot_grids.clear()
-
-
-def agent_pairs(x: Array, radius: float) -> SymmetricPairs:
+def agent_pairs(x: Array, radius: float, cache: NeighbourCache | None = None) -> SymmetricPairs:
     """Ordered pairs ``(i, j)``, ``i != j``, of agents closer than ``radius`` (both orders).
 
     Returned as :class:`SymmetricPairs`, which unpacks to that tuple and also carries
     each unordered pair once.
     """
-    e = _entry(x)
+    e = _entry(x, cache)
     pairs = e.pairs.get(radius)
     if pairs is None:
         p = e.tree.query_pairs(radius, output_type="ndarray")
@@ -223,7 +245,9 @@ SLOT_CELL_RATIO = 0.25
 SLOT_CELL_RATIO_3D = 0.5
 
 
-def agent_slot_pairs(x: Array, slots: Array, radius: float) -> IndexPairs:
+def agent_slot_pairs(
+    x: Array, slots: Array, radius: float, cache: NeighbourCache | None = None
+) -> IndexPairs:
     """Pairs ``(agent i, slot j)`` closer than ``radius`` (at most ``radius`` apart).
 
     Uses a grid fixed to the formation (built once per formation and radius, reused
@@ -234,21 +258,13 @@ def agent_slot_pairs(x: Array, slots: Array, radius: float) -> IndexPairs:
     if slots.shape[0] == 0 or x.shape[0] == 0 or not radius > 0:
         empty = np.zeros(0, dtype=np.intp)
         return empty, empty.copy()
-    grids = _cache.slot_grids
-    for k, g in enumerate(grids):
-        if g.fits(slots, radius):
-            if k:
-                grids.insert(0, grids.pop(k))
-            return g.pairs(x, slots)
-    g = _SlotGrid(slots, radius)
-    grids.insert(0, g)
-    del grids[_CACHE_SIZE:]
-    return g.pairs(x, slots)
+    grid = _SlotGrid(slots, radius) if cache is None else cache.slot_grid(slots, radius)
+    return grid.pairs(x, slots)
 
 
-def nearest_slot_index(x: Array, slots: Array) -> np.ndarray:
+def nearest_slot_index(x: Array, slots: Array, cache: NeighbourCache | None = None) -> np.ndarray:
     """Index of the slot nearest to each agent (one swarm, a k-d tree over the slots)."""
-    _, idx = _entry(slots).tree.query(x, k=1)
+    _, idx = _entry(slots, cache).tree.query(x, k=1)
     return idx
 
 
@@ -294,7 +310,7 @@ def _nearest_from_pairs(e: _Entry) -> Array | None:
     return best
 
 
-def nearest_neighbour_distance(x: Array) -> Array:
+def nearest_neighbour_distance(x: Array, cache: NeighbourCache | None = None) -> Array:
     """Distance from each agent to its nearest other agent; ``(..., n)``.
 
     Dense for batches and small swarms; for one large swarm, the pair list of the same
@@ -303,7 +319,7 @@ def nearest_neighbour_distance(x: Array) -> Array:
     """
     n = x.shape[-2]
     if x.ndim == 2 and n > TREE_MIN:
-        e = _entry(x)
+        e = _entry(x, cache)
         dist = _nearest_from_pairs(e)
         if dist is not None:
             return dist

@@ -18,13 +18,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from swarmctl.control.neighbours import nearest_neighbour_distance
+from swarmctl.control.neighbours import NeighbourCache, nearest_neighbour_distance
 from swarmctl.control.tasks import Array
 
 
-def nearest_neighbour_spread(x: Array) -> tuple[Array, Array]:
+def nearest_neighbour_spread(x: Array, cache: NeighbourCache | None = None) -> tuple[Array, Array]:
     """``(σ, d̄)``, eqs. 16–17: spread and mean of the nearest-neighbour distances."""
-    d = nearest_neighbour_distance(x)
+    d = nearest_neighbour_distance(x, cache)
     dbar = d.mean(axis=-1)
     sigma = np.sqrt(((d - dbar[..., None]) ** 2).mean(axis=-1))
     return sigma, dbar
@@ -44,12 +44,13 @@ class SwitchRule:
     lam: float
     relative: bool = False
 
-    def ready(self, x: Array, leader: Array) -> Array:
-        """Whether each swarm (batch entry) may enter Phase 2 now."""
+    def ready(self, x: Array, leader: Array, cache: NeighbourCache | None = None) -> Array:
+        """Whether each swarm (batch entry) may enter Phase 2 now (``cache``: the
+        controller's, whose pair list of this tick gives the nearest neighbours)."""
         if x.shape[-2] == 1:  # one agent (the rest of a swarm lost): nothing to spread
             spread = np.zeros(x.shape[:-2])
         else:
-            sigma, dbar = nearest_neighbour_spread(x)
+            sigma, dbar = nearest_neighbour_spread(x, cache)
             spread = sigma / np.maximum(dbar, 1e-12) if self.relative else sigma
         centred = np.linalg.norm(x.mean(axis=-2) - leader, axis=-1) < self.eps * self.lam
         gathered = mean_leader_distance(x, leader) < self.lam

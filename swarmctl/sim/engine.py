@@ -22,6 +22,7 @@ from swarmctl.control.metrics import (
     min_separation,
     slots_uniquely_held,
 )
+from swarmctl.control.neighbours import NeighbourCache
 from swarmctl.control.obstacles import inside_any
 from swarmctl.control.progress import MissionProgress
 from swarmctl.control.reference import smooth
@@ -64,8 +65,8 @@ def _status(single: bool, x: Array, slots: Array, eps: float) -> tuple[Array, np
     return errors[None], np.atleast_1d(reached)
 
 
-def _min_separation(single: bool, x: Array) -> Array:
-    return np.atleast_1d(min_separation(x[0])) if single else min_separation(x)
+def _min_separation(single: bool, x: Array, cache: NeighbourCache) -> Array:
+    return np.atleast_1d(min_separation(x[0], cache)) if single else min_separation(x)
 
 
 @dataclass
@@ -201,7 +202,7 @@ def _start(sc: Scenario, starts: Array, method: str, record: bool) -> _Run:
         final_errors=np.full((B, n), np.nan),
         final_positions=np.full((B, n, d), np.nan),
         final_leader=np.full((B, d), np.nan),
-        min_sep=_min_separation(single, x) if n > 1 else np.full(B, np.inf),
+        min_sep=_min_separation(single, x, ctrl.neighbours) if n > 1 else np.full(B, np.inf),
         entered=inside_any(x, sc.obstacles, 0.0).any(axis=-1),
         deadlocked=np.zeros(B, dtype=bool),
         final_phase=np.ones(B, dtype=np.int8),
@@ -238,7 +239,7 @@ def _observe(r: _Run, t: float, t1: float, phase: np.ndarray) -> tuple[Array, np
     switched = (phase == 2) & np.isnan(r.switch_time[idx])
     r.switch_time[idx[switched]] = t
     if x.shape[1] > 1:
-        r.min_sep[idx] = np.minimum(r.min_sep[idx], _min_separation(r.single, x))
+        r.min_sep[idx] = np.minimum(r.min_sep[idx], _min_separation(r.single, x, r.ctrl.neighbours))
     if sc.obstacles:
         r.entered[idx] |= inside_any(x, sc.obstacles, t1).any(axis=-1)
     return errors, reached
