@@ -99,6 +99,21 @@ class ControlConfig:
     tracking: TrackingGains | None = None
 
 
+#: λ of a formation whose slots all sit at its centre (a lone vehicle's, or what a swarm
+#: that lost all but one flies): the covering radius is 0 there, which leaves Phase 1 no
+#: ring to gather on, the switch no radius to gather within, and the truncated repulsion
+#: no range (a division by zero). One metre: the vehicle is gathered within 1 m of the
+#: leader, as a 2 m formation's would be.
+SINGLE_SLOT_LAMBDA = 1.0
+
+
+def formation_lambda(formation: Formation) -> float:
+    """λ, the paper's covering radius (paper notes, item 5), or :data:`SINGLE_SLOT_LAMBDA`
+    when that is 0."""
+    lam = formation.covering_radius
+    return lam if lam > 0 else SINGLE_SLOT_LAMBDA
+
+
 class FormationController(ABC):
     """One control method; ``phase`` is 1 or 2 per swarm in the batch."""
 
@@ -107,7 +122,7 @@ class FormationController(ABC):
     def __init__(self, formation: Formation, config: ControlConfig) -> None:
         self.formation = formation
         self.config = config
-        self.lam = config.lam if config.lam is not None else formation.covering_radius
+        self.lam = config.lam if config.lam is not None else formation_lambda(formation)
         #: The k-d trees and slot grids of this controller's recent ticks (its own: no
         #: other controller, thread or test shares them).
         self.neighbours = NeighbourCache()

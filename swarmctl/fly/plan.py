@@ -10,6 +10,7 @@ import numpy as np
 
 from swarmctl.control.formations import Formation
 from swarmctl.control.leader import ConstantVelocity, Trajectory, Waypoints
+from swarmctl.control.methods import formation_lambda
 from swarmctl.control.setup import FormationSetup
 from swarmctl.control.tracking import VelocityLoop
 from swarmctl.fly.geofence import Geofence
@@ -84,7 +85,7 @@ def gathering_radius(mission: Mission, formation: Formation) -> float:
     """Radius about the leader of the Phase-1 gathering ring (a sphere in 3D): for
     ``mapf-assigned`` ``ring_ratio · λ``, for the paper's Phase 1 the ring radius of
     paper notes item 4, k_a1 r⁴ = k_r1 + k_r2 (n² − 1)/24."""
-    lam = mission.switch.lam or formation.covering_radius
+    lam = mission.switch.lam or formation_lambda(formation)
     if mission.method == "mapf-assigned":
         return mission.assigned.ring_ratio * lam
     g, n = mission.gains, formation.n
