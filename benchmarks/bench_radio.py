@@ -38,7 +38,7 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.append(str(Path(__file__).resolve().parent.parent))
 
-from bench_tracking import TruthSpy, analyse, figures, mission_data
+from bench_tracking import TruthSpy, analyse, figures, mission_data, power_on
 
 from swarmctl import simtime
 from swarmctl.cli import freeze_gc_at_control
@@ -63,6 +63,7 @@ def radio_mission(radio: str, n: int, speedup: float) -> dict[str, Any]:
     d["formation"] = {"shape": "rectangle", "rows": rows, "cols": cols, "spacing": 8.0}
     d["start"] = {"positions": [[-4.0 * (k // 4), 5.0 * (k % 4)] for k in range(n)]}
     d["vehicles"]["sysids"] = list(range(1, n + 1))
+    d["sitl"]["power_on"] = power_on(d["sitl"]["seed"], n)  # vehicles that differ
     fl, fence = d["flight"], d["geofence"]
     fence["max_altitude"] = max(fence["max_altitude"], fl["altitude"] + fl["layer_step"] * n + 10)
     air, ecc = RADIOS[radio]

@@ -149,6 +149,11 @@ BASE: dict[str, Any] = {
 }
 
 
+def power_on(seed: int, n: int) -> list[float]:
+    """Each vehicle's power-on second: up to 2 s apart, drawn from ``seed``."""
+    return [round(float(x), 2) for x in np.random.default_rng(seed).uniform(0, 2, n)]
+
+
 def mission_data(
     flavour: str, speed: float, speedup: float, tracking: dict | None = None, seed: int = 0
 ) -> dict[str, Any]:
@@ -179,7 +184,7 @@ def mission_data(
         # Vehicles that differ (no clones): powered on up to 2 s apart and climbing at up
         # to 30 % below the model's rate, both drawn from the seed, so that every run is
         # another flight on both flavours (ArduCopter's loop has no random part).
-        "power_on": [round(float(x), 2) for x in np.random.default_rng(seed).uniform(0, 2, 4)],
+        "power_on": power_on(seed, len(d["vehicles"]["sysids"])),
         "climb_spread": 0.3,
     }
     if tracking:  # e.g. {"velocity_filter": False}: issue 23's parts one at a time
