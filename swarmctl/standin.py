@@ -104,6 +104,9 @@ def sitl_config(
         offsets = [((k // side) * s.spacing, (k % side) * s.spacing) for k in range(total)]
     if offsets is not None:
         offsets = offsets[first : first + n]
+    spares = len(mission.vehicles.spares)
+    if spares and count is not None and count > total:
+        offsets = _with_spares(offsets, s, total, spares)
     pl = mission.plant
     # The stand-in's plant is horizontal (its vertical is the autopilot's own loop): a 3D
     # mission's plant gives it its [north, east] part.
@@ -132,6 +135,21 @@ def sitl_config(
         faults=fault_schedule(s.faults, first, n),
         **s.standin_options(first, n),
     )
+
+
+def _with_spares(
+    offsets: list[tuple[float, float]] | None, s: Any, total: int, spares: int
+) -> list[tuple[float, float]]:
+    """The homes of the slots' vehicles, then the spares' (``sitl.spare_positions``, or a
+    row ``spacing`` apart, ``2 · spacing`` south of the southernmost vehicle)."""
+    if offsets is None:  # the stand-in's own grid for the slots' vehicles
+        side = math.ceil(math.sqrt(total))
+        offsets = [((k // side) * s.spacing, (k % side) * s.spacing) for k in range(total)]
+    if s.spare_positions is not None:
+        return [*offsets, *((float(p[0]), float(p[1])) for p in s.spare_positions)]
+    south = min(p[0] for p in offsets) - 2.0 * s.spacing
+    west = min(p[1] for p in offsets)
+    return [*offsets, *((south, west + j * s.spacing) for j in range(spares))]
 
 
 def fault_schedule(faults: SitlFaultsSpec, first: int = 0, count: int = 1) -> list[dict]:

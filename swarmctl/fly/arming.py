@@ -41,6 +41,8 @@ class Arming:
         self.ready_by = 0.0
         #: Vehicles an arm command was sent to (disarmed if the arming stops early).
         self.sent: set[int] = set()
+        #: Vehicles not armed with the others: the spares, armed by their take-off.
+        self.skip: set[int] = set()
 
     async def into_arm_mode(self, tried: dict[int, float]) -> None:
         """Put each vehicle in the mode it is armed in (ArduCopter: GUIDED); a refusal
@@ -121,8 +123,9 @@ class Arming:
                 if failed:
                     return f"not armed: arming stopped (vehicle {failed[0]}'s arm failed)"
 
-        results = await asyncio.gather(*(one(k, v) for k, v in enumerate(self.vehicles)))
-        return [(v.id, why) for v, why in zip(self.vehicles, results, strict=True) if why]
+        armed = [(k, v) for k, v in enumerate(self.vehicles) if k not in self.skip]
+        results = await asyncio.gather(*(one(k, v) for k, v in armed))
+        return [(v.id, why) for (_, v), why in zip(armed, results, strict=True) if why]
 
     async def disarm_on_the_ground(self) -> Problems:
         """Disarm every vehicle an arm was sent to, and look again: an arm still on its

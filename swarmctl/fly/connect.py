@@ -62,6 +62,8 @@ class Links:
             self.networks = [self.networks[0].model_copy(update={"links": list(links)})]
         self.multi = len(self.networks) > 1
         self.n = mission.formation.build().n
+        #: The spares' system ids (one network): heard and identified after the slots'.
+        self.spares = list(mission.vehicles.spares)
         self.connections: list[Connection] = []
         #: The connections of each network, in network order.
         self.per_network: list[list[Connection]] = []
@@ -71,7 +73,8 @@ class Links:
         self.signing_keys: list[bytes | None] = []
 
     def sizes(self) -> list[int]:
-        return [net.size if self.multi else self.n for net in self.networks]
+        """How many vehicles each network holds: the slots' and the spares'."""
+        return [net.size if self.multi else self.n + len(self.spares) for net in self.networks]
 
     async def open(
         self,
@@ -164,7 +167,7 @@ class Links:
         deadline = loop.time() + timeout
         while True:
             found = [
-                _channels(conns, net.sysids, size)
+                _channels(conns, net.sysids, size, self.spares)
                 for net, conns, size in zip(
                     self.networks, self.per_network, self.sizes(), strict=True
                 )
@@ -229,14 +232,20 @@ class Links:
 
 
 def _channels(
-    conns: list[Connection], want: list[int] | None, size: int
+    conns: list[Connection], want: list[int] | None, size: int, spares: list[int] | None = None
 ) -> tuple[list | None, dict]:
     """The channels of one network's expected vehicles once all are heard (else None),
-    and every vehicle heard on it so far."""
+    and every vehicle heard on it so far; the ``spares`` come last, after the slots'."""
     seen: dict[int, Any] = {}
     for conn in conns:
         for sysid, ch in conn.channels.items():
             seen.setdefault(sysid, ch)
+    if spares:
+        if want is None:
+            want = sorted(s for s in seen if s not in spares)[: size - len(spares)]
+            if len(want) < size - len(spares):
+                return None, seen
+        want = [*want, *spares]
     if want is not None:
         return ([seen[s] for s in want] if all(s in seen for s in want) else None), seen
     return ([seen[s] for s in sorted(seen)[:size]] if len(seen) >= size else None), seen

@@ -22,7 +22,7 @@ from swarmctl.fly.recording import FlightRecorder, TickRecord
 from swarmctl.fly.sensing import SwarmSensor
 from swarmctl.fly.states import Outcome, Phase
 from swarmctl.fly.supervisor import Decision, Notice, Supervisor
-from swarmctl.fly.takeoff import all_of
+from swarmctl.fly.takeoff import all_of, launch_spare
 from swarmctl.link.streamer import SetpointStreamer
 from swarmctl.link.vehicle import Vehicle
 from swarmctl.mission.schema import Mission
@@ -65,7 +65,7 @@ class ControlLoop:
         """Every vehicle into its velocity mode, the controller built, mission time 0."""
         c = self.crew
         c.sensor.velocity_since = timebase.now()
-        await all_of(v.start_velocity_control() for v in c.vehicles)
+        await all_of(v.start_velocity_control() for v in c.vehicles[: c.plan.n])  # no spare
         plan = c.plan
         c.control = ctl = FormationControl(
             plan.setup, c.mission.flight.hold_at_end, c.column_radius
@@ -90,6 +90,18 @@ class ControlLoop:
 
     async def run(self, abort: asyncio.Event) -> Outcome:
         """Tick once per control period of vehicle time until an outcome."""
+        try:
+            return await self._ticks(abort)
+        finally:
+            self.stop_heals()
+
+    def stop_heals(self) -> None:
+        """Control is over: a spare's launch still on its way stops where it is (the end
+        holds and lands it: it is ours, ``joining``), so nothing switches it later."""
+        for task in list(self._tasks):
+            task.cancel()
+
+    async def _ticks(self, abort: asyncio.Event) -> Outcome:
         c = self.crew
         period = 1.0 / c.mission.flight.rate
         t_next = c.mission_time()
@@ -112,13 +124,22 @@ class ControlLoop:
         :meth:`Vehicle.start_velocity_control`), vehicles on a low battery land; each in
         a task of its own, so the tick never waits for a vehicle's answer."""
         c = self.crew
-        for k, verb, what in [(k, "start_velocity_control", "rejoin") for k in d.reclaim] + [
-            (k, "land", "land") for k in d.land
-        ]:
+        for k, verb, what in (
+            [(k, "start_velocity_control", "rejoin") for k in d.reclaim]
+            + [(k, "land", "land") for k in d.land]
+            + [(k, "return_to_launch", "rtl") for k in d.rtl]
+        ):
             v = c.vehicles[k]
-            task = asyncio.ensure_future(getattr(v, verb)())
-            self._tasks.add(task)
-            task.add_done_callback(partial(self._healed, v, what))
+            self._track(asyncio.ensure_future(getattr(v, verb)()), v, what)
+        for k, altitude in d.launch:
+            v = c.vehicles[k]
+            self._track(
+                asyncio.ensure_future(launch_spare(v, altitude, c.plan, c.mission)), v, "spare"
+            )
+
+    def _track(self, task: asyncio.Task, v: Vehicle, what: str) -> None:
+        self._tasks.add(task)
+        task.add_done_callback(partial(self._healed, v, what))
 
     def _healed(self, v: Vehicle, what: str, task: asyncio.Task) -> None:
         self._tasks.discard(task)
@@ -139,12 +160,14 @@ class ControlLoop:
         d = sv.decide(snap)
         for k in d.retired:
             c.streamer.remove(c.vehicles[k])
-        if d.reclaim or d.land:
+        if d.reclaim or d.land or d.rtl or d.launch:
             self.heal(d)
         if len(d.targets):
             c.streamer.send_many([c.vehicles[k] for k in d.targets], d.velocity)
         sent = timebase.now() if len(d.targets) else None
         c.report(d.notices)
+        for k, times in sv.rejoins.items():  # each vehicle's rejoins, for every view
+            c.status.vehicles[k].rejoins = times
         if d.phase is not None:
             c.set_phase(d.phase)
         if d.log_phase is not None:

@@ -205,6 +205,7 @@ class EndExecutor:
             snap.relative_altitude,
             snap.heard_age,
             self.rules.link_timeout,
+            c.supervisor.policy.spares,
         )
         c.report(notices)
         down = sum(e.landed for e in ends)

@@ -69,6 +69,10 @@ class VehicleStatus:
     #: Where its slot is now (north, east, up; up None for a planar formation flown in
     #: altitude layers), while the controller flies it; None otherwise.
     target: tuple[float, float, float | None] | None = None
+    #: A spare (``vehicles.spares``): ready on the ground until it takes a slot.
+    spare: bool = False
+    #: Times it rejoined the formation after it was lost to its link (issue 24).
+    rejoins: int = 0
 
     @property
     def id(self) -> VehicleId:

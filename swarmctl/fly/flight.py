@@ -296,6 +296,9 @@ class Flight:
         self.set_phase(Phase.CONNECT)
         await self.links.connect(self.streamer, self.vehicles, self.status.vehicles)
         self.supervisor = Supervisor(self._policy())
+        self.arming.skip = set(self.supervisor.policy.spares)  # armed only to take a slot
+        for k in self.supervisor.policy.spares:
+            self.status.vehicles[k].spare = True
         self.sensor.identified()
         self._clock_task = asyncio.create_task(self._watch_clock(), name="vehicle-clock")
         ids = [v.id for v in self.vehicles]
@@ -314,7 +317,8 @@ class Flight:
         ned = self.positions(frame)[0]
         self.launch = ned[:, :2].copy()  # the launch spots: take-off order, landing layout
         loop = setup.velocity_loop(self.mission, self.vehicles, self.use_sitl)
-        self.plan = build_plan(self.mission, frame, ned[:, :2].mean(axis=0), loop)
+        centre = ned[: self.n, :2].mean(axis=0)  # the slots' vehicles' (not the spares')
+        self.plan = build_plan(self.mission, frame, centre, loop)
         self.sensor.frame = self.plan.frame
         self.supervisor.policy = self._policy()
         problems = preflight_problems(self.vehicles, ned, frame, self.plan, self.mission.failsafe)
@@ -324,8 +328,9 @@ class Flight:
         self.recorder.open_log(
             setup.log_header(self.mission, self.vehicles, self.plan, frame, networks)
         )
-        for k in range(self.n):
-            self.supervisor.set_state(k, VehicleState.READY)
+        spares = set(self.supervisor.policy.spares)
+        for k in range(len(self.vehicles)):
+            self.supervisor.set_state(k, VehicleState.SPARE if k in spares else VehicleState.READY)
         self.emit("preflight", "pre-flight checks passed")
 
     async def _arm(self) -> None:
@@ -338,7 +343,8 @@ class Flight:
     async def _take_off(self) -> None:
         self.set_phase(Phase.TAKEOFF)
         sv = self.supervisor
-        await take_off(self.vehicles, self.plan, self.launch, self.mission, sv.set_state, self.emit)
+        launch = self.launch[: self.n]  # the slots' vehicles only: the spares stay
+        await take_off(self.vehicles, self.plan, launch, self.mission, sv.set_state, self.emit)
 
     def _refresh_status(self) -> None:
         """Vehicle rows from the latest telemetry, outside the control loop."""

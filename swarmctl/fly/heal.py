@@ -16,7 +16,13 @@ module says *how* each flies meanwhile, tick by tick:
 * **leave**: a vehicle whose battery fell below ``failsafe.min_battery_flight`` stops
   being flown by the controller, climbs over where it is to a free layer above the
   others and lands from there once no vehicle is below it within the column radius
-  (the landing's safe order, :func:`~swarmctl.fly.supervisor.clear_to_land`).
+  (the landing's safe order, :func:`~swarmctl.fly.supervisor.clear_to_land`), or
+  returns to launch from there (``failsafe.min_battery_action: rtl``). An operator's
+  ``retire`` leaves the same way and lands.
+* **spares** (``vehicles.spares``): a slot a vehicle left for good is a
+  :class:`Vacancy`; the ready spare nearest it, with nothing flying over it, takes off
+  vertically to the vacated layer (or a free one above the others when that layer is
+  not free) and is flown to the slot as a rejoining vehicle is, from the transit on.
 """
 
 from __future__ import annotations
@@ -36,6 +42,14 @@ LAYER_REACHED = 0.5
 APPROACH_GAIN = 0.8
 #: Vehicle seconds a reclaimed vehicle may take to show the velocity mode again.
 RECLAIM_TIMEOUT = 10.0
+#: Vehicle seconds a spare may take from its launch to the velocity mode: arming, a
+#: vertical take-off to its layer, the mode change (a 20 m climb at PX4's 1.5 m/s is
+#: 13 s; ArduCopter may wait seconds to be armable in GUIDED).
+SPARE_LAUNCH_TIMEOUT = 60.0
+#: Vehicle seconds a slot left by a vehicle lost to its link is kept for it under
+#: ``on_link_loss: rejoin`` before a spare is called (a fade is usually over by then;
+#: a vehicle heard again later rejoins another free slot, if one is left).
+SPARE_AFTER_LOSS = 10.0
 
 
 class RejoinStep(StrEnum):
@@ -64,14 +78,54 @@ class Approach:
     in_mode: bool = False
     #: Where it holds while climbing ([north, east]).
     hold: np.ndarray | None = None
+    #: A spare launched from the ground (not a vehicle coming back): it is not streamed
+    #: before it shows the velocity mode (the shell's take-off flies it until then).
+    spare: bool = False
+    #: Vehicle seconds it may take to show the velocity mode.
+    timeout: float = RECLAIM_TIMEOUT
+
+
+@dataclass
+class Vacancy:
+    """A slot a vehicle left for good, waiting for a spare."""
+
+    slot: int
+    layer: float  # the altitude layer of the vehicle that left it (m above the origin)
+    due: float  # mission time from which a spare is called for it
+    why: str  # what became of the vehicle that left it (its state)
 
 
 @dataclass
 class Departure:
-    """One vehicle leaving the formation on a low battery."""
+    """One vehicle leaving the formation (a low battery, the operator's retire)."""
 
     hold: np.ndarray  # [north, east] it climbs over
     layer: float  # the free layer it lands from
+    #: What it does from there once nothing is below it: "land" or "rtl".
+    action: str = "land"
+    #: The kind of its events: "battery" or "retire".
+    kind: str = "battery"
+
+
+def nearest_spare(candidates: list[int], ned: np.ndarray, goal: np.ndarray) -> int | None:
+    """Of the ready spares ``candidates``, the one horizontally nearest ``goal`` (the
+    vacated slot now): the shortest flight in, the least time with the slot empty."""
+    if not candidates:
+        return None
+    dist = np.linalg.norm(np.asarray(ned, float)[candidates, :2] - goal[:2], axis=1)
+    return candidates[int(np.argmin(dist))]
+
+
+def column_clear(ned: np.ndarray, k: int, flying: np.ndarray, radius: float) -> bool:
+    """Whether no other vehicle flies within ``radius`` horizontally of ``k``: a
+    vertical take-off there climbs through nobody's layer."""
+    ned = np.asarray(ned, dtype=float)
+    others = np.flatnonzero(np.asarray(flying, dtype=bool))
+    others = others[others != k]
+    if not len(others):
+        return True
+    dist = np.linalg.norm(ned[others, :2] - ned[k, :2], axis=1)
+    return bool(not (dist < radius).any())
 
 
 def free_layer(flown: np.ndarray, gap: float) -> float:

@@ -221,6 +221,25 @@ class FlightPort:
         self._flight.request_abort()
         return Reply(True, "aborting: hold, then land")
 
+    def retire(self, sysid: int | str) -> Reply:
+        """Send one vehicle out of the formation (issue 24): it climbs to a free layer and
+        lands in the landing's safe order, and a ready spare takes its slot (none left:
+        the formation flies without it). Refused for a vehicle the flight does not know
+        or does not fly in the formation now, and during the end."""
+        if (why := self._not_controlling()) is not None:
+            return Reply(False, why)
+        f = self._flight
+        ks = [k for k, v in enumerate(f.vehicles) if str(v.id) == str(sysid)]
+        if not ks:
+            return Reply(False, f"no vehicle {sysid} in this flight")
+        (k,) = ks
+        if k not in f.supervisor.commanded or k in f.supervisor.retiring:
+            state = f.supervisor.states[k]
+            return Reply(False, f"vehicle {sysid} is not flown in the formation ({state})")
+        f.supervisor.request_retire(k)
+        f.emit("retire", f"operator: retire vehicle {sysid}", f.vehicles[k].id, step="asked")
+        return Reply(True, f"retiring vehicle {sysid}")
+
     def move_leader(
         self,
         waypoints: list[list[float]] | None = None,

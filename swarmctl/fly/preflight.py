@@ -44,6 +44,8 @@ def preflight_problems(
             problems.append((v.id, f"more than {fs.max_home_distance:g} m from its home"))
         if tel.armed:
             problems.append((v.id, "already armed (someone else is flying it?)"))
+        if k >= len(plan.altitudes):
+            continue  # a spare: its layer is the one it takes over, checked in flight
         # One altitude reference (issue 20): the layer is above the origin; the climb to
         # it is from the vehicle's own home, which may stand higher or lower.
         climb = float(plan.altitudes[k]) - home_height(tel.home, frame)

@@ -23,14 +23,25 @@ def policy(
     plan: FlightPlan | None,
     launch: np.ndarray | None,
 ) -> Policy:
-    """The supervisor's policy for the vehicles known so far (and the plan, once made)."""
+    """The supervisor's policy for the vehicles known so far (and the plan, once made).
+    The spares come after the slots' vehicles (:class:`~swarmctl.fly.connect.Links`):
+    no layer of their own (NaN until one takes a vacated one), no launch spot in the
+    landing layout (spares fly planar formations only)."""
     m, fl, vs = mission, mission.flight, vehicles
+    slots = len(vs) - len(m.vehicles.spares) if vs else 0
+    spares = tuple(range(slots, len(vs)))
+    altitudes = np.zeros(len(vs)) if plan is None else plan.altitudes
+    if spares:
+        altitudes = np.concatenate(
+            [np.asarray(altitudes, float)[:slots], np.full(len(spares), np.nan)]
+        )
+        launch = None if launch is None else launch[:slots]
     return Policy(
         failsafe=m.failsafe,
         sysids=tuple(v.id for v in vs),
         velocity_mode=tuple(v.dialect.velocity_mode for v in vs),
         setpoint_timeout=np.array([v.dialect.setpoint_timeout for v in vs], dtype=float),
-        altitudes=np.zeros(len(vs)) if plan is None else plan.altitudes,
+        altitudes=altitudes,
         rate=fl.rate,
         max_time=fl.max_time,
         altitude_gain=fl.altitude_gain,
@@ -43,6 +54,7 @@ def policy(
         hold_mode=tuple(v.dialect.hold_mode for v in vs),
         column_radius=column_radius(mission),
         approach_speed=1.0 if plan is None else float(plan.setup.control.s_max),
+        spares=spares,
     )
 
 
@@ -108,4 +120,10 @@ def log_header(
         "origin": [frame.lat, frame.lon, frame.alt],
         "obstacles": [o.model_dump() for o in m.obstacles],
         "rate": m.flight.rate,
+        # Only with spares: a flight without them logs the header it always did.
+        **(
+            {"spares": [v.id for v in vehicles[len(vehicles) - len(m.vehicles.spares) :]]}
+            if m.vehicles.spares
+            else {}
+        ),
     }

@@ -62,6 +62,10 @@ class VehicleState(StrEnum):
     REJOINING = "rejoining"
     #: Leaving the formation (a low battery): climbing to a free layer, then landing.
     LEAVING = "leaving"
+    #: A spare (``vehicles.spares``): ready on the ground, not flown (yet).
+    SPARE = "spare"
+    #: A spare on its way into a vacated slot: arming, taking off, flying to it.
+    JOINING = "joining"
 
 
 #: States in which the bridge flies a vehicle or brings it down at the end.
@@ -74,6 +78,7 @@ OURS = frozenset(
         VehicleState.RETURNING,
         VehicleState.REJOINING,
         VehicleState.LEAVING,
+        VehicleState.JOINING,
     }
 )
 

@@ -42,13 +42,18 @@ from swarmctl.control.assignment import optimal_assignment
 from swarmctl.fly.geofence import Geofence
 from swarmctl.fly.heal import (
     RECLAIM_TIMEOUT,
+    SPARE_AFTER_LOSS,
+    SPARE_LAUNCH_TIMEOUT,
     Approach,
     Departure,
     RejoinStep,
+    Vacancy,
     approach_command,
+    column_clear,
     departure_command,
     free_layer,
     layer_is_free,
+    nearest_spare,
     push_away,
 )
 from swarmctl.fly.states import OURS, Outcome, Phase, VehicleState
@@ -163,6 +168,9 @@ class Policy:
     column_radius: float = 1.0
     #: Fastest a rejoining or departing vehicle is flown (m/s): the controller's S_max.
     approach_speed: float = 2.0
+    #: The spares (vehicle indices, after the slots' vehicles): ready on the ground, not
+    #: flown until one takes a vacated slot (``vehicles.spares``).
+    spares: tuple[int, ...] = ()
 
     def late_after(self, clock_rate: float) -> float:
         """Wall seconds between ticks beyond which a tick is late."""
@@ -234,6 +242,11 @@ class Decision:
     reclaim: list[int] = field(default_factory=list)
     #: Vehicles to land now, one by one (a low battery), out of the setpoint stream.
     land: list[int] = field(default_factory=list)
+    #: Vehicles to send home now (RTL), likewise.
+    rtl: list[int] = field(default_factory=list)
+    #: Spares to launch now: (vehicle, altitude above the origin): arm, take off
+    #: vertically there, then into the velocity mode (streaming first).
+    launch: list[tuple[int, float]] = field(default_factory=list)
     notices: list[Notice] = field(default_factory=list)
     #: The flight's phase from now on (None: unchanged).
     phase: Phase | None = None
@@ -276,8 +289,10 @@ class Supervisor:
         #: An operator's land of a 3D formation, to fly via the landing layout.
         self.land_requested = False
         self._stale_since: float | None = None
-        #: (vehicle, mission time) of recent single takeovers.
+        #: (vehicle, mission time) of recent single takeovers, and whether each one's
+        #: link was silent as it left (:meth:`_link_explains`).
         self._takeovers: list[tuple[int, float]] = []
+        self._silent_takeovers: dict[int, bool] = {}
         #: A 3D formation's flight to its landing layout, once the mission is done.
         self.layout: LandingLayout | None = None
         #: The outcome once the landing layout is reached (done, or max-time).
@@ -289,6 +304,12 @@ class Supervisor:
         self.left_slot: dict[int, int] = {}
         self.rejoins: dict[int, int] = {}
         self._given_up: dict[int, float] = {}  # when a reclaim last failed, per vehicle
+        #: Slots left for good, waiting for a spare; the layer each launched spare
+        #: flies (the vacated one); the slot each spare took; the operator's retires.
+        self.vacancies: list[Vacancy] = []
+        self.spare_layers: dict[int, float] = {}
+        self.joined: dict[int, int] = {}
+        self.retiring: list[int] = []
 
     @property
     def n(self) -> int:
@@ -298,9 +319,24 @@ class Supervisor:
         self.states[k] = state
 
     def start_control(self, control: Controller) -> None:
+        """Control starts: every vehicle but the spares is flown (they stay ready)."""
         self.control = control
-        self.commanded = list(range(self.n))
-        self.states = [VehicleState.CONTROLLED] * self.n
+        spares = set(self.policy.spares)
+        self.commanded = [k for k in range(self.n) if k not in spares]
+        self.states = [
+            VehicleState.SPARE if k in spares else VehicleState.CONTROLLED for k in range(self.n)
+        ]
+
+    @property
+    def altitudes(self) -> np.ndarray:
+        """Each vehicle's altitude layer: the plan's, a launched spare the vacated one's."""
+        alt = np.asarray(self.policy.altitudes, dtype=float)
+        if not self.spare_layers:
+            return alt
+        alt = alt.copy()
+        for k, layer in self.spare_layers.items():
+            alt[k] = layer
+        return alt
 
     # --- operator verbs (read on the next tick) -----------------------------------------
     def pause(self, t: float) -> None:
@@ -413,7 +449,7 @@ class Supervisor:
         if p.dim == 3:  # a pause holds a 3D formation where it is, within the climb limit
             v_up = np.clip(pull[:, 2], -p.max_climb, p.max_climb)
         else:
-            v_up = altitude_hold(p.altitudes[idx], c.up[idx], p.altitude_gain, p.max_climb)
+            v_up = altitude_hold(self.altitudes[idx], c.up[idx], p.altitude_gain, p.max_climb)
         d.targets = idx
         d.velocity = np.column_stack([pull[:, :2], -v_up])
         self.control.hold(c.s.t)
@@ -444,7 +480,7 @@ class Supervisor:
             c.v_ne, c.v_up = v[:, :2], v[:, 2]
         else:
             c.v_ne = v
-            c.v_up = altitude_hold(p.altitudes[idx], c.up[idx], p.altitude_gain, p.max_climb)
+            c.v_up = altitude_hold(self.altitudes[idx], c.up[idx], p.altitude_gain, p.max_climb)
         return None
 
     def _climb_limit(self, c: _Tick, d: Decision) -> Decision | None:
@@ -655,6 +691,11 @@ class Supervisor:
             if cut:
                 return self._cut_off(cut, s, d)
         together = len(left) + len(self._takeovers) >= 2
+        if together and not ours:
+            silent = [k for k in left if self._link_explains(s, k)]
+            if silent:  # several left together, but their links fell silent: the link's
+                self._reread_silent_takeovers(s, d)
+                return self._cut_off(silent, s, d)
         if ours or together:
             earlier = [k for k, _ in self._takeovers]
             who = sorted(left + earlier)
@@ -681,6 +722,7 @@ class Supervisor:
         (k,) = left
         self._retire(k, s, d, VehicleState.TAKEN_OVER)
         self._takeovers.append((k, s.t))
+        self._silent_takeovers[k] = self._link_explains(s, k)
         d.notice(
             "takeover",
             f"vehicle {p.sysids[k]} left {p.velocity_mode[k]} "
@@ -690,6 +732,33 @@ class Supervisor:
             sysid=p.sysids[k],
         )
         return None
+
+    def _link_explains(self, s: Snapshot, k: int) -> bool:
+        """Whether vehicle ``k``'s link fell silent long enough to explain it leaving the
+        velocity mode alongside others: as long as a stream gap that would
+        (:data:`GAP_SHARE` of its setpoint timeout) and longer than our own stream's gap.
+        Under bursty loss several vehicles leave within :data:`TOGETHER` of each other
+        from fades of their own, positions silent too; a stall of ours leaves a gap in
+        our stream (measured where we send), not only silent links."""
+        if s.silence is None:
+            return False
+        limit = GAP_SHARE * self.policy.setpoint_timeout[k]
+        return bool(s.silence[k] >= limit and s.silence[k] > s.stream_gap[k])
+
+    def _reread_silent_takeovers(self, s: Snapshot, d: Decision) -> None:
+        """Recent single takeovers whose links were silent as they left: with others now
+        leaving on silent links too, the link's (ours to land, "back"), not a pilot's."""
+        p = self.policy
+        for k, _ in [(k, t) for k, t in self._takeovers if self._silent_takeovers.get(k)]:
+            self._takeovers = [(j, t) for j, t in self._takeovers if j != k]
+            self.states[k] = VehicleState.BACK
+            d.notice(
+                "vehicle-lost",
+                f"vehicle {p.sysids[k]}: re-read as lost to its link (others left on silent "
+                "links too), not a pilot's; landed with the others",
+                "error",
+                sysid=p.sysids[k],
+            )
 
     def _cut_off(self, cut: list[int], s: Snapshot, d: Decision) -> Outcome | None:
         """Vehicles that left the velocity mode after their link fell silent: lost to
@@ -720,6 +789,22 @@ class Supervisor:
             slot = self.control.retire(j, x)
             if slot is not None:
                 self.left_slot[k] = int(slot)
+                self._vacate(k, int(slot), s, state)
+
+    def _vacate(self, k: int, slot: int, s: Snapshot, state: VehicleState) -> None:
+        """Vehicle ``k`` left ``slot``: with spares, a vacancy. For good at once after a
+        low battery or a retire; a pilot's takeover after :data:`TOGETHER` (a second
+        vehicle leaving may yet make it our own failsafe); a vehicle lost to its link
+        under ``rejoin`` after :data:`SPARE_AFTER_LOSS` (it may come back to it)."""
+        if not self.policy.spares:
+            return
+        wait = 0.0
+        if state == VehicleState.TAKEN_OVER:
+            wait = TOGETHER
+        elif state in (VehicleState.LOST, VehicleState.BACK):
+            wait = SPARE_AFTER_LOSS if self.policy.failsafe.on_link_loss == "rejoin" else 0.0
+        layer = float(self.altitudes[k])
+        self.vacancies.append(Vacancy(slot, layer, s.t + wait, str(state)))
 
     # --- a swarm that heals (issue 24; the paths flown: swarmctl.fly.heal) --------------
     def _judge_healing(self, s: Snapshot, d: Decision) -> None:
@@ -732,8 +817,20 @@ class Supervisor:
                 del self.departures[k]
                 self.states[k] = self._left_mode_state(s, k)
                 d.retired.append(k)
+        self._judge_landed(s)
         self._judge_batteries(s, d)
+        self._judge_retirements(s, d)
         self._reclaim(s, d)
+        self._call_spares(s, d)
+
+    def _judge_landed(self, s: Snapshot) -> None:
+        """A vehicle that left the formation and was sent down mid-flight (a low battery,
+        a retire) is landed once heard disarmed: the end has nothing left to send it."""
+        fs = self.policy.failsafe
+        for k, st in enumerate(self.states):
+            down = st in (VehicleState.LANDING, VehicleState.RETURNING) and not s.armed[k]
+            if down and s.heard_age[k] < fs.link_timeout:
+                self.states[k] = VehicleState.LANDED
 
     def _left_mode_state(self, s: Snapshot, k: int) -> VehicleState:
         """A vehicle out of the velocity mode we did not command it out of: lost to its
@@ -753,21 +850,27 @@ class Supervisor:
             state = self._left_mode_state(s, k)
             why = f"it left {p.velocity_mode[k]} (now {s.mode[k] or 'unknown'}): {state}"
             self._end_approach(k, d, state, RejoinStep.LOST, why)
-        elif s.t - ap.since > RECLAIM_TIMEOUT:
-            why = f"not in {p.velocity_mode[k]} {RECLAIM_TIMEOUT:g} s after it was reclaimed"
-            self._end_approach(k, d, VehicleState.BACK, RejoinStep.FAILED, why)
+        elif s.t - ap.since > ap.timeout:
+            what = "launched" if ap.spare else "reclaimed"
+            why = f"not in {p.velocity_mode[k]} {ap.timeout:g} s after it was {what}"
+            on_ground = ap.spare and not s.armed[k]
+            state = VehicleState.SPARE if on_ground else VehicleState.BACK
+            self._end_approach(k, d, state, RejoinStep.FAILED, why)
             self._given_up[k] = s.t  # tried again only a reclaim's wait later
 
     def _end_approach(
         self, k: int, d: Decision, state: VehicleState, step: RejoinStep, why: str
     ) -> None:
-        del self.approaches[k]
+        """``k`` does not come (back) into the formation; a spare's slot is vacant again."""
+        ap = self.approaches.pop(k)
         self.states[k] = state
         d.retired.append(k)
         sid = self.policy.sysids[k]
-        d.notice(
-            "rejoin", f"vehicle {sid} does not rejoin: {why}", "warning", sysid=sid, step=str(step)
-        )
+        kind = "spare" if ap.spare else "rejoin"
+        d.notice(kind, f"vehicle {sid} does not join: {why}", "warning", sysid=sid, step=str(step))
+        if ap.spare:
+            self.spare_layers.pop(k, None)
+            self.vacancies.append(Vacancy(ap.slot, ap.layer, 0.0, f"spare {sid}: {step}"))
 
     def _judge_batteries(self, s: Snapshot, d: Decision) -> None:
         """A flown vehicle below ``min_battery_flight`` leaves: off the controller (its
@@ -778,19 +881,53 @@ class Supervisor:
         with np.errstate(invalid="ignore"):
             low = [k for k in self.commanded if s.battery[k] < fs.min_battery_flight]
         for k in low:
-            self._retire(k, s, d, VehicleState.LEAVING)
-            d.retired.remove(k)  # still streamed: it climbs before it lands
-            layer = free_layer(self._flown_altitudes(s, k), self._layer_gap())
-            self.departures[k] = Departure(s.ned[k, :2].copy(), layer)
-            sid = p.sysids[k]
+            action = fs.min_battery_action
+            layer = self._leave(k, s, d, action, "battery")
+            sid, verb = p.sysids[k], "lands" if action == "land" else "returns to launch"
             d.notice(
                 "battery",
                 f"vehicle {sid}: battery {s.battery[k]:.0f} % < {fs.min_battery_flight:g} %: "
-                f"leaves the formation, climbs to {layer:.1f} m, lands when nothing is below it",
+                f"leaves the formation, climbs to {layer:.1f} m, {verb} when nothing is "
+                "below it",
                 "warning",
                 sysid=sid,
                 step="leave",
                 battery=float(s.battery[k]),
+            )
+
+    def _leave(self, k: int, s: Snapshot, d: Decision, action: str, kind: str) -> float:
+        """Vehicle ``k`` leaves the formation: off the controller (a vacancy), still
+        streamed to climb over where it is to a free layer; returns that layer."""
+        self._retire(k, s, d, VehicleState.LEAVING)
+        d.retired.remove(k)  # still streamed: it climbs before it lands
+        layer = free_layer(self._flown_altitudes(s, k), self._layer_gap())
+        self.departures[k] = Departure(s.ned[k, :2].copy(), layer, action, kind)
+        return layer
+
+    def request_retire(self, k: int) -> None:
+        """The operator's ``retire`` of vehicle ``k`` (a commanded one; the port checks),
+        judged on the next tick (:meth:`_judge_retirements`)."""
+        if k not in self.retiring:
+            self.retiring.append(k)
+
+    def _judge_retirements(self, s: Snapshot, d: Decision) -> None:
+        """Each vehicle the operator retired leaves as a low battery does, and lands (a
+        spare takes its slot); one no longer flown by then is left as it is."""
+        retiring, self.retiring = self.retiring, []
+        for k in retiring:
+            sid = self.policy.sysids[k]
+            if k not in self.commanded:
+                d.notice("retire", f"vehicle {sid} is no longer flown: not retired", "warning",
+                         sysid=sid, step="refused")  # fmt: skip
+                continue
+            layer = self._leave(k, s, d, "land", "retire")
+            d.notice(
+                "retire",
+                f"operator: vehicle {sid} retires: leaves the formation, climbs to "
+                f"{layer:.1f} m, lands when nothing is below it",
+                "warning",
+                sysid=sid,
+                step="leave",
             )
 
     def _layer_gap(self) -> float:
@@ -800,12 +937,12 @@ class Supervisor:
     def _flown_altitudes(self, s: Snapshot, exclude: int) -> np.ndarray:
         """The altitudes others fly at: the layers of the flown vehicles, the layers the
         ones coming back or leaving cross at, and where any other airborne one is."""
-        p = self.policy
         with np.errstate(invalid="ignore"):
             flying = s.relative_altitude > AIRBORNE_ABOVE
         ours = set(self.commanded) | set(self.approaches) | set(self.departures)
         seen = [j for j in range(s.n) if j != exclude and flying[j] and j not in ours]
-        layers = [float(p.altitudes[j]) for j in self.commanded if j != exclude]
+        alt = self.altitudes
+        layers = [float(alt[j]) for j in self.commanded if j != exclude]
         layers += [a.cross_at for j, a in self.approaches.items() if j != exclude]
         layers += [dep.layer for j, dep in self.departures.items() if j != exclude]
         return np.concatenate([-s.ned[seen, 2], np.asarray(layers, dtype=float)])
@@ -841,7 +978,7 @@ class Supervisor:
             slot = self._free_slot_for(k, s)
             if slot is None:
                 return
-            layer = float(p.altitudes[k])
+            layer = float(self.altitudes[k])
             others = self._flown_altitudes(s, k)
             free = layer_is_free(layer, others, fs.min_separation)
             cross = layer if free else free_layer(others, self._layer_gap())
@@ -870,13 +1007,87 @@ class Supervisor:
         where = np.array([self.control.slot_position(f)[:2] for f in free])
         return free[int(np.argmin(np.linalg.norm(where - s.ned[k, :2], axis=1)))]
 
+    # --- spares (issue 24) ----------------------------------------------------------------
+    def _call_spares(self, s: Snapshot, d: Decision) -> None:
+        """Each vacancy that is due and still empty gets the ready spare nearest it
+        (:meth:`_spare_ready`; none ready now: next tick); with no spare left, the slot
+        stays empty and the formation flies without it. Never during the end."""
+        if not self.vacancies or self.policy.dim != 2 or self.control is None:
+            return
+        if self.layout is not None or self.land_requested or self.requested is not None:
+            return
+        coming = {a.slot for a in self.approaches.values()}
+        free = {int(f) for f in self.control.free_slots()}
+        # A slot flown again (its vehicle rejoined) is no longer vacant.
+        self.vacancies = [v for v in self.vacancies if v.slot in free]
+        ready = [k for k in self.policy.spares if self._spare_ready(s, k)]
+        for vac in list(self.vacancies):
+            if vac.due > s.t or vac.slot in coming:
+                continue
+            if VehicleState.SPARE not in self.states:
+                self.vacancies.remove(vac)
+                d.notice("spare", f"no spare left: slot {vac.slot} stays empty", "warning",
+                         step="none", slot=vac.slot)  # fmt: skip
+                continue
+            goal = self.control.slot_position(vac.slot)
+            k = nearest_spare(ready, s.ned, goal)
+            if k is None:
+                continue
+            ready.remove(k)
+            self.vacancies.remove(vac)
+            coming.add(vac.slot)
+            self._launch(k, vac, s, d)
+
+    def _spare_ready(self, s: Snapshot, k: int) -> bool:
+        """A spare that can launch now: ready on the ground (heard, a fresh fix,
+        disarmed), not given up on recently, its battery enough, nothing flying over it."""
+        p, fs = self.policy, self.policy.failsafe
+        if self.states[k] != VehicleState.SPARE or bool(s.armed[k]):
+            return False
+        fresh = s.position_age[k] < fs.stale_after and bool(s.has_fix[k])
+        rested = s.t - self._given_up.get(k, -np.inf) >= RECLAIM_TIMEOUT
+        floor = max(fs.min_battery, fs.min_battery_flight)
+        battery_ok = s.battery is None or not (s.battery[k] < floor)
+        with np.errstate(invalid="ignore"):
+            flying = s.relative_altitude > AIRBORNE_ABOVE
+        clear = column_clear(s.ned, k, flying, p.column_radius)
+        return bool(fresh and rested and battery_ok and clear)
+
+    def _launch(self, k: int, vac: Vacancy, s: Snapshot, d: Decision) -> None:
+        """Spare ``k`` takes off for ``vac``: vertically to the vacated layer (or a free
+        layer above the others when that one is not free), then, once in the velocity
+        mode, flown to the slot as a rejoining vehicle is."""
+        p, fs = self.policy, self.policy.failsafe
+        others = self._flown_altitudes(s, k)
+        free = layer_is_free(vac.layer, others, fs.min_separation)
+        cross = vac.layer if free else free_layer(others, self._layer_gap())
+        self.approaches[k] = Approach(
+            vac.slot, s.t, RejoinStep.RECLAIM, cross, vac.layer,
+            hold=s.ned[k, :2].copy(), spare=True, timeout=SPARE_LAUNCH_TIMEOUT,
+        )  # fmt: skip
+        self.states[k] = VehicleState.JOINING
+        self.spare_layers[k] = vac.layer
+        d.launch.append((k, cross))
+        d.notice(
+            "spare",
+            f"spare {p.sysids[k]} takes off to {cross:.1f} m for slot {vac.slot} (its "
+            f"vehicle: {vac.why}), to fly it at {vac.layer:.1f} m",
+            sysid=p.sysids[k],
+            step="launch",
+            slot=vac.slot,
+            layer=vac.layer,
+            cross_at=cross,
+        )
+
     def _fly_healing(self, s: Snapshot, d: Decision) -> None:
         """The velocities of the vehicles coming back or leaving, after the controller's."""
         if not self.approaches and not self.departures:
             return
         rows: list[tuple[int, np.ndarray]] = []
         for k in list(self.approaches):
-            rows.append((k, self._approach(k, s, d)))
+            v = self._approach(k, s, d)
+            if v is not None:
+                rows.append((k, v))
         for k in list(self.departures):
             v = self._depart(k, s, d)
             if v is not None:
@@ -892,11 +1103,13 @@ class Supervisor:
         near = [j for j in range(s.n) if j != k and (flying[j] or j in self.commanded)]
         return s.ned[near, :2]
 
-    def _approach(self, k: int, s: Snapshot, d: Decision) -> np.ndarray:
-        """One tick of vehicle ``k`` on its way back (NED velocity); it joins on arrival."""
+    def _approach(self, k: int, s: Snapshot, d: Decision) -> np.ndarray | None:
+        """One tick of vehicle ``k`` on its way back (NED velocity); it joins on arrival.
+        A spare is not streamed (None) before it shows the velocity mode: its take-off
+        flies it, and the shell streams it as it switches."""
         p, ap = self.policy, self.approaches[k]
         if not ap.in_mode:
-            return np.zeros(3)  # streaming zero while the mode change goes
+            return None if ap.spare else np.zeros(3)  # streaming zero while the mode change goes
         radius = 2.0 * max(p.failsafe.min_separation, 1.0)
         ne, up = s.ned[k, :2], -float(s.ned[k, 2])
         push = push_away(ne, self._others_ne(s, k), radius, p.approach_speed)
@@ -910,7 +1123,7 @@ class Supervisor:
         elif step != ap.step:
             ap.step = step
             d.notice(
-                "rejoin",
+                "spare" if ap.spare else "rejoin",
                 f"vehicle {p.sysids[k]}: {step} (to slot {ap.slot})",
                 sysid=p.sysids[k],
                 step=str(step),
@@ -924,8 +1137,20 @@ class Supervisor:
         self.commanded.append(k)
         self.control.admit(ap.slot, self._frame(s)[0][self.commanded])
         self.states[k] = VehicleState.CONTROLLED
-        self.rejoins[k] = self.rejoins.get(k, 0) + 1
         self.left_slot.pop(k, None)
+        if ap.spare:
+            self.joined[k] = ap.slot
+            d.notice(
+                "spare",
+                f"spare {self.policy.sysids[k]} joined the formation in slot {ap.slot}, "
+                f"{s.t - ap.since:.1f} s after its launch",
+                sysid=self.policy.sysids[k],
+                step=str(RejoinStep.JOINED),
+                slot=ap.slot,
+                took=round(s.t - ap.since, 3),
+            )
+            return
+        self.rejoins[k] = self.rejoins.get(k, 0) + 1
         d.notice(
             "rejoin",
             f"vehicle {self.policy.sysids[k]} rejoined the formation in slot {ap.slot}, "
@@ -943,14 +1168,16 @@ class Supervisor:
         v, v_up, up_there = departure_command(dep, ne, up, p.approach_speed, p.max_climb)
         if up_there and not clear_to_land(s.ned, [k], p.column_radius)[1]:
             del self.departures[k]
-            self.states[k] = VehicleState.LANDING
-            d.land.append(k)
+            land = dep.action == "land"
+            self.states[k] = VehicleState.LANDING if land else VehicleState.RETURNING
+            (d.land if land else d.rtl).append(k)
             d.retired.append(k)
             d.notice(
-                "battery",
-                f"vehicle {p.sysids[k]} lands from {dep.layer:.1f} m (nothing below it)",
+                dep.kind,
+                f"vehicle {p.sysids[k]} {'lands' if land else 'returns to launch'} from "
+                f"{dep.layer:.1f} m (nothing below it)",
                 sysid=p.sysids[k],
-                step="land",
+                step="land" if land else "rtl",
             )
             return None
         return np.array([v[0], v[1], -v_up])
@@ -1198,7 +1425,7 @@ def to_bring_down(states: Sequence[VehicleState], armed: np.ndarray) -> list[int
     """The vehicles the end action lands (or returns): those we fly, and any other we
     have that is armed (not yet commanded, or lost and heard again). A pilot's vehicle
     (taken over) and a vehicle not heard (lost) are not ours to command."""
-    waiting = (VehicleState.CONNECTED, VehicleState.READY, VehicleState.BACK)
+    waiting = (VehicleState.CONNECTED, VehicleState.READY, VehicleState.BACK, VehicleState.SPARE)
     return [k for k, st in enumerate(states) if st in OURS or (st in waiting and bool(armed[k]))]
 
 
@@ -1214,9 +1441,12 @@ class VehicleEnd:
     armed: bool
     relative_altitude: float | None
     heard: bool  # heard within failsafe.link_timeout
+    #: A spare's part: "never flew" or "flew" (None: not a spare; left out of the dict,
+    #: so a flight without spares reports as before).
+    spare: str | None = None
 
     def to_dict(self) -> dict[str, Any]:
-        return {
+        out = {
             "sysid": self.sysid,
             "state": str(self.state),
             "landed": self.landed,
@@ -1225,11 +1455,20 @@ class VehicleEnd:
             "relative_altitude": self.relative_altitude,
             "heard": self.heard,
         }
+        if self.spare is not None:
+            out["spare"] = self.spare
+        return out
 
 
 def judged_at_end(states: Sequence[VehicleState], ever_armed: np.ndarray) -> np.ndarray:
-    """The vehicles the end judges: every one armed during the flight or still ours."""
-    return np.array([bool(ever_armed[k]) or st in OURS for k, st in enumerate(states)])
+    """The vehicles the end judges: every one armed during the flight or still ours, and
+    the spares (one that never flew is reported on the ground, as it is)."""
+    return np.array(
+        [
+            bool(ever_armed[k]) or st in OURS or st == VehicleState.SPARE
+            for k, st in enumerate(states)
+        ]
+    )
 
 
 def end_report(
@@ -1240,6 +1479,7 @@ def end_report(
     relative_altitude: np.ndarray,
     heard_age: np.ndarray,
     link_timeout: float,
+    spares: Sequence[int] = (),
 ) -> tuple[bool, list[VehicleEnd], list[Notice]]:
     """Whether every vehicle armed during the flight is down and disarmed, each one's
     end, and a warning naming each that is not (in the air, armed, or not heard).
@@ -1249,7 +1489,7 @@ def end_report(
     """
     ends: list[VehicleEnd] = []
     notices: list[Notice] = []
-    judged = judged_at_end(states, ever_armed)
+    judged = judged_at_end(states, ever_armed) | np.isin(np.arange(len(states)), list(spares))
     for k, sid in enumerate(sysids):
         st = states[k]
         if not judged[k]:
@@ -1257,8 +1497,10 @@ def end_report(
         heard = bool(heard_age[k] < link_timeout)
         alt = None if np.isnan(relative_altitude[k]) else float(relative_altitude[k])
         is_armed = bool(armed[k])
-        if heard and not is_armed:
-            ends.append(VehicleEnd(sid, st, True, "on the ground", False, alt, True))
+        spare = None if k not in spares else ("flew" if ever_armed[k] else "never flew")
+        # A spare never armed is on the ground where it stood, even if silent now.
+        if (heard and not is_armed) or spare == "never flew":
+            ends.append(VehicleEnd(sid, st, True, "on the ground", False, alt, heard, spare))
             continue
         if not heard:
             where = "unknown"
@@ -1269,6 +1511,6 @@ def end_report(
         else:
             where = "armed on the ground"
             what = f"vehicle {sid} ({st}) is still armed on the ground"
-        ends.append(VehicleEnd(sid, st, False, where, is_armed, alt, heard))
+        ends.append(VehicleEnd(sid, st, False, where, is_armed, alt, heard, spare))
         notices.append(Notice("not-landed", what, "warning", sid, {"where": where}))
     return all(e.landed for e in ends), ends, notices

@@ -65,6 +65,17 @@ async def take_off(
         await all_of(one(k, vehicles[k]) for k in wave)
 
 
+async def launch_spare(v: Vehicle, altitude: float, plan: FlightPlan, mission: Mission) -> None:
+    """A spare mid-flight (issue 24): armed and climbed vertically over where it stands
+    to ``altitude`` (m above the origin), as the take-off phase climbs one vehicle
+    (:meth:`Vehicle.takeoff` arms it), then put into the velocity mode, streaming first.
+    The supervisor chose the layer and checked that nothing flies over it."""
+    climb = float(altitude) - home_height(v.telemetry.home, plan.frame)
+    timeout = mission.flight.takeoff_timeout
+    await v.takeoff(climb, timeout, within=min(0.1 * climb, TAKEOFF_WITHIN))
+    await v.start_velocity_control()
+
+
 async def all_of(coros) -> None:
     """Run all; if any fails, let the others finish, then raise the first failure."""
     results = await asyncio.gather(*coros, return_exceptions=True)

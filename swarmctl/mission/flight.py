@@ -130,6 +130,10 @@ class VehiclesSpec(_Network):
 
     #: Several MAVLink networks, each with its own links, ids, autopilot and key.
     networks: Annotated[list[NetworkSpec], Field(min_length=1)] | None = None
+    #: Spare vehicles (system ids, on the same network and links): connected, checked
+    #: and ready on the ground, not flown; one takes the slot of a vehicle that leaves
+    #: for good (docs/fly.md, "Spares"). One network only, a planar formation.
+    spares: list[SysId] = []
     #: Wall seconds to hear every vehicle.
     connect_timeout: PositiveFloat = 30.0
     #: Wall seconds pre-flight waits for every vehicle to be ready (GPS, home, pre-arm
@@ -138,8 +142,14 @@ class VehiclesSpec(_Network):
 
     @model_validator(mode="after")
     def _one_form(self) -> VehiclesSpec:
+        if len(set(self.spares)) != len(self.spares):
+            raise ValueError("a spare's system id is listed twice")
+        if self.spares and self.sysids is not None and set(self.spares) & set(self.sysids):
+            raise ValueError("a spare's system id is also one of 'sysids'")
         if self.networks is None:
             return self
+        if self.spares:
+            raise ValueError("spares fly on one network: give them without 'networks'")
         given = [f for f in NETWORK_FIELDS if f in self.model_fields_set]
         if given:
             raise ValueError(
@@ -243,6 +253,9 @@ class FailsafeSpec(Section):
     #: In flight: a vehicle whose battery falls below this (percent) leaves the formation
     #: and lands (docs/fly.md, "Batteries in flight"); 0 disables it.
     min_battery_flight: Annotated[float, Field(ge=0, le=100)] = 0.0
+    #: What such a vehicle does from its free layer once nothing is below it: land
+    #: there, or return to launch (the autopilot's RTL).
+    min_battery_action: Literal["land", "rtl"] = "land"
     #: Largest distance (m) a vehicle may be from its home at pre-flight.
     max_home_distance: PositiveFloat = 1000.0
 
@@ -331,6 +344,9 @@ class SitlSpec(Section):
     radio: RadioSpec | None = None
     #: A battery that drains with flight time and load; None: the old fixed drain.
     battery: BatterySpec | None = None
+    #: Where the spares (``vehicles.spares``) stand (north, east about ``home``), one
+    #: each; default: a row ``spacing`` apart, ``2 · spacing`` south of the others.
+    spare_positions: list[NorthEast] | None = None
 
     def standin_options(self, first: int = 0, count: int | None = None) -> dict:
         """The ``SitlConfig`` keywords of the fields above for the stand-in of vehicles

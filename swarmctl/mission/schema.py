@@ -385,9 +385,11 @@ def consistency_errors(mission: Mission) -> list[tuple[str, str]]:
             ("start.positions", f"{len(start.positions)} positions for {formation.n} slots")
         )
     errors += flight_errors(mission, formation)
+    errors += spare_errors(mission, formation)
     if mission.sitl is not None:
-        errors += cut_errors(mission.sitl.faults, formation.n)
-        errors += mission.sitl.vehicle_list_errors(formation.n)
+        everyone = formation.n + len(mission.vehicles.spares)  # the spares stand in too
+        errors += cut_errors(mission.sitl.faults, everyone)
+        errors += mission.sitl.vehicle_list_errors(everyone)
     return errors
 
 
@@ -409,6 +411,19 @@ def flight_errors(mission: Mission, formation: Formation) -> list[tuple[str, str
         )
     if mission.flight.geodetic_waypoints is not None and mission.leader.speed is None:
         errors.append(("leader.speed", "geodetic waypoints need a speed"))
+    return errors
+
+
+def spare_errors(mission: Mission, formation: Formation) -> list[tuple[str, str]]:
+    """Spares fly a planar formation (they take a vacated altitude layer), and the
+    stand-in has one place for each."""
+    spares = mission.vehicles.spares
+    errors: list[tuple[str, str]] = []
+    if spares and formation.dim == 3:
+        errors.append(("vehicles.spares", "spares fly planar formations (altitude layers)"))
+    at = None if mission.sitl is None else mission.sitl.spare_positions
+    if at is not None and len(at) != len(spares):
+        errors.append(("sitl.spare_positions", f"{len(at)} positions for {len(spares)} spares"))
     return errors
 
 

@@ -6,6 +6,7 @@ A command is one JSON object on ``<prefix>/cmd``::
     {"id": "c2", "command": "move_leader", "waypoints": [[40, 0], [40, 30]], "speed": 2}
     {"id": "c3", "command": "move_leader", "velocity": [1.0, 0.0]}
     {"id": "c4", "command": "set_formation", "formation": {"shape": "line", "count": 4, "spacing": 6}}
+    {"id": "c5", "command": "retire", "sysid": 3}
 
 Anything malformed or unknown is rejected with a reason and changes nothing.
 """
@@ -25,7 +26,7 @@ if TYPE_CHECKING:
     from swarmctl.fly.port import FlightPort
 
 NorthEast = Annotated[list[float], Field(min_length=2, max_length=2)]
-COMMANDS = ("pause", "resume", "land", "rtl", "abort", "move_leader", "set_formation")
+COMMANDS = ("pause", "resume", "land", "rtl", "abort", "move_leader", "set_formation", "retire")
 
 
 class Command(Section):
@@ -35,6 +36,8 @@ class Command(Section):
     velocity: NorthEast | None = None
     speed: PositiveFloat | None = None
     formation: FormationSpec | None = None
+    #: ``retire``: the vehicle's name (its system id, or "net:sysid").
+    sysid: int | Annotated[str, Field(min_length=1, max_length=32)] | None = None
 
     @model_validator(mode="after")
     def _arguments(self) -> Command:
@@ -48,6 +51,8 @@ class Command(Section):
             raise ValueError("set_formation needs a 'formation'")
         if c != "set_formation" and self.formation is not None:
             raise ValueError(f"{c} takes no formation")
+        if (c == "retire") != (self.sysid is not None):
+            raise ValueError("retire needs a 'sysid'" if c == "retire" else f"{c} takes no sysid")
         return self
 
 
@@ -92,6 +97,8 @@ def dispatch(port: FlightPort, cmd: Command) -> tuple[bool, str]:
         return port.abort()
     if c == "move_leader":
         return port.move_leader(cmd.waypoints, cmd.velocity, cmd.speed)
+    if c == "retire":
+        return port.retire(cmd.sysid)
     try:
         formation = cmd.formation.build()
     except ValueError as exc:

@@ -70,7 +70,23 @@ def _swarm_fields(status: FlightStatus, commanded: list[VehicleId], schema: int)
         # "gcs": forwarding's counters); absent when none reports, so a flight without
         # them publishes what it always did.
         body["interfaces"] = _clean(status.interfaces)
+    body.update(heal_fields(status))
     return body
+
+
+def heal_fields(status: FlightStatus) -> dict[str, Any]:
+    """Issue 24's swarm fields, only in a flight that has them (a flight without spares
+    or rejoins publishes what it always did): ``spares``, the spares' names (their
+    ``states`` say "spare" on the ground, "joining" on the way in); ``rejoins``, the
+    rejoins so far by vehicle name."""
+    out: dict[str, Any] = {}
+    spares = [v.id for v in status.vehicles if v.spare]
+    if spares:
+        out["spares"] = spares
+    rejoins = {str(v.id): v.rejoins for v in status.vehicles if v.rejoins}
+    if rejoins:
+        out["rejoins"] = rejoins
+    return out
 
 
 def swarm_payload(status: FlightStatus, commanded: list[VehicleId]) -> bytes:
@@ -193,6 +209,10 @@ VEHICLE_FIELDS = (
 def vehicle_payload(v: VehicleStatus, t: float | None) -> bytes:
     """Schema 1's per-vehicle message; ``sysid`` carries the vehicle's id (``v.id``)."""
     body = {"schema": SCHEMA, "sysid": v.id, **{k: getattr(v, k) for k in VEHICLE_FIELDS[1:]}}
+    if v.spare:  # issue 24, only where it applies: other vehicles' messages are unchanged
+        body["spare"] = True
+    if v.rejoins:
+        body["rejoins"] = v.rejoins
     return encode({**body, "t": t, "wall": time.time()})
 
 
