@@ -46,6 +46,19 @@ def shown_rows(vehicles: list, most: int = MAX_ROWS) -> tuple[list, str | None]:
     return rows, f"{len(vehicles)} vehicles: {by_state}; the {most} that need you first:"
 
 
+def state_text(v) -> str:
+    """A vehicle's state cell: why it waits, or its state; "(spare)" for a spare that
+    took a slot, and its rejoins so far (issue 24)."""
+    if v.waiting is not None:
+        return f"waiting: {v.waiting}"
+    text = v.state
+    if getattr(v, "spare", False) and v.state != "spare":
+        text += " (spare)"
+    if getattr(v, "rejoins", 0):
+        text += f" · rejoined {v.rejoins}×"
+    return text
+
+
 def render(status: FlightStatus, events: list[Event]) -> Group:
     """The whole screen: a header line, a row per vehicle (at most :data:`MAX_ROWS`) and
     the latest events."""
@@ -71,7 +84,7 @@ def render(status: FlightStatus, events: list[Event]) -> Group:
         table.add_row(
             str(v.id),
             v.autopilot,
-            v.state if v.waiting is None else f"waiting: {v.waiting}",
+            state_text(v),
             v.mode or "—",
             "yes" if v.armed else "no",
             f"{100 * v.link_quality:.0f} %",

@@ -258,3 +258,31 @@ def test_an_earlier_takeover_on_a_silent_link_is_re_read_as_the_link_s():
     assert d.outcome is None and "stream-gap" not in [n.kind for n in d.notices]
     # Both the link's: reclaimed (rejoin), the first no longer a pilot's.
     assert sv.states[0] == sv.states[2] == VehicleState.REJOINING
+
+
+def test_the_views_and_mqtt_show_spares_and_rejoins_only_where_there_are_some():
+    import json
+
+    from swarmctl.fly.events import FlightStatus, VehicleStatus
+    from swarmctl.mqtt.payloads import (
+        swarm_payload_v2,
+        vehicle_from,
+        vehicle_payload,
+        vehicles_from_v2,
+    )
+    from swarmctl.view import state_text
+
+    st = FlightStatus("m", vehicles=[VehicleStatus(k + 1, k, state="controlled") for k in range(3)])
+    plain = json.loads(swarm_payload_v2(st, [1, 2, 3]))
+    assert "spares" not in plain and "rejoins" not in plain
+    assert "spare" not in json.loads(vehicle_payload(st.vehicles[0], 1.0))
+    st.vehicles[2].spare, st.vehicles[1].rejoins = True, 2
+    body = json.loads(swarm_payload_v2(st, [1, 2, 3]))
+    assert body["spares"] == [3] and body["rejoins"] == {"2": 2}
+    back = vehicles_from_v2(body)
+    assert [v.spare for v in back] == [False, False, True] and back[1].rejoins == 2
+    one = vehicle_from(json.loads(vehicle_payload(st.vehicles[2], 1.0)))
+    assert one.spare and one.rejoins == 0
+    assert state_text(st.vehicles[2]) == "controlled (spare)"
+    assert state_text(st.vehicles[1]) == "controlled · rejoined 2×"
+    assert state_text(st.vehicles[0]) == "controlled"

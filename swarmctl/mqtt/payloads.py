@@ -261,6 +261,7 @@ def vehicle_from(payload: dict[str, Any]) -> VehicleStatus:
     for k in VEHICLE_FIELDS[2:]:
         value = payload.get(k)
         setattr(v, k, tuple(value) if isinstance(value, list) else value)
+    v.spare, v.rejoins = bool(payload.get("spare", False)), int(payload.get("rejoins", 0))
     return v
 
 
@@ -279,6 +280,9 @@ def vehicles_from_v2(payload: dict[str, Any]) -> list[VehicleStatus]:
             value = col[i]
             setattr(v, attr, tuple(value) if isinstance(value, list) else value)
         rows.append(v)
+    spares, rejoins = set(map(str, payload.get("spares", []))), payload.get("rejoins", {})
+    for v in rows:  # issue 24's fields, in flights that have them
+        v.spare, v.rejoins = str(v.id) in spares, int(rejoins.get(str(v.id), 0))
     return rows
 
 

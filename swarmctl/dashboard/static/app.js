@@ -99,6 +99,26 @@ function takePlanFields(data) {
   if (data.interfaces && typeof data.interfaces === "object") state.interfaces = data.interfaces;
 }
 
+/** Issue 24's swarm fields, present only in flights with spares or rejoins: which
+ * vehicles are spares, and each vehicle's rejoins so far (shown in the state column). */
+function takeHealFields(data) {
+  const spares = new Set((Array.isArray(data.spares) ? data.spares : []).map(String));
+  const rejoins = data.rejoins && typeof data.rejoins === "object" ? data.rejoins : {};
+  if (!spares.size && !Object.keys(rejoins).length) return;
+  for (const [key, v] of state.vehicles) {
+    v.spare = spares.has(key);
+    v.rejoins = rejoins[key] || 0;
+  }
+}
+
+/** The state column: the state, "(spare)" for a spare, and the rejoins so far. */
+function stateText(v) {
+  let text = v.state || "—";
+  if (v.spare && v.state !== "spare") text += " (spare)";
+  if (v.rejoins) text += ` · rejoined ${v.rejoins}×`;
+  return text;
+}
+
 function onStatus(data) {
   state.bridge = data.state || "unknown";
   state.bridgeReason = data.reason || ""; // offline: "ended" or "connection lost" (last will)
@@ -111,6 +131,7 @@ function onSwarm(data) {
     "vehicles", "commanded", "ticks", "wall", "schema"];
   for (const k of keep) if (k in data) state.swarm[k] = data[k];
   takePlanFields(data);
+  takeHealFields(data);
   const L = data.leader;
   if (L && L[0] != null) {
     const last = state.leaderTrail[state.leaderTrail.length - 1];
@@ -375,7 +396,7 @@ const fmt = (x, d) => (x == null || Number.isNaN(x) ? "—" : Number(x).toFixed(
 const COLUMNS = [
   ["id", (v) => String(v.id)],
   ["slot", (v) => (v.slot == null ? "—" : String(v.slot))],
-  ["state", (v) => v.state || "—"],
+  ["state", stateText],
   ["mode", (v) => v.mode || "—"],
   ["armed", (v) => (v.armed ? "armed" : "disarmed")],
   ["link", (v) => (v.link_quality == null ? "—" : `${Math.round(100 * v.link_quality)} %`)],
