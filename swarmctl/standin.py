@@ -89,24 +89,7 @@ def sitl_config(
     assert s is not None
     total = mission.formation.build().n
     n = total - first if count is None else count
-    offsets = None
-    st = mission.start
-    if st is not None and st.positions:
-        offsets = [(float(p[0]), float(p[1])) for p in st.positions]
-    elif st is not None and st.box is not None:
-        box = StartBox(np.array(st.box.lower), np.array(st.box.upper), st.min_separation)
-        starts = random_starts(box, 1, total, np.random.default_rng(mission.sim.seed))[0]
-        offsets = [(float(p[0]), float(p[1])) for p in starts]
-    if offsets is None and n != total:
-        # Several networks share one grid of homes (each its own part), as one would
-        # lay out a swarm whose radios differ.
-        side = math.ceil(math.sqrt(total))
-        offsets = [((k // side) * s.spacing, (k % side) * s.spacing) for k in range(total)]
-    if offsets is not None:
-        offsets = offsets[first : first + n]
-    spares = len(mission.vehicles.spares)
-    if spares and count is not None and count > total:
-        offsets = _with_spares(offsets, s, total, spares)
+    offsets = _home_offsets(mission, first, n, total, count)
     pl = mission.plant
     # The stand-in's plant is horizontal (its vertical is the autopilot's own loop): a 3D
     # mission's plant gives it its [north, east] part.
@@ -135,6 +118,32 @@ def sitl_config(
         faults=fault_schedule(s.faults, first, n),
         **s.standin_options(first, n),
     )
+
+
+def _home_offsets(
+    mission: Mission, first: int, n: int, total: int, count: int | None
+) -> list[tuple[float, float]] | None:
+    """Where the stand-in's vehicles ``first`` .. ``first + n - 1`` stand (north, east
+    about ``sitl.home``): the mission's starts, then the spares' (None: its own grid)."""
+    s = mission.sitl
+    offsets = None
+    st = mission.start
+    if st is not None and st.positions:
+        offsets = [(float(p[0]), float(p[1])) for p in st.positions]
+    elif st is not None and st.box is not None:
+        box = StartBox(np.array(st.box.lower), np.array(st.box.upper), st.min_separation)
+        starts = random_starts(box, 1, total, np.random.default_rng(mission.sim.seed))[0]
+        offsets = [(float(p[0]), float(p[1])) for p in starts]
+    if offsets is None and n != total:
+        # Several networks share one grid of homes (each its own part), as one would
+        # lay out a swarm whose radios differ.
+        side = math.ceil(math.sqrt(total))
+        offsets = [((k // side) * s.spacing, (k % side) * s.spacing) for k in range(total)]
+    if offsets is not None:
+        offsets = offsets[first : first + n]
+    if count is not None and count > total:  # one network with spares: theirs after
+        offsets = _with_spares(offsets, s, total, len(mission.vehicles.spares))
+    return offsets
 
 
 def _with_spares(

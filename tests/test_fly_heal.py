@@ -47,6 +47,13 @@ def ticks(tmp_path: Path) -> list[dict]:
     return [r for r in map(json.loads, lines) if r["type"] == "tick"]
 
 
+def assert_done_safely(result: FlightResult) -> None:
+    """The flight ended done, every vehicle landed, no separation or stream-gap failsafe."""
+    kinds = [e.kind for e in result.events]
+    assert result.outcome == Outcome.DONE and result.landed, kinds
+    assert "separation" not in kinds and "stream-gap" not in kinds
+
+
 def test_rect4_vehicle_cut_for_8_s_rejoins_its_slot_and_the_flight_ends_done(tmp_path) -> None:
     """rect4, vehicle 2's link cut for 8 s from 20 s after control starts, ``on_link_loss:
     rejoin``: lost, heard again, reclaimed, back within 1 m of its slot within 15 s of
@@ -54,9 +61,7 @@ def test_rect4_vehicle_cut_for_8_s_rejoins_its_slot_and_the_flight_ends_done(tmp
     data = rect4(on_link_loss="rejoin")
     data["sitl"]["faults"] = {"cut": {"vehicle": 2, "at": 20, "for": 8}}
     result, flight, truth = fly(data, tmp_path)
-    kinds = [e.kind for e in result.events]
-    assert result.outcome == Outcome.DONE and result.landed, kinds
-    assert "separation" not in kinds and "stream-gap" not in kinds
+    assert_done_safely(result)
     lost = [e for e in result.events if e.kind == "vehicle-lost"]
     assert [e.sysid for e in lost] == [2]
     heard = next(e for e in result.events if e.kind == "vehicle-back" and e.sysid == 2)

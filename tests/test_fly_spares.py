@@ -7,9 +7,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-from test_fly_heal import fly, rect4, ticks
-
-from swarmctl.fly.flight import Outcome
+from test_fly_heal import assert_done_safely, fly, rect4, ticks
 
 pytestmark = pytest.mark.integration
 
@@ -33,9 +31,7 @@ def test_a_low_battery_lands_and_the_spare_takes_its_slot(tmp_path: Path) -> Non
     data = with_spare(min_battery_flight=25.0)
     data["sitl"]["faults"] = {"battery": {"vehicle": 3, "at": 20, "percent": 15}}
     result, flight, truth = fly(data, tmp_path)
-    kinds = [e.kind for e in result.events]
-    assert result.outcome == Outcome.DONE and result.landed, kinds
-    assert "separation" not in kinds and "stream-gap" not in kinds
+    assert_done_safely(result)
     battery = [e for e in result.events if e.kind == "battery"]
     assert [e.data["step"] for e in battery] == ["leave", "land"] and battery[0].sysid == 3
     spare = [e for e in result.events if e.kind == "spare"]

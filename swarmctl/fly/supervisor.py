@@ -1138,23 +1138,17 @@ class Supervisor:
         self.control.admit(ap.slot, self._frame(s)[0][self.commanded])
         self.states[k] = VehicleState.CONTROLLED
         self.left_slot.pop(k, None)
-        if ap.spare:
+        if ap.spare:  # a spare took a vacated slot: not a rejoin
             self.joined[k] = ap.slot
-            d.notice(
-                "spare",
-                f"spare {self.policy.sysids[k]} joined the formation in slot {ap.slot}, "
-                f"{s.t - ap.since:.1f} s after its launch",
-                sysid=self.policy.sysids[k],
-                step=str(RejoinStep.JOINED),
-                slot=ap.slot,
-                took=round(s.t - ap.since, 3),
-            )
-            return
-        self.rejoins[k] = self.rejoins.get(k, 0) + 1
+            kind, what = "spare", f"spare {self.policy.sysids[k]} joined"
+            since = "its launch"
+        else:
+            self.rejoins[k] = self.rejoins.get(k, 0) + 1
+            kind, what = "rejoin", f"vehicle {self.policy.sysids[k]} rejoined"
+            since = "it was heard again"
         d.notice(
-            "rejoin",
-            f"vehicle {self.policy.sysids[k]} rejoined the formation in slot {ap.slot}, "
-            f"{s.t - ap.since:.1f} s after it was heard again",
+            kind,
+            f"{what} the formation in slot {ap.slot}, {s.t - ap.since:.1f} s after {since}",
             sysid=self.policy.sysids[k],
             step=str(RejoinStep.JOINED),
             slot=ap.slot,
