@@ -286,3 +286,11 @@ def test_the_views_and_mqtt_show_spares_and_rejoins_only_where_there_are_some():
     assert state_text(st.vehicles[2]) == "controlled (spare)"
     assert state_text(st.vehicles[1]) == "controlled · rejoined 2×"
     assert state_text(st.vehicles[0]) == "controlled"
+
+
+def test_the_end_brings_down_a_joining_spare_only_once_it_armed():
+    from swarmctl.fly.supervisor import to_bring_down
+
+    states = [VehicleState.CONTROLLED] * 3 + [VehicleState.JOINING, VehicleState.SPARE]
+    assert to_bring_down(states, np.array([True, True, True, False, False])) == [0, 1, 2]
+    assert to_bring_down(states, np.array([True] * 5)) == [0, 1, 2, 3, 4]

@@ -1420,7 +1420,14 @@ def to_bring_down(states: Sequence[VehicleState], armed: np.ndarray) -> list[int
     have that is armed (not yet commanded, or lost and heard again). A pilot's vehicle
     (taken over) and a vehicle not heard (lost) are not ours to command."""
     waiting = (VehicleState.CONNECTED, VehicleState.READY, VehicleState.BACK, VehicleState.SPARE)
-    return [k for k, st in enumerate(states) if st in OURS or (st in waiting and bool(armed[k]))]
+    # A spare whose launch the end cut short before it armed stands where it was.
+    grounded = VehicleState.JOINING
+    return [
+        k
+        for k, st in enumerate(states)
+        if (st in OURS and not (st == grounded and not armed[k]))
+        or (st in waiting and bool(armed[k]))
+    ]
 
 
 @dataclass(frozen=True)
