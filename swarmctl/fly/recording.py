@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from swarmctl import timebase
+from swarmctl.control.frames import flip_vertical
 from swarmctl.control.metrics import min_separation, nearest_slot_distance
 from swarmctl.fly.events import Event, FlightStatus
 from swarmctl.fly.states import Phase, VehicleState
@@ -77,6 +78,8 @@ class FlightRecorder:
         self.tlogs: list[Any] = []
         self.log: Any = None
         self.ticks = 0
+        #: The position rate the link allows (None: the mission's), for link quality.
+        self.position_rate: float | None = None
         #: Wall seconds between rebuilds of the per-vehicle status (view: 4 Hz, MQTT).
         mqtt_rate = mission.mqtt.telemetry_rate if mission.mqtt is not None else 0.0
         self.status_period = 1.0 / max(4.0, mqtt_rate)
@@ -119,7 +122,7 @@ class FlightRecorder:
         latency = ((timebase.now() if r.sent is None else r.sent) - r.wall) * 1000.0
         self.ticks += 1
         unknown = np.isnan(r.ned).any(axis=1)
-        x = (r.ned * [1, 1, -1]).tolist()
+        x = flip_vertical(r.ned).tolist()
         if unknown.any():
             x = [None if u else p for u, p in zip(unknown.tolist(), x, strict=True)]
         commanded = list(r.commanded)
@@ -135,7 +138,7 @@ class FlightRecorder:
         sep = r.separation
         if sep is None:
             pts = r.ned[~unknown]
-            sep = float(min_separation(pts * [1, 1, -1])) if len(pts) > 1 else None
+            sep = float(min_separation(flip_vertical(pts))) if len(pts) > 1 else None
         self._tick_status(r, sep, v, errors, commanded)
         if self.log is not None:
             step = r.step
@@ -203,8 +206,8 @@ class FlightRecorder:
             ned = np.asarray(ned, dtype=float)
             unknown = np.isnan(ned).any(axis=1).tolist()
             positions = [
-                None if u else (p[0], p[1], -p[2])
-                for u, p in zip(unknown, ned.tolist(), strict=True)
+                None if u else tuple(p)
+                for u, p in zip(unknown, flip_vertical(ned).tolist(), strict=True)
             ]
         for k, r in enumerate(rows):
             tel = vehicles[k].telemetry
@@ -230,7 +233,7 @@ class FlightRecorder:
         if slots is None or not commanded:
             return
         slots = np.asarray(slots, dtype=float)
-        x = np.asarray(ned, dtype=float)[commanded] * [1.0, 1.0, -1.0]
+        x = flip_vertical(ned)[commanded]
         x = x[:, : slots.shape[1]]
         known = ~np.isnan(x).any(axis=1)
         if not known.any():
@@ -243,7 +246,7 @@ class FlightRecorder:
     def _link_quality(self, vehicles: Sequence[Vehicle], rate: float) -> None:
         wall = timebase.now()
         fl = self.mission.flight
-        expected = (fl.telemetry_rate or fl.rate) * QUALITY_WINDOW
+        expected = (self.position_rate or fl.telemetry_rate or fl.rate) * QUALITY_WINDOW
         if self._counts_at is not None and wall - self._counts_at[0] < QUALITY_WINDOW:
             return
         counts = [veh.telemetry.positions for veh in vehicles]
