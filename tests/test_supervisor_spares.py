@@ -294,3 +294,30 @@ def test_the_end_brings_down_a_joining_spare_only_once_it_armed():
     states = [VehicleState.CONTROLLED] * 3 + [VehicleState.JOINING, VehicleState.SPARE]
     assert to_bring_down(states, np.array([True, True, True, False, False])) == [0, 1, 2]
     assert to_bring_down(states, np.array([True] * 5)) == [0, 1, 2, 3, 4]
+
+
+def test_a_gap_from_before_a_vehicle_rejoined_is_not_our_stream_gap():
+    """Found by the bursty-loss study (docs/reliability.md): a vehicle heard again with
+    its last OFFBOARD still on record joined at once, and its next HEARTBEAT (HOLD)
+    showed a 2.7 s setpoint gap, the time it was lost and deliberately not streamed."""
+    from test_supervisor import snap
+    from test_supervisor_heal import healing, layered, lose_and_hear
+
+    from swarmctl.fly.supervisor import GAP_LOOKBACK
+
+    sv, _ = healing()
+    lose_and_hear(sv)
+    d = sv.decide(snap(2.1, ned=layered()))  # at its slot, on its layer: joined
+    assert sv.states[1] == VehicleState.CONTROLLED and 1 in sv.commanded
+    gap, silence = np.full(4, 0.05), np.full(4, 0.1)
+    gap[1], silence[1] = 2.7, 3.0
+    left = dict(in_velocity_mode={1: False}, mode={1: "HOLD"}, stream_gap=gap, silence=silence)
+    d = sv.decide(snap(2.2, ned=layered(), **left))
+    assert d.outcome is None and "stream-gap" not in [n.kind for n in d.notices]
+    assert d.notices[0].kind == "vehicle-lost"  # the link's: its silence
+    # Long after it joined, the same gap is ours, as before.
+    sv, _ = healing()
+    lose_and_hear(sv)
+    sv.decide(snap(2.1, ned=layered()))
+    d = sv.decide(snap(2.2 + GAP_LOOKBACK, ned=layered(), **left))
+    assert d.outcome == Outcome.STREAM_GAP

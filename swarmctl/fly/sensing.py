@@ -16,14 +16,11 @@ from pymavlink.dialects.v20 import ardupilotmega as M
 from swarmctl import timebase
 from swarmctl.fly.clock import VehicleClock
 from swarmctl.fly.events import Level
-from swarmctl.fly.supervisor import Snapshot
+from swarmctl.fly.supervisor import GAP_LOOKBACK, Snapshot
 from swarmctl.link.frames import SharedFrame
 from swarmctl.link.streamer import SetpointStreamer
 from swarmctl.link.vehicle import Vehicle
 
-#: Vehicle seconds of setpoint history the supervisor sees (a vehicle's HEARTBEAT
-#: showing it left the velocity mode arrives up to a second or two after the gap).
-GAP_LOOKBACK = 5.0
 #: Silences of a link fewer than this many setpoint periods apart are judged as one
 #: (``Telemetry.silence_since``): a fade that lets a position through in a blip may let
 #: no setpoint through (found by the bursty-loss study, docs/reliability.md).

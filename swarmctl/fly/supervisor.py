@@ -76,6 +76,12 @@ SILENCE_SHARE = 0.9
 LINK_LOSS_OUTCOME = {"hold": Outcome.FAILSAFE_HOLD, "land": Outcome.LAND_ALL}
 #: Vehicle seconds within which two vehicles leaving the velocity mode count as together.
 TOGETHER = 3.0
+#: Vehicle seconds of setpoint history the snapshot's ``stream_gap`` covers (a vehicle's
+#: HEARTBEAT showing it left the velocity mode arrives up to a second or two after the
+#: gap; :mod:`~swarmctl.fly.sensing`). So for this long after a vehicle (re)joined the
+#: formation a gap in its setpoints is not ours: it may be time it was deliberately not
+#: streamed (lost, or a spare on the ground); a stall of ours shows on the others too.
+GAP_LOOKBACK = 5.0
 #: A vehicle above this (m above home) is in the air.
 AIRBORNE_ABOVE = 0.5
 
@@ -310,6 +316,7 @@ class Supervisor:
         self.spare_layers: dict[int, float] = {}
         self.joined: dict[int, int] = {}
         self.retiring: list[int] = []
+        self._joined_at: dict[int, float] = {}  # when each vehicle last (re)joined
 
     @property
     def n(self) -> int:
@@ -682,7 +689,12 @@ class Supervisor:
         if not left:
             return None
         self._takeovers = [(k, t) for k, t in self._takeovers if s.t - t <= TOGETHER]
-        ours = [k for k in left if s.stream_gap[k] >= GAP_SHARE * p.setpoint_timeout[k]]
+        ours = [
+            k
+            for k in left
+            if s.stream_gap[k] >= GAP_SHARE * p.setpoint_timeout[k]
+            and s.t - self._joined_at.get(k, -np.inf) > GAP_LOOKBACK
+        ]
         if s.silence is not None and not ours:
             cut = [k for k in left if s.silence[k] >= SILENCE_SHARE * p.setpoint_timeout[k]]
             if cut:
@@ -1135,6 +1147,7 @@ class Supervisor:
         self.control.admit(ap.slot, self._frame(s)[0][self.commanded])
         self.states[k] = VehicleState.CONTROLLED
         self.left_slot.pop(k, None)
+        self._joined_at[k] = s.t
         if ap.spare:  # a spare took a vacated slot: not a rejoin
             self.joined[k] = ap.slot
             kind, what = "spare", f"spare {self.policy.sysids[k]} joined"
