@@ -372,7 +372,7 @@ def test_broker_restart_mid_flight_the_flight_goes_on_and_telemetry_resumes(brok
         t = flight.mission_time()
         while flight.mission_time() < t + 3.0:  # 3 s of vehicle time without a broker
             await asyncio.sleep(0.01)
-        seen["ticks_while_down"] = flight.ticks
+        seen["ticks_while_down"] = flight.recorder.ticks
         await asyncio.to_thread(broker.start)
         listen = asyncio.create_task(late.run())
         end = time.monotonic() + 20

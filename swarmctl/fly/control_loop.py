@@ -13,6 +13,7 @@ from functools import partial
 from typing import Any, Protocol
 
 from swarmctl import timebase
+from swarmctl.fly import setup
 from swarmctl.fly.clock import VehicleClock
 from swarmctl.fly.events import FlightStatus
 from swarmctl.fly.formation_control import FormationControl
@@ -70,7 +71,7 @@ class ControlLoop:
         await all_of(v.start_velocity_control() for v in c.vehicles[: c.plan.n])  # no spare
         plan = c.plan
         c.control = ctl = FormationControl(
-            plan.setup, c.mission.flight.hold_at_end, c.column_radius
+            plan.setup, c.mission.flight.hold_at_end, setup.column_radius(c.mission)
         )
         c.supervisor.start_control(ctl)
         c.status.geofence = geofence_of(plan.geofence)

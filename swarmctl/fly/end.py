@@ -39,8 +39,9 @@ from swarmctl.fly.end_plan import (
     silent,
 )
 from swarmctl.fly.events import Event, Level
+from swarmctl.fly.sensing import SwarmSensor
 from swarmctl.fly.states import Outcome, Phase
-from swarmctl.fly.supervisor import Notice, Snapshot, Supervisor, VehicleEnd
+from swarmctl.fly.supervisor import Notice, Supervisor, VehicleEnd
 from swarmctl.fly.supervisor import end_report as judge
 from swarmctl.link.streamer import SetpointStreamer
 from swarmctl.link.vehicle import Vehicle
@@ -53,6 +54,8 @@ class EndCrew(Protocol):
     supervisor: Supervisor
     streamer: SetpointStreamer
     clock: VehicleClock
+    #: The swarm's view: its :meth:`~swarmctl.fly.sensing.SwarmSensor.snapshot`.
+    sensor: SwarmSensor
 
     def emit(
         self, kind: str, message: str, sysid: Any = None, level: Level = "info", **data
@@ -61,8 +64,6 @@ class EndCrew(Protocol):
     def set_phase(self, phase: Phase) -> None: ...
 
     def report(self, notices: list[Notice]) -> None: ...
-
-    def snapshot(self) -> Snapshot: ...
 
     def texts(self) -> None: ...
 
@@ -120,7 +121,7 @@ class EndExecutor:
         return None
 
     def view(self) -> EndView:
-        snap = self.crew.snapshot()
+        snap = self.crew.sensor.snapshot()
         return EndView(
             states=tuple(self.crew.supervisor.states),
             ned=snap.ned,
@@ -133,7 +134,7 @@ class EndExecutor:
 
     def reclaim(self) -> list[int]:
         """Lost vehicles heard again: now "back" (reported), so the end brings them down."""
-        back, notices = self.crew.supervisor.heard_again(self.crew.snapshot())
+        back, notices = self.crew.supervisor.heard_again(self.crew.sensor.snapshot())
         self.crew.report(notices)
         return back
 
@@ -190,7 +191,7 @@ class EndExecutor:
         """
         c = self.crew
         c.texts()
-        snap = c.snapshot()
+        snap = c.sensor.snapshot()
         tels = [v.telemetry for v in c.vehicles]
         landed, ends, notices = judge(
             c.supervisor.policy.sysids,

@@ -41,7 +41,7 @@ from swarmctl.fly.recording import FlightRecorder
 from swarmctl.fly.result import FlightResult
 from swarmctl.fly.sensing import SwarmSensor, statustexts
 from swarmctl.fly.states import CONTROL_PHASES, Outcome, Phase, VehicleState
-from swarmctl.fly.supervisor import Notice, Snapshot, Supervisor, VehicleEnd
+from swarmctl.fly.supervisor import Notice, Supervisor, VehicleEnd
 from swarmctl.fly.takeoff import take_off
 from swarmctl.link.frames import SharedFrame
 from swarmctl.link.streamer import SetpointStreamer
@@ -124,24 +124,8 @@ class Flight:
             self.emit("abort", "operator abort: holding, then landing", level="warning")
             self._abort.set()
             return 1
-        self.end.leave_now(None if self.plan is None else self.ned)
+        self.end.leave_now(None if self.plan is None else lambda: self.positions()[0])
         return self._abort_count
-
-    @property
-    def leader_speed_cap(self) -> float:
-        return self.plan.setup.leader.speed_cap
-
-    @property
-    def late_ticks(self) -> int:
-        return self.supervisor.late_ticks
-
-    @property
-    def ticks(self) -> int:
-        return self.recorder.ticks
-
-    @property
-    def column_radius(self) -> float:
-        return setup.column_radius(self.mission)
 
     @property
     def sitls(self) -> list[Any]:
@@ -177,14 +161,8 @@ class Flight:
             self.status.phase = phase
             self.emit("phase", f"{previous} → {phase}", phase=phase, previous=previous)
 
-    def snapshot(self, wall: float | None = None, since_last_tick: float = 0.0) -> Snapshot:
-        return self.sensor.snapshot(wall, since_last_tick)
-
     def positions(self, frame: SharedFrame | None = None, telemetry: list | None = None):
         return self.sensor.positions(frame, telemetry)
-
-    def ned(self):
-        return self.positions()[0]
 
     def texts(self) -> None:
         """Every STATUSTEXT a vehicle sent becomes an event (severity → level)."""
@@ -207,32 +185,17 @@ class Flight:
                 self.status.interfaces["link"] = self.link.status()
             await asyncio.sleep(0.05)
 
-    async def _guard(self, awaitable: Awaitable):
-        """Await, unless the operator aborts first (then :class:`Aborted`)."""
-        task = asyncio.ensure_future(awaitable)
-        stop = asyncio.ensure_future(self._abort.wait())
-        try:
-            done, _ = await asyncio.wait({task, stop}, return_when=asyncio.FIRST_COMPLETED)
-        finally:
-            stop.cancel()
-        if task in done:
-            return task.result()
-        task.cancel()
-        with contextlib.suppress(BaseException):
-            await task
-        raise Aborted("aborted by the operator")
-
     # --- the whole flight ---------------------------------------------------------------
     async def run(self) -> FlightResult:
         outcome, landed, ends = Outcome.ABORT, True, []  # nothing armed yet
         try:
             await self._open()
-            await self._guard(self._connect())
-            await self._guard(self._preflight())
+            await until_abort(self._abort, self._connect())
+            await until_abort(self._abort, self._preflight())
             try:
                 # Arms every vehicle or none: whatever stops it (a refusal, an error, the
                 # operator) disarms on the ground those that armed.
-                await self._guard(self._arm())
+                await until_abort(self._abort, self._arm())
             except BaseException as exc:
                 landed, ends = self.end.judge(Outcome.ABORT)
                 if not isinstance(exc, Aborted):
@@ -250,9 +213,11 @@ class Flight:
         """Take off, start control, fly until an outcome; anything airborne is then
         brought down by the end, whatever stopped this."""
         try:
-            await self._guard(self._take_off())
-            await self._guard(self.controlling.start())
-            if self.link.watches and self._budgeted():
+            await until_abort(self._abort, self._take_off())
+            await until_abort(self._abort, self.controlling.start())
+            if self.link.watches and self.link.budgeted(
+                self.mission, self.links.networks, self.use_sitl
+            ):
                 self.link.start()
             return await self.controlling.run(self._abort)
         except Aborted:
@@ -263,12 +228,9 @@ class Flight:
             )
             return Outcome.ABORT
 
-    def link_counters(self) -> dict[str, int]:
-        return self.links.counters()
-
     async def _open(self) -> None:
         self.links.signing_keys = keys = signing_keys(self.mission, self.mission_path)
-        if self._budgeted():
+        if self.link.budgeted(self.mission, self.links.networks, self.use_sitl):
             self.links.add_tap(self.link.tap)  # RADIO_STATUS, sequence gaps, the bytes
         for interface in self.interfaces:
             interface.start()
@@ -293,8 +255,9 @@ class Flight:
         formed_at = None if self.control is None else self.control.formed_at
         result = FlightResult(
             outcome, formed_at is not None, formed_at, landed, self.out_dir, self.bus.history,
-            ends, self.late_ticks, self.link_counters(), self.ticks, self.recorder.tracking,
-            self._rejoins(),
+            ends, self.supervisor.late_ticks, self.links.counters(), self.recorder.ticks,
+            self.recorder.tracking,
+            _rejoins(self.supervisor),
         )  # fmt: skip
         self.recorder.close(result.summary())
         await self.links.close()
@@ -304,17 +267,13 @@ class Flight:
             await self.standin.stop()
         return result
 
-    def _rejoins(self) -> dict[str, int]:
-        """Rejoins per vehicle name (issue 24), for the summary."""
-        sv = self.supervisor
-        return {str(sv.policy.sysids[k]): n for k, n in sorted(sv.rejoins.items())}
-
     async def _connect(self) -> None:
         self.set_phase(Phase.CONNECT)
         await self.links.connect(self.streamer, self.vehicles, self.status.vehicles)
         # Before any command: a link that cannot carry the floors refuses the flight.
         self.link.plan(self.mission, self.links, self.vehicles, self.extra_streams, self.use_sitl)
-        self._report_link_plans()
+        for message, row in self.link.plan_notes():
+            self.emit("link-plan", message, **row)
         self.supervisor = Supervisor(self._policy())
         self.arming.skip = set(self.supervisor.policy.spares)  # armed only to take a slot
         for k in self.supervisor.policy.spares:
@@ -328,12 +287,6 @@ class Flight:
         return setup.policy(self.mission, self.vehicles, self.plan, self.launch, self.setpoint_rate)
 
     # --- the link's budget (swarmctl.fly.link_rates) -------------------------------------
-    def _budgeted(self) -> bool:
-        """Whether any network has a budget (``link_budget``, or the stand-in's radio)."""
-        m = self.mission
-        radio = self.use_sitl and m.sitl is not None and m.sitl.radio is not None
-        return radio or any(n.link_budget is not None for n in self.links.networks)
-
     def _link_rates(self) -> None:
         """Apply the rates the link allows now: the control ticks and re-sends, the
         supervisor's late-tick limit, the expected position rate."""
@@ -345,20 +298,6 @@ class Flight:
         self.recorder.position_rate = self.link.position_hz
         # Only the rate: whatever else the supervisor's policy holds by now stays.
         self.supervisor.policy = dataclasses.replace(self.supervisor.policy, rate=hz)
-
-    def _report_link_plans(self) -> None:
-        for c in self.link.connections:
-            p = c.plan
-            if p is None:
-                continue
-            self.emit(
-                "link-plan",
-                f"{c.link}: {len(c.vehicles)} vehicle(s) within {p.budget.up_bps / 1000:g}/"
-                f"{p.budget.down_bps / 1000:g} kbit/s ({c.source}): setpoints {p.setpoint_hz:g} Hz, "
-                f"positions {p.position_hz:g} Hz, using {p.up_bps / 1000:.1f} up and "
-                f"{p.down_bps / 1000:.1f} down",
-                **c.row(),
-            )
 
     async def _preflight(self) -> None:
         """Wait until every vehicle is armable, make the plan, then the checks."""
@@ -383,11 +322,7 @@ class Flight:
             raise PreflightFailed(problems)
         networks = self.links.network_rows(self.status.vehicles)
         header = setup.log_header(self.mission, self.vehicles, self.plan, frame, networks)
-        if self.link.limited:
-            header["link"] = {
-                "setpoint_hz": self.setpoint_rate,
-                "connections": self.link.log_rows(),
-            }
+        header.update(self.link.log_header(self.setpoint_rate))
         self.recorder.open_log(header)
         spares = set(self.supervisor.policy.spares)
         for k in range(len(self.vehicles)):
@@ -416,6 +351,27 @@ class Flight:
             frame = self._frame()
         ned = None if frame is None else self.positions(frame)[0]
         self.recorder.vehicle_rows(self.vehicles, self.supervisor.states, ned, rate=self.clock.rate)
+
+
+async def until_abort(abort: asyncio.Event, awaitable: Awaitable):
+    """Await, unless the operator aborts first (then :class:`Aborted`)."""
+    task = asyncio.ensure_future(awaitable)
+    stop = asyncio.ensure_future(abort.wait())
+    try:
+        done, _ = await asyncio.wait({task, stop}, return_when=asyncio.FIRST_COMPLETED)
+    finally:
+        stop.cancel()
+    if task in done:
+        return task.result()
+    task.cancel()
+    with contextlib.suppress(BaseException):
+        await task
+    raise Aborted("aborted by the operator")
+
+
+def _rejoins(sv: Supervisor) -> dict[str, int]:
+    """Rejoins per vehicle name (issue 24), for the summary."""
+    return {str(sv.policy.sysids[k]): n for k, n in sorted(sv.rejoins.items())}
 
 
 def _vehicle_list(vehicles: list[Vehicle], most: int = 40) -> str:

@@ -282,6 +282,34 @@ class LinkGovernor:
     def log_rows(self) -> list[dict[str, Any]]:
         return [c.row() for c in self.connections]
 
+    def log_header(self, setpoint_hz: float) -> dict[str, Any]:
+        """The flight log header's ``link`` entry (nothing on a link without a budget)."""
+        if not self.limited:
+            return {}
+        return {"link": {"setpoint_hz": setpoint_hz, "connections": self.log_rows()}}
+
+    def plan_notes(self) -> list[tuple[str, dict[str, Any]]]:
+        """Each planned connection's ``link-plan`` event: its message and its row."""
+        notes = []
+        for c in self.connections:
+            p = c.plan
+            if p is None:
+                continue
+            notes.append((
+                f"{c.link}: {len(c.vehicles)} vehicle(s) within {p.budget.up_bps / 1000:g}/"
+                f"{p.budget.down_bps / 1000:g} kbit/s ({c.source}): setpoints {p.setpoint_hz:g} Hz, "
+                f"positions {p.position_hz:g} Hz, using {p.up_bps / 1000:.1f} up and "
+                f"{p.down_bps / 1000:.1f} down",
+                c.row(),
+            ))  # fmt: skip
+        return notes
+
+    @staticmethod
+    def budgeted(mission: Mission, networks: Sequence[Any], standin: bool) -> bool:
+        """Whether any network has a budget (``link_budget``, or the stand-in's radio)."""
+        radio = standin and mission.sitl is not None and mission.sitl.radio is not None
+        return radio or any(n.link_budget is not None for n in networks)
+
     # --- the radio and the frames, through the links' taps -------------------------------
     def tap(self, network: str, frame: bytes) -> None:
         """Every frame received on ``network``: its bytes, its sequence gaps, RADIO_STATUS."""

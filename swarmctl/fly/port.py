@@ -75,9 +75,6 @@ class FlightSide(Protocol):
     @property
     def aborting(self) -> bool: ...
 
-    @property
-    def leader_speed_cap(self) -> float: ...
-
     def request_abort(self) -> int: ...
 
     def emit(
@@ -251,7 +248,7 @@ class FlightPort:
         if (why := self._not_controlling()) is not None:
             return Reply(False, why)
         f = self._flight
-        cap = f.leader_speed_cap
+        cap = f.plan.setup.leader.speed_cap
         if waypoints is not None:
             speed = speed or f.mission.leader.speed or 0.5 * cap
             if speed > cap:
