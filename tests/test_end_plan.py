@@ -279,3 +279,31 @@ def test_the_wait_for_a_vehicle_down_follows_it_until_it_stops_moving() -> None:
         assert not watch.stalled(10.0, (47.0 + t / 30.0 / 111_320.0, 8.0, 500.0), t)
     assert not watch.stalled(10.0, watch.ref_at, t + END_NO_PROGRESS)
     assert watch.stalled(10.2, watch.ref_at, t + END_NO_PROGRESS + 0.1)
+
+
+def test_a_vehicle_holding_in_the_air_is_given_up_on_though_it_wanders() -> None:
+    """PX4 holding after its OFFBOARD was lost wanders by more than END_PROGRESS (its
+    estimate against its truth): that is no way down. A bursty-link sweep found one
+    waited on for 27 000 vehicle seconds while "moved by half a metre" kept resetting
+    the wait; progress is a new extreme now (lower, higher, farther)."""
+    rng = np.random.default_rng(4)
+    home = (47.0, 8.0, 500.0)
+    watch = DownWatch(10.0, home, 0.0)
+    t, given_up = 0.0, None
+    for _ in range(600):  # ten minutes at 1 Hz, a wander of up to 0.8 m each way
+        t += 1.0
+        alt = 10.0 + rng.uniform(-0.8, 0.8)
+        north, east = rng.uniform(-0.8, 0.8, 2) / 111_320.0
+        if watch.stalled(alt, (home[0] + north, home[1] + east, 500.0), t):
+            given_up = t
+            break
+    assert given_up is not None and given_up <= 3 * END_NO_PROGRESS, given_up
+
+
+def test_a_descent_and_an_rtl_climb_are_progress() -> None:
+    watch = DownWatch(10.0, (47.0, 8.0, 500.0), 0.0)
+    for k in range(1, 30):  # a slow descent: 0.6 m every 50 s
+        assert not watch.stalled(10.0 - 0.6 * k, watch.ref_at, 50.0 * k)
+    climb = DownWatch(5.0, (47.0, 8.0, 500.0), 0.0)
+    for k in range(1, 10):  # an RTL's climb to its altitude: 1 m every 40 s
+        assert not climb.stalled(5.0 + k, climb.ref_at, 40.0 * k)

@@ -338,19 +338,42 @@ def leave_now(
 @dataclass
 class DownWatch:
     """Whether a vehicle on its way down has stalled: it is given up on after
-    END_NO_PROGRESS vehicle seconds in which it moved (height and horizontal distance
-    together) by less than END_PROGRESS metres; a landing, or an RTL's climb, return and
-    descent, of any length, is followed."""
+    END_NO_PROGRESS vehicle seconds without progress, where progress is a new extreme
+    by END_PROGRESS metres: lower than it has been (a descent), higher (an RTL's climb),
+    or farther from where the watch began (an RTL's way home). A landing, or an RTL's
+    climb, return and descent, of any length, is followed.
+
+    Extremes, not movement: a vehicle holding in the air wanders (PX4's estimate against
+    its truth, wind, a GPS fix) by more than END_PROGRESS, so "moved by half a metre"
+    reset the wait for ever. A sweep of bursty links found one such vehicle, armed in
+    PX4's hold after its OFFBOARD was lost, waited on for 27 000 vehicle seconds. A
+    bounded wander sets its extremes in its first seconds, then stops making new ones.
+    """
 
     ref_alt: float
     ref_at: tuple | None
     last: float
+    lowest: float = field(init=False)
+    highest: float = field(init=False)
+    farthest: float = 0.0
+
+    def __post_init__(self) -> None:
+        self.lowest = self.highest = self.ref_alt
 
     def stalled(self, alt: float, at: tuple | None, now: float) -> bool:
         """Feed one look at the vehicle (vehicle time ``now``); True once it stalled."""
-        moved = abs(alt - self.ref_alt) + home_distance(at, self.ref_at)
-        if moved >= END_PROGRESS or (self.ref_at is None and at is not None):
-            self.ref_alt, self.ref_at, self.last = alt, at, now
+        if self.ref_at is None and at is not None:  # its first fix: where the way begins
+            self.ref_at, self.last = at, now
+            return False
+        away = home_distance(at, self.ref_at)
+        if (
+            alt <= self.lowest - END_PROGRESS
+            or alt >= self.highest + END_PROGRESS
+            or away >= self.farthest + END_PROGRESS
+        ):
+            self.last = now
+            self.lowest, self.highest = min(self.lowest, alt), max(self.highest, alt)
+            self.farthest = max(self.farthest, away)
         return now - self.last > END_NO_PROGRESS
 
 
