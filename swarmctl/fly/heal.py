@@ -1,8 +1,9 @@
 """A swarm that heals (issue 24): the pure paths of vehicles coming back into the
 formation, and of vehicles leaving it on a low battery (no I/O, no clock).
 
-The supervisor (:mod:`swarmctl.fly.supervisor`) decides *who* rejoins or leaves; this
-module says *how* each flies meanwhile, tick by tick:
+The healing decisions (:mod:`swarmctl.fly.healing`, owned by the supervisor) decide
+*who* rejoins or leaves and when; this module says *how* each flies meanwhile, tick by
+tick:
 
 * **rejoin**: a vehicle lost to its link and heard again is put back into the velocity
   mode by the shell, then flown to a free slot of the formation along a path that keeps
@@ -16,7 +17,7 @@ module says *how* each flies meanwhile, tick by tick:
 * **leave**: a vehicle whose battery fell below ``failsafe.min_battery_flight`` stops
   being flown by the controller, climbs over where it is to a free layer above the
   others and lands from there once no vehicle is below it within the column radius
-  (the landing's safe order, :func:`~swarmctl.fly.supervisor.clear_to_land`), or
+  (the landing's safe order, :func:`~swarmctl.fly.landing_order.clear_to_land`), or
   returns to launch from there (``failsafe.min_battery_action: rtl``). An operator's
   ``retire`` leaves the same way and lands.
 * **spares** (``vehicles.spares``): a slot a vehicle left for good is a
