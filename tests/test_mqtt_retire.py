@@ -14,7 +14,9 @@ from test_mqtt import broker as broker  # the fixture
 from swarmctl.fly.flight import Outcome
 from swarmctl.mission.load import parse_mission
 
-pytestmark = [pytest.mark.integration, pytest.mark.simulated_time(pace=4.0)]
+# A broker in its own process: paced (an idle wait of t takes t / 8 of the wall). The
+# retire, its acknowledgement and the spare's join are all judged on the loop's clock.
+pytestmark = [pytest.mark.integration, pytest.mark.simulated_time(pace=8.0)]
 
 
 def test_retire_over_mqtt_lands_the_vehicle_and_the_spare_takes_its_slot(broker, tmp_path):
