@@ -48,6 +48,9 @@ def test_frame_sizes_are_the_full_mavlink2_frames() -> None:
     pos = M.MAVLink_global_position_int_message(1, 1, 1, 1, 1, 1, 1, 1, 257)
     assert packed_length(sp) == frame_bytes(SETPOINT_ID)
     assert packed_length(pos) == frame_bytes(POSITION_ID)
+    # A message with a char array (a ground station's parameter download): its full length.
+    param = M.MAVLink_param_value_message(b"ABCDEFGHIJKLMNOP", 1.5, 9, 300, 257)
+    assert packed_length(param) == frame_bytes(M.MAVLINK_MSG_ID_PARAM_VALUE) == 37
 
 
 def test_the_issue_s_worked_figures() -> None:

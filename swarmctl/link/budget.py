@@ -41,6 +41,8 @@ from dataclasses import dataclass, field
 
 from pymavlink.dialects.v20 import ardupilotmega as M
 
+from swarmctl.link import codec
+
 #: PX4 leaves OFFBOARD after COM_OF_LOSS_T (1 s) without a setpoint and needs them
 #: faster than 2 Hz; 4 Hz leaves a lost frame or two of margin.
 MIN_SETPOINT_HZ = 4.0
@@ -53,7 +55,7 @@ MIN_HOUSEKEEPING_HZ = 0.2
 DEFAULT_SHARE = 0.7
 #: Header (10) and checksum (2) of a MAVLink 2 frame, and a signature.
 FRAME_OVERHEAD = 12
-SIGNATURE = 13
+SIGNATURE = codec.SIGNATURE_LEN
 #: The autopilot's heartbeat: always sent, at 1 Hz, on every link.
 HEARTBEAT_HZ = 1.0
 SETPOINT_ID = M.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED
@@ -62,24 +64,9 @@ HEARTBEAT_ID = M.MAVLINK_MSG_ID_HEARTBEAT
 
 
 def frame_bytes(msg_id: int, signed: bool = False) -> int:
-    """(B1) A MAVLink 2 frame of ``msg_id`` at its full length (extensions included)."""
-    cls = M.mavlink_map[msg_id]
-    payload = sum(
-        struct_size * max(1, n)
-        for struct_size, n in zip(_field_sizes(cls), cls.array_lengths, strict=True)
-    )
-    return FRAME_OVERHEAD + payload + (SIGNATURE if signed else 0)
-
-
-_TYPE_SIZES = {
-    "char": 1, "int8_t": 1, "uint8_t": 1, "uint8_t_mavlink_version": 1,
-    "int16_t": 2, "uint16_t": 2, "int32_t": 4, "uint32_t": 4, "float": 4,
-    "int64_t": 8, "uint64_t": 8, "double": 8,
-}  # fmt: skip
-
-
-def _field_sizes(cls) -> list[int]:
-    return [_TYPE_SIZES[t] for t in cls.fieldtypes]
+    """(B1) A MAVLink 2 frame of ``msg_id`` at its full length (extensions included:
+    the codec's :data:`~swarmctl.link.codec.MAX_PAYLOAD`)."""
+    return FRAME_OVERHEAD + codec.MAX_PAYLOAD[msg_id] + (SIGNATURE if signed else 0)
 
 
 @dataclass(frozen=True)
