@@ -33,6 +33,7 @@ from pymavlink.dialects.v20 import ardupilotmega as M
 
 from swarmctl.fly.clock import VehicleClock
 from swarmctl.fly.errors import LinkBudgetTooSmall
+from swarmctl.link import codec
 from swarmctl.link.backoff import LinkRates, RateBackoff, RateChange, SequenceLoss
 from swarmctl.link.budget import (
     HEARTBEAT_ID,
@@ -317,11 +318,11 @@ class LinkGovernor:
         if w is None or len(frame) < 10:
             return
         w.down_bytes += len(frame)
-        v2 = frame[0] == 0xFD
+        v2 = frame[0] == codec.STX_V2
         seq, sysid, compid = (
             (frame[4], frame[5], frame[6]) if v2 else (frame[2], frame[3], frame[4])
         )
-        msg_id = int.from_bytes(frame[7:10], "little") if v2 else frame[5]
+        msg_id = codec.message_id(frame, 0)
         if sysid != RADIO_SYSID:
             w.loss.frame(sysid, compid, seq)
             return
