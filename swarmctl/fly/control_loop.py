@@ -43,7 +43,6 @@ class ControlCrew(Protocol):
     plan: FlightPlan | None
     control: FormationControl | None
     t0: float
-    column_radius: float
     #: Control ticks per vehicle second: ``flight.rate``, or what the link allows.
     setpoint_rate: float
 
