@@ -21,6 +21,24 @@ def paper() -> Scenario:
     return scenario_from_mission(load_mission(CONFIGS / "paper-rect4.yaml"))
 
 
+@pytest.fixture(scope="session")
+def local_ray():
+    """One local Ray of 2 CPUs on 127.0.0.1 for the tests that use it, started once.
+
+    ``ray.init(num_cpus=2, include_dashboard=False, _node_ip_address="127.0.0.1")`` kept
+    to loopback (:func:`swarmctl.sweep.run.loopback_only`); the sweep joins it as it is
+    (``swarmctl.sweep.run.connect`` joins a Ray already started in the process). Its
+    tests are one ``xdist_group``, so one worker starts it and runs them in turn: two
+    Rays of 2 CPUs at once would fight over the machine's two cores."""
+    ray = pytest.importorskip("ray")
+    from swarmctl.sweep import run as sweep_run
+
+    sweep_run.init_local(ray, cpus=2)
+    assert ray._private.worker.global_worker.node.node_ip_address == "127.0.0.1"
+    yield ray
+    ray.shutdown()
+
+
 @pytest.hookimpl(trylast=True)
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     """Unmarked (fast) tests before ``integration`` ones, each group in collection order.

@@ -18,6 +18,8 @@ import subprocess
 import time
 from pathlib import Path
 
+from udp_ports import free_tcp_port
+
 #: Who may do what under the prefix ``swarmctl/#`` when auth is on.
 USERS = {"bridge": "bridge-secret", "operator": "operator-secret", "viewer": "viewer-secret"}
 ACL = """\
@@ -31,12 +33,6 @@ topic write swarmctl/+/cmd
 user viewer
 topic read swarmctl/#
 """
-
-
-def free_tcp_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def mosquitto_available() -> bool:

@@ -287,6 +287,12 @@ def zoom_and_pan(driver) -> None:
     assert panned["e"] == pytest.approx(zoomed["e"] - 100 / zoomed["scale"], abs=0.5)
     driver.find_element(By.ID, "fit").click()
     assert driver.execute_script(view)["auto"]
+    # "fit" is drawn at the next frame. Until then the view is still the zoomed one, and
+    # a point picked on the map before it would be picked on that view: wait for the
+    # whole to be drawn again (a loaded machine delays the browser's frames).
+    wait_for(
+        lambda: driver.execute_script(view)["scale"] < zoomed["scale"] / 1.2, 5, "the fitted view"
+    )
 
 
 class FlightProcess:

@@ -13,7 +13,7 @@ import socket
 
 import pytest
 from pymavlink.dialects.v20 import common
-from udp_ports import free_udp_base
+from udp_ports import free_tcp_port, free_udp_base
 from waiting import until
 
 from swarmctl import timebase
@@ -357,9 +357,7 @@ def test_a_missing_serial_device_is_a_clear_error_when_it_must_connect(tmp_path)
 
 
 def test_a_refused_tcp_connection_is_a_clear_error_when_it_must_connect() -> None:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        port = probe.getsockname()[1]  # closed again: nobody listens there
+    port = free_tcp_port()  # nobody listens there
     err = _open_error(f"tcp:127.0.0.1:{port}", must_connect=True)
     assert str(err) == f"tcp:127.0.0.1:{port}: connection refused"
 

@@ -1,7 +1,8 @@
 """``swarmctl sweep`` (issue 14, items 1-2): the grid, its seeds, Ray tasks, resuming.
 
-One local Ray of 2 CPUs on 127.0.0.1 serves the module; the sweep uses it as it is
-(``swarmctl.sweep.run.connect`` joins a Ray already started in the process).
+The Ray test uses the suite's one local Ray of 2 CPUs on 127.0.0.1 (``local_ray`` in
+``tests/conftest.py``); the sweep uses it as it is (``swarmctl.sweep.run.connect`` joins
+a Ray already started in the process).
 """
 
 from __future__ import annotations
@@ -47,16 +48,6 @@ sim: {{dt: 0.05, horizon: 400, seed: 7}}
 S_MAX = (0.2, 0.3)
 SIGMA0 = (0.01, 0.05)
 PARAMS = ["limits.s_max=0.2,0.3", "switch.sigma0=0.01,0.05"]
-
-
-@pytest.fixture(scope="module")
-def local_ray():
-    # ray.init(num_cpus=2, include_dashboard=False, _node_ip_address="127.0.0.1") with
-    # Ray kept to loopback (swarmctl.sweep.run.loopback_only).
-    sweep_run.init_local(ray, cpus=2)
-    assert ray._private.worker.global_worker.node.node_ip_address == "127.0.0.1"
-    yield ray
-    ray.shutdown()
 
 
 @pytest.fixture
@@ -160,6 +151,7 @@ def test_without_ray_the_command_says_how_to_install_it(
 # --- on Ray -----------------------------------------------------------------------------
 
 
+@pytest.mark.xdist_group("ray")
 def test_sweep_is_compare_per_cell_and_resumes_without_recomputing(
     local_ray, mission_file: Path, tmp_path: Path, monkeypatch
 ) -> None:

@@ -254,16 +254,8 @@ SHORT = {"waypoints": [[20, 0]]}
 CUT = {"vehicle": 2, "at": 3.0, "for": 5.0}
 
 
-@pytest.fixture(scope="module")
-def local_ray():
-    ray = pytest.importorskip("ray")
-    sweep_run.init_local(ray, cpus=2)
-    assert ray._private.worker.global_worker.node.node_ip_address == "127.0.0.1"
-    yield ray
-    ray.shutdown()
-
-
 @pytest.mark.integration
+@pytest.mark.xdist_group("ray")
 def test_a_two_cell_fault_sweep_of_rect4_runs_and_resumes(
     local_ray, tmp_path: Path, monkeypatch, capsys
 ) -> None:
