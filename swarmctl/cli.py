@@ -335,7 +335,9 @@ def _run_flight(flight, args: argparse.Namespace):
     else:
         view = TerminalView(port.status, port.events)
     with view:
-        return (simtime.run if args.simulated_time else asyncio.run)(main())
+        if args.simulated_time:
+            return simtime.run(main(), pace=args.pace)
+        return asyncio.run(main())
 
 
 def _flight_plots(mission: Mission, args: argparse.Namespace, out: Path) -> list[Path]:
@@ -392,6 +394,10 @@ def cmd_fly(args: argparse.Namespace) -> int:
     problems = prepare_flight(mission, Path(args.mission))
     if args.simulated_time:
         problems += simulated_time_problems(mission, args)
+    if args.pace is not None and not (args.simulated_time and args.pace > 0):
+        problems.append(
+            ("--pace", f"--pace is a positive speed for --simulated-time, not {args.pace:g}")
+        )
     if problems:
         raise MissionError(args.mission, problems)
     out = _flight_out(args, mission)
@@ -535,6 +541,14 @@ def _add_fly_parser(sub) -> None:
         help="a dry run on simulated time: the bundled stand-in and the bridge share one"
         " clock that moves only when both wait, so a long mission takes only the CPU time"
         " it needs (no outside peers: no --link, gcs, mqtt or rtk)",
+    )
+    f.add_argument(
+        "--pace",
+        type=float,
+        metavar="K",
+        help="with --simulated-time: an idle wait takes 1/K of the wall, so the flight runs"
+        " at most K times as fast as in real time and, on a busy machine, slower rather"
+        " than late (default: as fast as the CPU allows)",
     )
     f.add_argument(
         "--gcs",

@@ -14,8 +14,16 @@ from test_fly import BASE
 
 from swarmctl.record.flightlog import read_flight_log
 
-# Real time: each flight is a `swarmctl fly` process of its own, on the wall's clock.
+# Each flight is a `swarmctl fly` process of its own. The signal tests fly it on
+# simulated time paced to the wall (`--simulated-time --pace 1`): a signal arrives on the
+# wall's clock, so the flight must not race past it, but a busy machine then slows the
+# flight down instead of making its stand-in miss its deadlines (a preflight command
+# left unanswered for 12 tries was seen with the machine loaded). The link tests open
+# real links on the wall's clock.
 pytestmark = [pytest.mark.integration, pytest.mark.realtime]
+
+#: Simulated time that runs at most as fast as the wall.
+PACED = ("--simulated-time", "--pace", "1")
 
 
 def _start(tmp_path: Path, *args: str, **flight) -> subprocess.Popen:
@@ -42,7 +50,7 @@ def _read_until(proc: subprocess.Popen, kind: str) -> list[dict]:
 
 
 def test_sigint_holds_then_lands_and_exits_3(tmp_path: Path) -> None:
-    proc = _start(tmp_path, max_time=600)
+    proc = _start(tmp_path, *PACED, max_time=600)
     try:
         _read_until(proc, "control")
         proc.send_signal(signal.SIGINT)
@@ -69,7 +77,7 @@ def test_second_sigint_lands_every_vehicle_and_exits_at_once(tmp_path: Path) -> 
     """The second Ctrl-C never interrupts a landing under way: vehicles already landing
     are left to it, the hovering ones are sent LAND where they are (none stacked in
     this square, so none is held), and the bridge exits at once (docs/fly.md)."""
-    proc = _start(tmp_path, max_time=600)
+    proc = _start(tmp_path, *PACED, max_time=600)
     try:
         _read_until(proc, "control")
         proc.send_signal(signal.SIGINT)
@@ -89,7 +97,7 @@ def test_second_sigint_lands_every_vehicle_and_exits_at_once(tmp_path: Path) -> 
 
 
 def test_sigterm_is_an_abort_too(tmp_path: Path) -> None:
-    proc = _start(tmp_path, max_time=600)
+    proc = _start(tmp_path, *PACED, max_time=600)
     try:
         _read_until(proc, "control")
         proc.send_signal(signal.SIGTERM)
@@ -162,3 +170,12 @@ def test_a_link_that_cannot_be_opened_is_one_line_and_exit_5(tmp_path: Path, lin
     assert url in lines[0] and reason in lines[0] and "nothing was commanded" in lines[0]
     # Nothing was commanded: no event beyond the link itself, no summary.
     assert all(json.loads(x)["kind"] in ("link",) for x in proc.stdout.splitlines())
+
+
+def test_pace_is_refused_without_simulated_time_or_when_not_positive(tmp_path: Path) -> None:
+    for args in (("--pace", "2"), ("--simulated-time", "--pace", "0")):
+        proc = _start(tmp_path, *args)
+        out, err = proc.communicate(timeout=60)
+        assert proc.returncode == 2, err
+        assert "--pace" in err and "positive speed for --simulated-time" in err, err
+        assert out == ""  # nothing flew
