@@ -391,32 +391,37 @@ def test_a_host_stall_is_waited_out_not_leapt(max_host_stall: float) -> None:
     COM_OF_LOSS_T (1 s). Waited out (the default), the world resumes 0.05 s on, PX4
     stays in OFFBOARD and flies on.
 
-    What the leapt world then does to the vehicle depends on how fast this machine
-    catches up (its setpoints are read between catch-up turns), so the leapt case
-    asserts the leap itself; a busy machine may add host stalls of its own, so the
-    waited case judges the longest."""
+    The take-off and the start of the stream run with the default wait: only the
+    deliberate stall is judged. (Leapt from the start, a loaded machine's own stalls
+    leapt the take-off too and it was not seen to end.) What the leapt world then does
+    to the vehicle depends on how fast this machine catches up (its setpoints are read
+    between catch-up turns), so the leapt case asserts the leap itself; a busy machine
+    may add host stalls of its own, so the waited case judges the longest since the
+    deliberate one began."""
 
     async def scenario() -> None:
-        async with run_sitl("px4", max_host_stall=max_host_stall) as h:
+        async with run_sitl("px4") as h:
             await takeoff(h, 3.0)
             task = await start_offboard(h, velocity_ned(1.0, 0, 0))
             await h.sleep(1.0)
             v = h.vehicle()
             loop = asyncio.get_running_loop()
+            h.sitl.cfg.max_host_stall = max_host_stall
+            seen = len(h.sitl.host_stalls)
             before = h.sitl._target_time(loop)
             time.sleep(0.3)  # the host holds the whole process up
             if max_host_stall:
                 await h.sleep(0.5)
                 task.cancel()
                 assert v.mode == Mode.OFFBOARD
-                assert 0.24 < max(h.sitl.host_stalls) < 0.3
+                assert 0.24 < max(h.sitl.host_stalls[seen:]) < 0.3
                 assert h.t - before < 1.5  # 0.05 s of the stall, then 0.5 s of sleep
                 assert re.search(r"up \d+ times? past 50 ms", h.sitl.host_stall_summary())
             else:
                 h.sitl._wait_out_host_stall(0.3)  # what the ticker does on waking: nothing
                 leapt = h.sitl._target_time(loop) - before
                 task.cancel()
-                assert not h.sitl.host_stalls
+                assert h.sitl.host_stalls[seen:] == []
                 assert leapt > 3.0
 
     run(scenario())
