@@ -4,6 +4,7 @@ horizon and starts, built from a mission file."""
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Literal
 
 import numpy as np
@@ -33,8 +34,10 @@ class Plant:
     G: Array
     F_estimate: Array | None = None
 
-    @property
+    @cached_property
     def G_pinv(self) -> Array:
+        """``G⁺`` of eq. 25, computed once: the plant is frozen, and the simulator asks
+        for it every step (an SVD each time was ~8 % of a run)."""
         return np.linalg.pinv(self.G)
 
     @property
