@@ -58,9 +58,16 @@ class Waypoints:
 
     def __post_init__(self) -> None:
         pts = np.asarray(self.points, dtype=float)
-        legs = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+        legs = np.diff(pts, axis=0)
+        lengths = np.linalg.norm(legs, axis=1, keepdims=True)
         object.__setattr__(self, "points", pts)
-        object.__setattr__(self, "_arrival", np.concatenate([[0.0], np.cumsum(legs)]) / self.speed)
+        object.__setattr__(
+            self, "_arrival", np.concatenate([[0.0], np.cumsum(lengths[:, 0])]) / self.speed
+        )
+        # Each leg's velocity (unit vector times speed), once: ``velocity_at`` is called
+        # every tick and the legs never change.
+        unit = np.divide(legs, lengths, out=np.zeros_like(legs), where=lengths > 0)
+        object.__setattr__(self, "_leg_velocity", unit * self.speed)
 
     @property
     def duration(self) -> float:
@@ -78,12 +85,10 @@ class Waypoints:
         d = self.points.shape[1]
         if len(self.points) == 1:
             return np.zeros(t.shape + (d,))
-        legs = np.diff(self.points, axis=0)
-        lengths = np.linalg.norm(legs, axis=1, keepdims=True)
-        unit = np.divide(legs, lengths, out=np.zeros_like(legs), where=lengths > 0) * self.speed
+        legs = self._leg_velocity
         k = np.clip(np.searchsorted(self._arrival, t, side="right") - 1, 0, len(legs) - 1)
         moving = (t >= 0) & (t < self.duration)
-        return np.where(moving[..., None], unit[k], 0.0)
+        return np.where(moving[..., None], legs[k], 0.0)
 
     def acceleration_at(self, t: Array | float) -> Array:
         """Zero between corners; the corners themselves are jumps of the velocity (a
