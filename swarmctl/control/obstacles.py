@@ -29,9 +29,14 @@ class Obstacle:
 
     def signed_distance(self, p: Array, t: float = 0.0) -> Array:
         """Distance to the boundary, negative inside; shape ``p.shape[:-1]``."""
-        s, _ = self.nearest_boundary_point(p, t)
+        return self.boundary(p, t)[0]
+
+    def boundary(self, p: Array, t: float = 0.0) -> tuple[Array, Array]:
+        """``(signed distance, outward normal)`` from one nearest-point computation: the
+        obstacle force (eq. 34) needs both, every step."""
+        s, n = self.nearest_boundary_point(p, t)
         dist = np.linalg.norm(p - s, axis=-1)
-        return np.where(self.contains(p, t), -dist, dist)
+        return np.where(self.contains(p, t), -dist, dist), n
 
     def nearest_boundary_point(self, p: Array, t: float = 0.0) -> tuple[Array, Array]:
         """``(s, n)``: the boundary point nearest to ``p`` and the outward unit normal there."""
@@ -205,8 +210,7 @@ def obstacle_force(
     """
     total = np.zeros_like(p, dtype=float)
     for obs in obstacles:
-        sd = obs.signed_distance(p, t)
-        _, n = obs.nearest_boundary_point(p, t)
+        sd, n = obs.boundary(p, t)
         psi = np.maximum(sd - s0 - lam, psi_floor)
         mag = np.where(psi < rho0, k_c * (1.0 / psi**2 - 1.0 / rho0**2), 0.0)
         total = total + mag[..., None] * n
