@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from swarmctl.control.tasks import Array
+from swarmctl.control.tasks import Array, norm
 
 
 def model_response(
@@ -34,8 +34,8 @@ def model_response(
     step = np.asarray(u_delayed, float) - y
     if lag > 0:
         step = step * min(dt / lag, 1.0)
-    norm = np.linalg.norm(step, axis=-1)
-    return y + step * np.minimum(1.0, max_accel * dt / np.maximum(norm, 1e-300))[..., None]
+    size = norm(step)
+    return y + step * np.minimum(1.0, max_accel * dt / np.maximum(size, 1e-300))[..., None]
 
 
 def observe(
@@ -46,8 +46,8 @@ def observe(
     delta = np.asarray(velocity, float) - ratio * y
     ok = np.isfinite(delta).all(axis=-1, keepdims=True)
     d = d_hat + np.where(ok, delta - d_hat, 0.0) * min(dt / time, 1.0)
-    norm = np.linalg.norm(d, axis=-1)
-    return d * np.minimum(1.0, limit / np.maximum(norm, 1e-300))[..., None]
+    size = norm(d)
+    return d * np.minimum(1.0, limit / np.maximum(size, 1e-300))[..., None]
 
 
 class CommandHistory:

@@ -19,7 +19,7 @@ import numpy as np
 from swarmctl.control.command import saturate
 from swarmctl.control.obstacles import Obstacle, obstacle_force
 from swarmctl.control.reference import SmoothedTrajectory
-from swarmctl.control.tasks import Array
+from swarmctl.control.tasks import Array, norm
 
 
 @dataclass(frozen=True)
@@ -178,8 +178,8 @@ class ModifiedLeader:
         nominal = self.nominal(tau)
         v = saturate(nominal_v + f_c - p.k_t * (self.position - nominal), p.speed_cap)
         # Deadlock: the leader has (nearly) stopped while far from where it should be.
-        lagging = np.linalg.norm(self.position - nominal, axis=-1) > self.lam
-        slow = np.linalg.norm(v, axis=-1) < p.deadlock_ratio * p.speed_cap
+        lagging = norm(self.position - nominal) > self.lam
+        slow = norm(v) < p.deadlock_ratio * p.speed_cap
         self._slow_for = np.where(slow & lagging, self._slow_for + dt, 0.0)
         self.deadlocked = self.deadlocked | (self._slow_for >= p.deadlock_time)
         self.velocity = v

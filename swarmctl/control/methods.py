@@ -39,7 +39,7 @@ from swarmctl.control.forces import (
 from swarmctl.control.formations import Formation
 from swarmctl.control.neighbours import IndexPairs, NeighbourCache, agent_pairs, agent_slot_pairs
 from swarmctl.control.switch import SwitchRule
-from swarmctl.control.tasks import Array
+from swarmctl.control.tasks import Array, norm
 from swarmctl.control.tracking import (
     TrackingGains,
     feed_forward,
@@ -428,9 +428,7 @@ class MapfAssigned(FormationController):
         acc = np.zeros_like(leader_velocity) if leader_acceleration is None else leader_acceleration
         # A command is held for a tick: on average it acts half a tick later (T2, T5).
         hold = 0.5 * dt
-        w = prediction_weight(
-            np.linalg.norm(targets - x, axis=-1), g.integral_radius, g.prediction_radius
-        )
+        w = prediction_weight(norm(targets - x), g.integral_radius, g.prediction_radius)
         e = predicted_error(
             x,
             vel * w[..., None],
@@ -489,11 +487,11 @@ class MapfAssigned(FormationController):
         The paper's σ test asks for an even spread so that nearest-slot descent works;
         with an assignment the spread does not matter, only that the agents arrived.
         """
-        gathered = np.linalg.norm(x - leader[..., None, :], axis=-1).max(axis=-1) < self.lam
+        gathered = norm(x - leader[..., None, :]).max(axis=-1) < self.lam
         ratio = self.config.settle_ratio
         if ratio is None:
             return gathered
-        return gathered & (np.linalg.norm(f1, axis=-1).max(axis=-1) < ratio * self.config.s_max)
+        return gathered & (norm(f1).max(axis=-1) < ratio * self.config.s_max)
 
 
 METHODS: dict[str, type[FormationController]] = {cls.name: cls for cls in (Mapf, Fpf, MapfAssigned)}

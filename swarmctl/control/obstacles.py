@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from swarmctl.control.tasks import Array
+from swarmctl.control.tasks import Array, norm
 
 
 @dataclass(frozen=True)
@@ -35,7 +35,7 @@ class Obstacle:
         """``(signed distance, outward normal)`` from one nearest-point computation: the
         obstacle force (eq. 34) needs both, every step."""
         s, n = self.nearest_boundary_point(p, t)
-        dist = np.linalg.norm(p - s, axis=-1)
+        dist = norm(p - s)
         return np.where(self.contains(p, t), -dist, dist), n
 
     def nearest_boundary_point(self, p: Array, t: float = 0.0) -> tuple[Array, Array]:
@@ -47,8 +47,8 @@ class Obstacle:
 
 
 def _unit(v: Array, fallback: Array) -> Array:
-    norm = np.linalg.norm(v, axis=-1, keepdims=True)
-    return np.where(norm > 1e-12, v / np.maximum(norm, 1e-12), fallback)
+    size = norm(v, keepdims=True)
+    return np.where(size > 1e-12, v / np.maximum(size, 1e-12), fallback)
 
 
 @dataclass(frozen=True)
@@ -70,7 +70,7 @@ class Ball(Obstacle):
 
     def contains(self, p: Array, t: float = 0.0) -> Array:
         c = self._center(t, p.shape[-1])
-        return np.linalg.norm(p - c, axis=-1) < self.radius
+        return norm(p - c) < self.radius
 
 
 @dataclass(frozen=True)
@@ -137,7 +137,7 @@ class Polygon(Obstacle):
         b = np.roll(a, -1, axis=0)
         edge = b - a
         normal = np.stack([edge[:, 1], -edge[:, 0]], axis=-1)
-        normal /= np.linalg.norm(normal, axis=-1, keepdims=True)
+        normal /= norm(normal, keepdims=True)
         return a, edge, normal
 
     def _planar(self, p: Array, t: float) -> tuple[Array, Array, Array, Array]:
@@ -146,7 +146,7 @@ class Polygon(Obstacle):
         xy = p[..., None, :2]
         u = np.clip(np.einsum("...ki,ki->...k", xy - a, edge) / np.sum(edge * edge, axis=-1), 0, 1)
         pts = a + u[..., None] * edge
-        dist = np.linalg.norm(xy - pts, axis=-1)
+        dist = norm(xy - pts)
         k = dist.argmin(axis=-1)
         s = np.take_along_axis(pts, k[..., None, None], axis=-2)[..., 0, :]
         side = np.einsum("...ki,ki->...k", xy - a, normal)
@@ -183,7 +183,7 @@ class Polygon(Obstacle):
                 cap_n[..., 2] = sign
                 normals.append(cap_n)
         pts = np.stack(candidates, axis=-2)
-        dist = np.linalg.norm(p[..., None, :] - pts, axis=-1)
+        dist = norm(p[..., None, :] - pts)
         k = dist.argmin(axis=-1)[..., None, None]
         s = np.take_along_axis(pts, k, axis=-2)[..., 0, :]
         face_n = np.take_along_axis(np.stack(normals, axis=-2), k, axis=-2)[..., 0, :]

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from swarmctl.control.neighbours import NeighbourCache, nearest_neighbour_distance
-from swarmctl.control.tasks import Array
+from swarmctl.control.tasks import Array, norm
 
 
 def nearest_neighbour_spread(x: Array, cache: NeighbourCache | None = None) -> tuple[Array, Array]:
@@ -32,7 +32,7 @@ def nearest_neighbour_spread(x: Array, cache: NeighbourCache | None = None) -> t
 
 def mean_leader_distance(x: Array, leader: Array) -> Array:
     """d̄_r: mean distance from the agents to the (modified) leader."""
-    return np.linalg.norm(x - leader[..., None, :], axis=-1).mean(axis=-1)
+    return norm(x - leader[..., None, :]).mean(axis=-1)
 
 
 @dataclass(frozen=True)
@@ -52,6 +52,6 @@ class SwitchRule:
         else:
             sigma, dbar = nearest_neighbour_spread(x, cache)
             spread = sigma / np.maximum(dbar, 1e-12) if self.relative else sigma
-        centred = np.linalg.norm(x.mean(axis=-2) - leader, axis=-1) < self.eps * self.lam
+        centred = norm(x.mean(axis=-2) - leader) < self.eps * self.lam
         gathered = mean_leader_distance(x, leader) < self.lam
         return (spread < self.sigma0) & centred & gathered

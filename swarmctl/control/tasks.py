@@ -18,6 +18,13 @@ Array = NDArray[np.float64]
 Q_FLOOR = 1e-12
 
 
+def norm(v: Array, keepdims: bool = False) -> Array:
+    """``|v|`` over the last axis: ``np.linalg.norm(v, axis=-1)``'s own arithmetic (the
+    root of the squares summed in the same order, so bit for bit the same) without its
+    argument handling, which is most of its cost on the 2- and 3-vectors of a step."""
+    return np.sqrt(np.add.reduce(v * v, axis=-1, keepdims=keepdims))
+
+
 def weighted(e: Array, K: Array | None) -> Array:
     """``K e`` for every displacement in ``e`` (shape ``(..., d)``)."""
     return e if K is None else e @ K.T

@@ -39,7 +39,7 @@ import numpy as np
 # VelocityLoop lives in control/loop.py (the link names it without the tracking law);
 # importing it from here goes on working.
 from swarmctl.control.loop import VelocityLoop
-from swarmctl.control.tasks import Array
+from swarmctl.control.tasks import Array, norm
 
 #: Phase margin the proportional gain is chosen for (T1 with its delay predicted away).
 PHASE_MARGIN_DEG = 60.0
@@ -177,12 +177,8 @@ def integrate(
     """
     if k_i <= 0 or dt <= 0:
         return integral
-    inside = np.linalg.norm(error, axis=-1) < radius
-    slow = (
-        np.ones(inside.shape, bool)
-        if closing is None
-        else np.linalg.norm(closing, axis=-1) < k_p * radius
-    )
+    inside = norm(error) < radius
+    slow = np.ones(inside.shape, bool) if closing is None else norm(closing) < k_p * radius
     grow = (inside & slow & ~frozen)[..., None]
     out = integral + np.where(grow, error * dt, 0.0)
     if np.isfinite(tracking_time) and tracking_time > 0:
@@ -194,8 +190,8 @@ def integrate(
         # changes). It leaks with T_t, so the pull wins and the agent comes in.
         stuck = (~inside & slow & ~frozen)[..., None]
         out = out - np.where(stuck, integral * (dt / tracking_time), 0.0)
-    norm = k_i * np.linalg.norm(out, axis=-1)
-    scale = np.minimum(1.0, limit / np.maximum(norm, 1e-300))
+    size = k_i * norm(out)
+    scale = np.minimum(1.0, limit / np.maximum(size, 1e-300))
     return out * scale[..., None]
 
 

@@ -26,7 +26,7 @@ from swarmctl.control.neighbours import NeighbourCache
 from swarmctl.control.obstacles import inside_any
 from swarmctl.control.progress import MissionProgress
 from swarmctl.control.reference import smooth
-from swarmctl.control.tasks import Array
+from swarmctl.control.tasks import Array, norm
 from swarmctl.sim.scenario import Scenario
 
 #: How often (in steps) finished swarms are dropped from the batch.
@@ -271,7 +271,7 @@ def _done(
     and held ``settle`` in formation, stalled (the rule of :class:`_Run`), or with
     their leader deadlocked."""
     idx, sc, leader = r.idx, r.sc, r.leader
-    speed = np.linalg.norm(leader.velocity, axis=-1)
+    speed = norm(leader.velocity)
     over = r.progress.trajectory_over(t1, idx, leader.trajectory.duration, speed, sc.control.s_max)
     finished = reached & ~np.isnan(r.progress.formed_at[idx]) & over
     r.finished_at[idx[finished & np.isnan(r.finished_at[idx])]] = t1
