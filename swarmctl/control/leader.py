@@ -18,7 +18,7 @@ import numpy as np
 
 from swarmctl.control.command import saturate
 from swarmctl.control.obstacles import Obstacle, obstacle_force
-from swarmctl.control.reference import SmoothedTrajectory
+from swarmctl.control.reference import SmoothedTrajectory, contiguous_columns, interp_columns
 from swarmctl.control.tasks import Array, norm
 
 
@@ -68,17 +68,14 @@ class Waypoints:
         # every tick and the legs never change.
         unit = np.divide(legs, lengths, out=np.zeros_like(legs), where=lengths > 0)
         object.__setattr__(self, "_leg_velocity", unit * self.speed)
+        object.__setattr__(self, "_columns", contiguous_columns(pts))
 
     @property
     def duration(self) -> float:
         return float(self._arrival[-1])
 
     def position(self, t: Array | float) -> Array:
-        t = np.asarray(t, dtype=float)
-        return np.stack(
-            [np.interp(t, self._arrival, self.points[:, k]) for k in range(self.points.shape[1])],
-            -1,
-        )
+        return interp_columns(t, self._arrival, self._columns)
 
     def velocity_at(self, t: Array | float) -> Array:
         t = np.asarray(t, dtype=float)

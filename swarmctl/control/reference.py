@@ -31,6 +31,7 @@ so its reference starts in motion and turns onto the new route as at a corner.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
@@ -65,6 +66,24 @@ def smooth(trajectory, limits: ReferenceLimits | None, entry_velocity: Array | N
         return trajectory
     entry = None if entry_velocity is None else tuple(float(x) for x in entry_velocity)
     return SmoothedTrajectory(trajectory, limits.max_accel, limits.max_jerk, entry)
+
+
+def interp_columns(t: Array, knots: np.ndarray, columns: tuple[np.ndarray, ...]) -> Array:
+    """``np.interp`` of each column of a table at ``t``, on a last axis ``(..., d)``.
+
+    The columns are passed stored contiguous (``np.interp`` copies a strided column view
+    at every call) and written into one output (no list of temporaries to stack): a
+    trajectory is looked up several times a step."""
+    t = np.asarray(t, dtype=float)
+    out = np.empty(t.shape + (len(columns),))
+    for k, column in enumerate(columns):
+        out[..., k] = np.interp(t, knots, column)
+    return out
+
+
+def contiguous_columns(table: np.ndarray) -> tuple[np.ndarray, ...]:
+    """A table's columns, each contiguous, for :func:`interp_columns`."""
+    return tuple(np.ascontiguousarray(table[:, k]) for k in range(table.shape[1]))
 
 
 def box_mean(a: np.ndarray, n: int, before: np.ndarray | float) -> np.ndarray:
@@ -186,14 +205,20 @@ class SmoothedTrajectory:
         base = self.nominal.duration
         return base + self.t_accel + self.t_jerk if np.isfinite(base) else float("inf")
 
-    def _interp(self, table: np.ndarray, tau: Array | float) -> Array:
+    @cached_property
+    def _columns(self) -> dict[str, tuple[np.ndarray, ...]]:
+        """The position, velocity and acceleration tables as contiguous columns."""
+        return {name: contiguous_columns(getattr(self, name)) for name in ("_p", "_v", "_a")}
+
+    def _interp(self, table: str, tau: Array | float) -> Array:
+        """The table ``table`` (``"_p"``, ``"_v"``, ``"_a"``) at ``tau``, held at its ends."""
         tau = np.asarray(tau, dtype=float)
         t = np.clip(tau, 0.0, self._t[-1])
-        return np.stack([np.interp(t, self._t, table[:, k]) for k in range(table.shape[1])], -1)
+        return interp_columns(t, self._t, self._columns[table])
 
     def position(self, tau: Array | float) -> Array:
         tau = np.asarray(tau, dtype=float)
-        p = self._interp(self._p, tau)
+        p = self._interp("_p", tau)
         beyond = tau > self._t[-1]
         if np.any(beyond):  # past the table: the nominal trajectory, one lag late
             late = self.nominal.position(np.maximum(tau - self.lag, 0.0))
@@ -202,7 +227,7 @@ class SmoothedTrajectory:
 
     def velocity_at(self, tau: Array | float) -> Array:
         tau = np.asarray(tau, dtype=float)
-        v = self._interp(self._v, tau)
+        v = self._interp("_v", tau)
         v = np.where((tau < 0)[..., None], self._v[0], v)
         beyond = tau > self._t[-1]
         if np.any(beyond):
@@ -212,6 +237,6 @@ class SmoothedTrajectory:
 
     def acceleration_at(self, tau: Array | float) -> Array:
         tau = np.asarray(tau, dtype=float)
-        a = self._interp(self._a, tau)
+        a = self._interp("_a", tau)
         outside = (tau < 0) | (tau > self._t[-1])
         return np.where(outside[..., None], 0.0, a)
