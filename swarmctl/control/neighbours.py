@@ -342,10 +342,18 @@ def set_diagonal(a: Array, value: float) -> None:
         a[..., idx, idx] = value
 
 
+#: ``a.min(axis=-1)`` costs about a call plus 75 ns a row (a short row is slow to
+#: reduce), the running minimum of :func:`row_min` a call (~2 µs) per column: below this
+#: many rows per column the reduction is the cheaper (measured on (B, n, n) arrays).
+ROWS_PER_COLUMN = 24
+
+
 def row_min(a: Array) -> Array:
-    """``a.min(axis=-1)``; for a short last axis as a running minimum over columns,
-    which is several times faster for a batch of small swarms (same values)."""
-    if a.shape[-1] > 16 or a.shape[-1] < 2:
+    """``a.min(axis=-1)``; for a short last axis and many rows (a large batch of small
+    swarms) as a running minimum over columns, which is then several times faster
+    (same values: a minimum is exact)."""
+    n = a.shape[-1]
+    if n > 16 or n < 2 or a.size <= ROWS_PER_COLUMN * (n - 1) * n:
         return a.min(axis=-1)
     out = np.minimum(a[..., 0], a[..., 1])
     for k in range(2, a.shape[-1]):
