@@ -10,6 +10,7 @@ evaluated at time ``t``.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
@@ -22,10 +23,15 @@ class Obstacle:
 
     velocity: Array | None = field(default=None, kw_only=True)
 
+    @cached_property
+    def _velocity(self) -> Array | None:
+        """``velocity`` as a float array, once (the geometry is evaluated every step)."""
+        return None if self.velocity is None else np.asarray(self.velocity, dtype=float)
+
     def offset(self, t: float, d: int) -> Array:
-        if self.velocity is None:
+        if self._velocity is None:
             return np.zeros(d)
-        return np.asarray(self.velocity, dtype=float)[:d] * t
+        return self._velocity[:d] * t
 
     def signed_distance(self, p: Array, t: float = 0.0) -> Array:
         """Distance to the boundary, negative inside; shape ``p.shape[:-1]``."""
@@ -58,8 +64,13 @@ class Ball(Obstacle):
     center: Array
     radius: float
 
+    @cached_property
+    def _center0(self) -> Array:
+        """``center`` as a float array, once."""
+        return np.asarray(self.center, dtype=float)
+
     def _center(self, t: float, d: int) -> Array:
-        return np.asarray(self.center, dtype=float)[:d] + self.offset(t, d)
+        return self._center0[:d] + self.offset(t, d)
 
     def nearest_boundary_point(self, p: Array, t: float = 0.0) -> tuple[Array, Array]:
         c = self._center(t, p.shape[-1])
