@@ -18,8 +18,8 @@ import numpy as np
 
 from swarmctl.control.command import saturate
 from swarmctl.control.obstacles import Obstacle, obstacle_force
-from swarmctl.control.reference import SmoothedTrajectory
-from swarmctl.control.tasks import Array
+from swarmctl.control.reference import SmoothedTrajectory, contiguous_columns, interp_columns
+from swarmctl.control.tasks import Array, norm
 
 
 @dataclass(frozen=True)
@@ -58,32 +58,34 @@ class Waypoints:
 
     def __post_init__(self) -> None:
         pts = np.asarray(self.points, dtype=float)
-        legs = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+        legs = np.diff(pts, axis=0)
+        lengths = np.linalg.norm(legs, axis=1, keepdims=True)
         object.__setattr__(self, "points", pts)
-        object.__setattr__(self, "_arrival", np.concatenate([[0.0], np.cumsum(legs)]) / self.speed)
+        object.__setattr__(
+            self, "_arrival", np.concatenate([[0.0], np.cumsum(lengths[:, 0])]) / self.speed
+        )
+        # Each leg's velocity (unit vector times speed), once: ``velocity_at`` is called
+        # every tick and the legs never change.
+        unit = np.divide(legs, lengths, out=np.zeros_like(legs), where=lengths > 0)
+        object.__setattr__(self, "_leg_velocity", unit * self.speed)
+        object.__setattr__(self, "_columns", contiguous_columns(pts))
 
     @property
     def duration(self) -> float:
         return float(self._arrival[-1])
 
     def position(self, t: Array | float) -> Array:
-        t = np.asarray(t, dtype=float)
-        return np.stack(
-            [np.interp(t, self._arrival, self.points[:, k]) for k in range(self.points.shape[1])],
-            -1,
-        )
+        return interp_columns(t, self._arrival, self._columns)
 
     def velocity_at(self, t: Array | float) -> Array:
         t = np.asarray(t, dtype=float)
         d = self.points.shape[1]
         if len(self.points) == 1:
             return np.zeros(t.shape + (d,))
-        legs = np.diff(self.points, axis=0)
-        lengths = np.linalg.norm(legs, axis=1, keepdims=True)
-        unit = np.divide(legs, lengths, out=np.zeros_like(legs), where=lengths > 0) * self.speed
+        legs = self._leg_velocity
         k = np.clip(np.searchsorted(self._arrival, t, side="right") - 1, 0, len(legs) - 1)
         moving = (t >= 0) & (t < self.duration)
-        return np.where(moving[..., None], unit[k], 0.0)
+        return np.where(moving[..., None], legs[k], 0.0)
 
     def acceleration_at(self, t: Array | float) -> Array:
         """Zero between corners; the corners themselves are jumps of the velocity (a
@@ -173,8 +175,8 @@ class ModifiedLeader:
         nominal = self.nominal(tau)
         v = saturate(nominal_v + f_c - p.k_t * (self.position - nominal), p.speed_cap)
         # Deadlock: the leader has (nearly) stopped while far from where it should be.
-        lagging = np.linalg.norm(self.position - nominal, axis=-1) > self.lam
-        slow = np.linalg.norm(v, axis=-1) < p.deadlock_ratio * p.speed_cap
+        lagging = norm(self.position - nominal) > self.lam
+        slow = norm(v) < p.deadlock_ratio * p.speed_cap
         self._slow_for = np.where(slow & lagging, self._slow_for + dt, 0.0)
         self.deadlocked = self.deadlocked | (self._slow_for >= p.deadlock_time)
         self.velocity = v

@@ -10,10 +10,11 @@ evaluated at time ``t``.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
-from swarmctl.control.tasks import Array
+from swarmctl.control.tasks import Array, norm
 
 
 @dataclass(frozen=True)
@@ -22,16 +23,26 @@ class Obstacle:
 
     velocity: Array | None = field(default=None, kw_only=True)
 
+    @cached_property
+    def _velocity(self) -> Array | None:
+        """``velocity`` as a float array, once (the geometry is evaluated every step)."""
+        return None if self.velocity is None else np.asarray(self.velocity, dtype=float)
+
     def offset(self, t: float, d: int) -> Array:
-        if self.velocity is None:
+        if self._velocity is None:
             return np.zeros(d)
-        return np.asarray(self.velocity, dtype=float)[:d] * t
+        return self._velocity[:d] * t
 
     def signed_distance(self, p: Array, t: float = 0.0) -> Array:
         """Distance to the boundary, negative inside; shape ``p.shape[:-1]``."""
-        s, _ = self.nearest_boundary_point(p, t)
-        dist = np.linalg.norm(p - s, axis=-1)
-        return np.where(self.contains(p, t), -dist, dist)
+        return self.boundary(p, t)[0]
+
+    def boundary(self, p: Array, t: float = 0.0) -> tuple[Array, Array]:
+        """``(signed distance, outward normal)`` from one nearest-point computation: the
+        obstacle force (eq. 34) needs both, every step."""
+        s, n = self.nearest_boundary_point(p, t)
+        dist = norm(p - s)
+        return np.where(self.contains(p, t), -dist, dist), n
 
     def nearest_boundary_point(self, p: Array, t: float = 0.0) -> tuple[Array, Array]:
         """``(s, n)``: the boundary point nearest to ``p`` and the outward unit normal there."""
@@ -42,8 +53,8 @@ class Obstacle:
 
 
 def _unit(v: Array, fallback: Array) -> Array:
-    norm = np.linalg.norm(v, axis=-1, keepdims=True)
-    return np.where(norm > 1e-12, v / np.maximum(norm, 1e-12), fallback)
+    size = norm(v, keepdims=True)
+    return np.where(size > 1e-12, v / np.maximum(size, 1e-12), fallback)
 
 
 @dataclass(frozen=True)
@@ -53,8 +64,13 @@ class Ball(Obstacle):
     center: Array
     radius: float
 
+    @cached_property
+    def _center0(self) -> Array:
+        """``center`` as a float array, once."""
+        return np.asarray(self.center, dtype=float)
+
     def _center(self, t: float, d: int) -> Array:
-        return np.asarray(self.center, dtype=float)[:d] + self.offset(t, d)
+        return self._center0[:d] + self.offset(t, d)
 
     def nearest_boundary_point(self, p: Array, t: float = 0.0) -> tuple[Array, Array]:
         c = self._center(t, p.shape[-1])
@@ -65,7 +81,7 @@ class Ball(Obstacle):
 
     def contains(self, p: Array, t: float = 0.0) -> Array:
         c = self._center(t, p.shape[-1])
-        return np.linalg.norm(p - c, axis=-1) < self.radius
+        return norm(p - c) < self.radius
 
 
 @dataclass(frozen=True)
@@ -132,7 +148,7 @@ class Polygon(Obstacle):
         b = np.roll(a, -1, axis=0)
         edge = b - a
         normal = np.stack([edge[:, 1], -edge[:, 0]], axis=-1)
-        normal /= np.linalg.norm(normal, axis=-1, keepdims=True)
+        normal /= norm(normal, keepdims=True)
         return a, edge, normal
 
     def _planar(self, p: Array, t: float) -> tuple[Array, Array, Array, Array]:
@@ -141,7 +157,7 @@ class Polygon(Obstacle):
         xy = p[..., None, :2]
         u = np.clip(np.einsum("...ki,ki->...k", xy - a, edge) / np.sum(edge * edge, axis=-1), 0, 1)
         pts = a + u[..., None] * edge
-        dist = np.linalg.norm(xy - pts, axis=-1)
+        dist = norm(xy - pts)
         k = dist.argmin(axis=-1)
         s = np.take_along_axis(pts, k[..., None, None], axis=-2)[..., 0, :]
         side = np.einsum("...ki,ki->...k", xy - a, normal)
@@ -178,7 +194,7 @@ class Polygon(Obstacle):
                 cap_n[..., 2] = sign
                 normals.append(cap_n)
         pts = np.stack(candidates, axis=-2)
-        dist = np.linalg.norm(p[..., None, :] - pts, axis=-1)
+        dist = norm(p[..., None, :] - pts)
         k = dist.argmin(axis=-1)[..., None, None]
         s = np.take_along_axis(pts, k, axis=-2)[..., 0, :]
         face_n = np.take_along_axis(np.stack(normals, axis=-2), k, axis=-2)[..., 0, :]
@@ -205,8 +221,7 @@ def obstacle_force(
     """
     total = np.zeros_like(p, dtype=float)
     for obs in obstacles:
-        sd = obs.signed_distance(p, t)
-        _, n = obs.nearest_boundary_point(p, t)
+        sd, n = obs.boundary(p, t)
         psi = np.maximum(sd - s0 - lam, psi_floor)
         mag = np.where(psi < rho0, k_c * (1.0 / psi**2 - 1.0 / rho0**2), 0.0)
         total = total + mag[..., None] * n
