@@ -28,8 +28,22 @@ GRAVITY = 9.81
 
 TARGET_NONE, TARGET_VELOCITY, TARGET_POSITION = 0, 1, 2
 
+#: The modes the guidance compares its int16 ``Fleet.mode`` array with, as plain ints:
+#: comparing an array with an IntEnum member makes numpy look the member's class up for
+#: the array protocols (``EnumType.__getattr__``), a dozen lookups every physics step.
+_OFFBOARD, _GUIDED, _TAKEOFF, _LAND, _RTL = (
+    int(m) for m in (Mode.OFFBOARD, Mode.GUIDED, Mode.TAKEOFF, Mode.LAND, Mode.RTL)
+)
+
 #: The velocity models: the real firmware's fitted response, or the paper's LTI plant.
 DYNAMICS_MODELS = ("calibrated", "plant")
+
+
+def _row_norms(x: np.ndarray, keepdims: bool = False) -> np.ndarray:
+    """Euclidean norm of each row of ``x`` (n, k): ``np.linalg.norm(x, axis=1)`` with the
+    same arithmetic (the sum of squares along the row, then the square root), without its
+    argument handling, which cost more than the sum for the fleet's few rows."""
+    return np.sqrt(np.add.reduce(x * x, axis=1, keepdims=keepdims))
 
 
 @dataclass(frozen=True)
@@ -136,7 +150,9 @@ class ResponseState:
         if self._hist is not None:
             self._hist[:, mask] = v
 
-    def _delayed(self, lag: tuple[np.ndarray, np.ndarray], cols: np.ndarray) -> np.ndarray:
+    def _delayed(
+        self, lag: tuple[np.ndarray | int, np.ndarray], cols: np.ndarray | slice
+    ) -> np.ndarray:
         """Setpoint of a dead time ago (linear between steps), per vehicle: ``lag`` is the
         dead time's whole steps and fraction (``_Gains``)."""
         k0, f = lag
@@ -161,7 +177,7 @@ class ResponseState:
         integral = np.clip(ki * self.i, -amax, amax)
         self.i = np.where(g.ki_on, integral / g.ki_safe, 0.0)
         a_cmd = kp * e + integral
-        hn = np.linalg.norm(a_cmd[:, :2], axis=1)
+        hn = _row_norms(a_cmd[:, :2])
         a_cmd[:, :2] *= np.minimum(1.0, amax[:, 0] / np.maximum(hn, 1e-9))[:, None]
         a_cmd[:, 2] = np.clip(a_cmd[:, 2], -amax[:, 2], amax[:, 2])
         self.a += (a_cmd - self.a) * alpha
@@ -193,9 +209,12 @@ class _Gains:
     drag: np.ndarray
     amax: np.ndarray
     alpha: np.ndarray
-    lag_h: tuple[np.ndarray, np.ndarray]
-    lag_z: tuple[np.ndarray, np.ndarray]
-    cols: np.ndarray
+    lag_h: tuple[np.ndarray | int, np.ndarray]
+    lag_z: tuple[np.ndarray | int, np.ndarray]
+    #: The vehicles' columns of the setpoint ring: all of them (a slice) when every
+    #: vehicle has the same dead times, so that a delayed setpoint is one row of the
+    #: ring (basic indexing) instead of a gather of one row per vehicle.
+    cols: np.ndarray | slice
 
     @staticmethod
     def of(r: VelocityResponse, dt: float, n: int) -> _Gains:
@@ -205,12 +224,15 @@ class _Gains:
             x, y = np.broadcast_arrays(np.asarray(x, float), np.asarray(y, float))
             return np.stack([x, x, y], axis=-1).reshape(-1, 3)
 
-        def lag(dead: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        def lag(dead: float | np.ndarray) -> tuple[np.ndarray | int, np.ndarray]:
             m = np.broadcast_to(np.asarray(dead, float) / dt, (n,))
             k0 = np.floor(m).astype(int)
-            return k0, (m - k0)[:, None]
+            f = (m - k0)[:, None]
+            return (int(k0[0]) if (k0 == k0[0]).all() else k0), f
 
         tau, ki = col(h.tau, z.tau), col(h.ki, z.ki)
+        lag_h, lag_z = lag(h.dead_time), lag(z.dead_time)
+        one_row = isinstance(lag_h[0], int) and isinstance(lag_z[0], int)
         longest = float(np.max(np.maximum(h.dead_time, z.dead_time)))
         return _Gains(
             response=r,
@@ -223,9 +245,9 @@ class _Gains:
             drag=col(h.drag, z.drag),
             amax=col(h.max_accel, z.max_accel),
             alpha=np.where(tau > 0, 1.0 - np.exp(-dt / np.where(tau > 0, tau, 1.0)), 1.0),
-            lag_h=lag(h.dead_time),
-            lag_z=lag(z.dead_time),
-            cols=np.arange(n),
+            lag_h=lag_h,
+            lag_z=lag_z,
+            cols=slice(None) if one_row else np.arange(n),
         )
 
 
@@ -315,8 +337,9 @@ class Fleet:
         phi = math.exp(-dt / rb.corr_time)
         draw = self.rng.standard_normal((self.n, 2))
         self.report_noise = phi * self.report_noise + rb.sigma * math.sqrt(1 - phi**2) * draw
-        self.report_bias[rest] = 0.0
-        self.report_noise[rest] = 0.0
+        if rest.any():
+            self.report_bias[rest] = 0.0
+            self.report_noise[rest] = 0.0
 
     # --- guidance -------------------------------------------------------------------
     def _position_control(self, target: np.ndarray) -> np.ndarray:
@@ -328,7 +351,7 @@ class Fleet:
         vehicles' own time (one per vehicle when they were powered on apart)."""
         mode = self.mode
         v = self._position_control(self.hold_pos)  # hold by default
-        ext = (mode == Mode.OFFBOARD) | (mode == Mode.GUIDED)
+        ext = (mode == _OFFBOARD) | (mode == _GUIDED)
         if guided_timeout is not None:
             # ArduCopter: a velocity target older than the timeout stops the vehicle.
             stale = (
@@ -339,12 +362,15 @@ class Fleet:
             if stale.any():
                 self.target_kind[stale] = TARGET_POSITION
                 self.target_pos[stale] = self.pos[stale]
+        # A masked assignment costs more than asking whether the mask has any vehicle.
         vel_t = ext & (self.target_kind == TARGET_VELOCITY)
+        if vel_t.any():
+            v[vel_t] = self.target_vel[vel_t]
         pos_t = ext & (self.target_kind == TARGET_POSITION)
-        v[vel_t] = self.target_vel[vel_t]
-        v[pos_t] = self._position_control(self.target_pos)[pos_t]
+        if pos_t.any():
+            v[pos_t] = self._position_control(self.target_pos)[pos_t]
 
-        climbing = (self.takeoff_alt > 0) & ((mode == Mode.TAKEOFF) | (mode == Mode.GUIDED))
+        climbing = (self.takeoff_alt > 0) & ((mode == _TAKEOFF) | (mode == _GUIDED))
         if climbing.any():
             goal = self.hold_pos.copy()
             goal[:, 2] = -self.takeoff_alt
@@ -352,15 +378,16 @@ class Fleet:
             if self.climb_factor is not None:
                 vz = np.maximum(v[climbing, 2], -self.dyn.max_climb)  # the model's rate
                 v[climbing, 2] = vz * self.climb_factor[climbing]
-        land = mode == Mode.LAND
+        land = mode == _LAND
         if land.any():
             v[land, :2] = self._position_control(self.hold_pos)[land, :2]
             v[land, 2] = self.dyn.land_speed
-        rtl = mode == Mode.RTL
+        rtl = mode == _RTL
         if rtl.any():
             v[rtl] = self._rtl(rtl)
         idle = ~self.armed | (~self.in_air & ~climbing & (v[:, 2] >= 0))
-        v[idle] = 0.0
+        if idle.any():
+            v[idle] = 0.0
         return v
 
     def _rtl(self, mask: np.ndarray) -> np.ndarray:
@@ -368,7 +395,7 @@ class Fleet:
         p = self.pos[mask]
         alt = -p[:, 2]
         rtl_alt = self.rtl_alt[mask]
-        far = np.linalg.norm(p[:, :2], axis=1) > 1.0
+        far = _row_norms(p[:, :2]) > 1.0
         v = np.zeros_like(p)
         low = far & (alt < rtl_alt - 0.5)
         v[low, 2] = -self.dyn.max_climb
@@ -385,12 +412,14 @@ class Fleet:
         d = self.dyn
         self.commanded = v_sp
         horiz = v_sp[:, :2]
-        speed = np.linalg.norm(horiz, axis=1, keepdims=True)
+        speed = _row_norms(horiz, keepdims=True)
         horiz = horiz * np.minimum(1.0, d.max_speed / np.maximum(speed, 1e-9))
         rate = np.empty_like(v_sp)
         climb = np.clip(v_sp[:, 2], -d.max_climb, d.max_descent)
         if d.response is not None:
-            sp = np.column_stack([horiz, climb])
+            sp = np.empty_like(v_sp)  # (horiz, climb), without column_stack's checks
+            sp[:, :2] = horiz
+            sp[:, 2] = climb
             rate[:] = self.response.step(d.response, sp, dt)
             if d.response.report is not None:
                 # The loop flies the estimate; the vehicle moves at the estimate minus
@@ -400,26 +429,30 @@ class Fleet:
             rate[:, :2] += d.F - d.F_hat + d.wind
         else:
             u = (horiz - d.F_hat) @ d.G_pinv.T
-            un = np.linalg.norm(u, axis=1, keepdims=True)
+            un = _row_norms(u, keepdims=True)
             u = u * np.minimum(1.0, d.u_max / np.maximum(un, 1e-9))
             rate[:, :2] = d.F + u @ d.G.T + d.wind
             rate[:, 2] = climb
             if d.multicopter:
                 dv = (rate - self.vel) * min(1.0, dt / d.time_constant)
-                dvn = np.linalg.norm(dv, axis=1, keepdims=True)
+                dvn = _row_norms(dv, keepdims=True)
                 dv *= np.minimum(1.0, d.max_accel * dt / np.maximum(dvn, 1e-9))
                 rate = self.vel + dv
         on_ground = ~self.in_air & ~self.falling
-        if d.response is not None:  # lifts off once the response climbs, never sinks in
-            grounded = on_ground & ~(climb < 0)
-            rate[on_ground, 2] = np.minimum(rate[on_ground, 2], 0.0)
-        else:
-            grounded = on_ground & ~(rate[:, 2] < 0)
-        rate[grounded] = 0.0
-        if self.falling.any():
+        # (Masked assignments only when the mask has a vehicle: asking is the cheaper.)
+        grounded = on_ground
+        if on_ground.any():
+            if d.response is not None:  # lifts off once the response climbs, never sinks in
+                grounded = on_ground & ~(climb < 0)
+                rate[on_ground, 2] = np.minimum(rate[on_ground, 2], 0.0)
+            else:
+                grounded = on_ground & ~(rate[:, 2] < 0)
+            rate[grounded] = 0.0
+        falling = self.falling.any()
+        if falling:
             rate[self.falling, :2] = self.vel[self.falling, :2]
             rate[self.falling, 2] = self.vel[self.falling, 2] + GRAVITY * dt
-        if d.response is not None and (grounded.any() or self.falling.any()):
+        if d.response is not None and (falling or grounded.any()):
             self.response.reset(grounded | self.falling)  # a fall ends in a disarm
         self.vel = rate
         self.pos = self.pos + rate * dt
@@ -445,17 +478,17 @@ class Fleet:
         flying = self.in_air & self.armed
         if not flying.any():
             return
-        goal = self.yaw_target.copy()
-        speed = np.hypot(self.vel[:, 0], self.vel[:, 1])
-        follow = np.isnan(goal) & self.yaw_to_course & (self.yaw_rate == 0) & (speed > 0.5)
-        if follow.any():
-            goal[follow] = np.arctan2(self.vel[follow, 1], self.vel[follow, 0])
+        goal = self.yaw_target
+        if self.yaw_to_course.any():  # (ArduCopter's default; PX4 never faces its course)
+            goal = goal.copy()
+            speed = np.hypot(self.vel[:, 0], self.vel[:, 1])
+            follow = np.isnan(goal) & self.yaw_to_course & (self.yaw_rate == 0) & (speed > 0.5)
+            if follow.any():
+                goal[follow] = np.arctan2(self.vel[follow, 1], self.vel[follow, 0])
         limit = self.dyn.max_yaw_rate * dt
         err = (goal - self.yaw + math.pi) % (2 * math.pi) - math.pi
-        turn = np.where(
-            np.isfinite(goal),
-            np.clip(np.nan_to_num(err), -limit, limit),
-            self.yaw_rate * dt,
-        )
+        # err is NaN only where the goal is (no setpoint), and np.where takes the yaw rate
+        # there: clipping a NaN is harmless, so no nan_to_num (a tenth of the step's CPU).
+        turn = np.where(np.isfinite(goal), np.clip(err, -limit, limit), self.yaw_rate * dt)
         yaw = np.where(flying, self.yaw + turn, self.yaw)
         self.yaw = (yaw + math.pi) % (2 * math.pi) - math.pi
