@@ -6,12 +6,12 @@ import math
 import struct
 
 import numpy as np
-import pymap3d
 from pymavlink.dialects.v20 import ardupilotmega as apm
 from pymavlink.dialects.v20 import common as mavlink
 
 from swarmctl_sitl.battery import BatteryReading
 from swarmctl_sitl.fleet import Fleet
+from swarmctl_sitl.geodesy import HomeFrames
 from swarmctl_sitl.rtk import RTK_EPH, RTK_EPV, RTK_H_ACC, RTK_V_ACC
 
 M = mavlink
@@ -118,13 +118,13 @@ class Geodetic:
         self.homes = homes  # (n, 3) lat, lon, alt AMSL
         self.t = -1.0
         self.lla = homes.copy()
+        #: The homes' part of the conversion, done once (pymap3d's, bit for bit).
+        self.frames = HomeFrames(homes)
 
     def update(self, fleet: Fleet, t: float, noise: np.ndarray) -> np.ndarray:
         if t != self.t:
             p = fleet.pos + noise
-            lat, lon, alt = pymap3d.ned2geodetic(
-                p[:, 0], p[:, 1], p[:, 2], self.homes[:, 0], self.homes[:, 1], self.homes[:, 2]
-            )
+            lat, lon, alt = self.frames.to_geodetic(p[:, 0], p[:, 1], p[:, 2])
             self.lla = np.column_stack([lat, lon, alt])
             self.t = t
         return self.lla
