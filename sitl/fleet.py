@@ -151,14 +151,20 @@ class ResponseState:
             self._hist[:, mask] = v
 
     def _delayed(
-        self, lag: tuple[np.ndarray | int, np.ndarray], cols: np.ndarray | slice
+        self,
+        lag: tuple[np.ndarray | int, np.ndarray],
+        cols: np.ndarray | slice,
+        axis: int | slice = slice(None),
     ) -> np.ndarray:
         """Setpoint of a dead time ago (linear between steps), per vehicle: ``lag`` is the
-        dead time's whole steps and fraction (``_Gains``)."""
+        dead time's whole steps and fraction (``_Gains``); ``axis`` picks the components
+        (the vertical loop needs only down: each component is interpolated alone)."""
         k0, f = lag
         L = self._hist.shape[0]
-        a = self._hist[(self._k - k0) % L, cols]
-        b = self._hist[(self._k - k0 - 1) % L, cols]
+        if not isinstance(axis, slice):
+            f = f[:, 0]
+        a = self._hist[(self._k - k0) % L, cols, axis]
+        b = self._hist[(self._k - k0 - 1) % L, cols, axis]
         return (1.0 - f) * a + f * b
 
     def step(self, r: VelocityResponse, v_sp: np.ndarray, dt: float) -> np.ndarray:
@@ -170,7 +176,7 @@ class ResponseState:
         self._k += 1
         self._hist[self._k % self._hist.shape[0]] = v_sp
         ref = self._delayed(g.lag_h, g.cols)
-        ref[:, 2] = self._delayed(g.lag_z, g.cols)[:, 2]
+        ref[:, 2] = self._delayed(g.lag_z, g.cols, 2)
         kp, ki, drag, amax, alpha = g.kp, g.ki, g.drag, g.amax, g.alpha
         e = ref - self.v
         self.i += e * dt
