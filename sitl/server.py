@@ -15,7 +15,8 @@ import math
 import random
 import socket
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
 from functools import partial
 
 import numpy as np
@@ -40,6 +41,11 @@ MIN_WALL_PERIOD = 0.005
 SHARED_RCVBUF = 1 << 20
 
 
+def _pack(sysid: int, msg: mavlink.MAVLink_message, link: Link) -> bytes:
+    """``msg`` from ``sysid`` as one frame on ``link`` (``Sitl.send``'s packer)."""
+    return link.pack(sysid, msg)
+
+
 def grid_homes(cfg: SitlConfig, rng: np.random.Generator) -> np.ndarray:
     """Homes on a square grid ``spacing`` apart around the geodetic home, as ArduPilot's swarm launcher."""
     side = math.ceil(math.sqrt(cfg.count))
@@ -55,6 +61,19 @@ def grid_homes(cfg: SitlConfig, rng: np.random.Generator) -> np.ndarray:
     lat, lon, alt = pymap3d.ned2geodetic(north, east, np.zeros(cfg.count), *cfg.home)
     alt = alt + np.array(cfg.home_altitude_offsets())  # ground that is not flat
     return np.column_stack([lat, lon, alt])
+
+
+@dataclass(frozen=True)
+class _FastClasses:
+    """Which vehicles send the fast streams from arrays now (``Sitl._fast_classes``)."""
+
+    #: Per fast stream: the vehicles whose frame is built from arrays, and those that
+    #: send nothing of it now.
+    by_stream: dict[int, tuple[np.ndarray, np.ndarray]]
+    #: Vehicles with link faults: their frames, built from arrays too, go out through
+    #: ``Sitl.send``'s faults, in the per-message path's order (the faults draw from
+    #: the stand-in's random generator, and the frames' order is the tlog's).
+    faulted: np.ndarray
 
 
 class Sitl:
@@ -394,11 +413,17 @@ class Sitl:
             if fast and msg_id in tm.FAST_STREAMS:
                 if classes is None:
                     classes = self._fast_classes(t)
-                rows = self._send_fast(msg_id, rows, classes, t, lla)
+                rows, built = self._send_fast(msg_id, rows, classes, t, lla)
+            else:
+                built = {}
             for i in rows.tolist():
                 v = self.vehicles[i]
                 if not v.powered(t):
                     continue  # off: silent
+                payload = built.get(i)
+                if payload is not None:  # from arrays, through the vehicle's link faults
+                    self._through_faults(v, partial(self._fast_frame, msg_id, payload, v.sysid))
+                    continue
                 try:
                     msg = self._build(v, msg_id, v.clock(t), lla)
                     if msg is not None:
@@ -407,59 +432,73 @@ class Sitl:
                     self.telemetry_errors += 1
                     self.last_error = exc
 
-    def _fast_classes(self, t: float) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    def _fast_classes(self, t: float) -> _FastClasses:
         """Per fast stream, which vehicles send it from arrays and which send nothing now.
 
-        A vehicle with any link fault, ``gps_lost``, a fault schedule or before its boot
-        initialised takes the per-message path (``_build`` decides); so does a vehicle
-        whose GLOBAL_POSITION_INT is not the one with a fix (nothing before the fix on
-        PX4, zeros on ArduCopter).
+        A vehicle with ``gps_lost``, a fault schedule or before its boot initialised
+        takes the per-message path (``_build`` decides); so does a vehicle whose
+        GLOBAL_POSITION_INT is not the one with a fix (nothing before the fix on PX4,
+        zeros on ArduCopter). A vehicle with link faults (loss, latency, ...) builds its
+        frames from arrays too, but sends them through its faults (``_FastClasses``).
         """
         n = len(self.vehicles)
         quiet = np.zeros(n, bool)
         fix = np.zeros(n, bool)
         local = np.zeros(n, bool)
+        faulted = np.zeros(n, bool)
         need_position = self.realistic and not self.autopilot.position_before_fix
         for i, v in enumerate(self.vehicles):
             fa, boot = v.faults, v.boot
-            if v.power_on or fa.schedule or fa.gps_lost or fa.active or not boot.initialised(t):
+            if v.power_on or fa.schedule or fa.gps_lost or not boot.initialised(t):
                 continue  # (a clock of its own: the per-message path)
             quiet[i] = True
             fix[i] = boot.gps(t) and (boot.position(t) if need_position else True)
             local[i] = boot.local_position(t)
+            faulted[i] = fa.active
         none = np.zeros(n, bool)
-        return {
+        by_stream = {
             M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: (fix, none),
             M.MAVLINK_MSG_ID_LOCAL_POSITION_NED: (quiet & local, quiet & ~local),
             M.MAVLINK_MSG_ID_ATTITUDE: (quiet, none),
         }
+        return _FastClasses(by_stream, faulted)
 
     def _send_fast(
         self,
         msg_id: int,
         rows: np.ndarray,
-        classes: dict[int, tuple[np.ndarray, np.ndarray]],
+        classes: _FastClasses,
         t: float,
         lla: np.ndarray,
-    ) -> np.ndarray:
+    ) -> tuple[np.ndarray, dict[int, bytes]]:
         """Send ``msg_id`` of the due vehicles ``rows`` from arrays; returns the rows left
-        to the per-message path (see ``_fast_classes``; numbers out of range)."""
-        fast_mask, nothing = classes[msg_id]
+        to the per-message path (see ``_fast_classes``; numbers out of range) and the
+        payloads built for those of them with link faults, which the per-message loop
+        sends through the faults where it would have sent their messages: the rows keep
+        the order they had when a link fault meant the per-message path."""
+        fast_mask, nothing = classes.by_stream[msg_id]
+        faulted = classes.faulted
         ok = fast_mask[rows]
-        slow = rows[~ok & ~nothing[rows]]
+        through = ok & faulted[rows]
+        slow = rows[(~ok & ~nothing[rows]) | through]
         idx = rows[ok]
         if not len(idx):
-            return slow
+            return slow, {}
         stream = tm.FAST_STREAMS[msg_id]
         good = stream.valid(idx, self.fleet, lla)
         if not good.all():
-            slow = np.concatenate([slow, idx[~good]])  # the per-message path decides
+            bad = idx[~good]  # the per-message path decides (the faulted ones are in slow)
+            slow = np.concatenate([slow, bad[~faulted[bad]]])
             idx = idx[good]
         payloads = stream.payloads(idx, self.fleet, lla, self.homes, int(t * 1000))
+        built = {}
         header, crc16 = tm.HEADER_V2.pack, tm.crc16
         crc_extra, lo, hi = stream.crc_extra, msg_id & 0xFFFF, msg_id >> 16
         vehicles, links_of = self.vehicles, self.links_of
         for i, payload in zip(idx.tolist(), payloads, strict=True):
+            if faulted[i]:
+                built[i] = payload
+                continue
             sysid = vehicles[i].sysid
             n = len(payload)
             for link in links_of[sysid]:
@@ -472,7 +511,12 @@ class Sitl:
                     self._transmit(sysid, link, frame)
                 else:
                     link.send_bytes(frame)
-        return slow
+        return slow, built
+
+    def _fast_frame(self, msg_id: int, payload: bytes, sysid: int, link: Link) -> bytes:
+        """One frame of a fast stream's ``payload`` from ``sysid`` on ``link`` (bumps its
+        sequence number), as ``link.pack`` gives for the same message."""
+        return tm.FAST_STREAMS[msg_id].frame(payload, link.encoder(sysid))
 
     def _gps_noise(self) -> np.ndarray:
         """Each vehicle's GPS position error (n, 3) now: ``faults.gps_noise`` as a
@@ -601,6 +645,12 @@ class Sitl:
 
     def send(self, v: Vehicle, msg: mavlink.MAVLink_message) -> None:
         """Send one message of vehicle ``v`` on each of its links, through its faults."""
+        self._through_faults(v, partial(_pack, v.sysid, msg))
+
+    def _through_faults(self, v: Vehicle, frame_on: Callable[[Link], bytes]) -> None:
+        """Send vehicle ``v``'s frame on each of its links, through its faults:
+        ``frame_on(link)`` packs it for a link (its sequence number moves on only for a
+        frame that is not lost on the way out)."""
         fa = v.faults
         t = self.sim_time
         if t < v.power_on or fa.link_down(t):
@@ -609,7 +659,7 @@ class Sitl:
             if fa.drops(self.rng, t):
                 link.counters.dropped_by_faults += 1
                 continue
-            buf = link.pack(v.sysid, msg)
+            buf = frame_on(link)
             copies = fa.copies(self.rng)
             delay = fa.delay(self.rng) / self.cfg.speedup if fa.active else 0.0
             out = partial(self._transmit, v.sysid, link) if self.radios else link.send_bytes
