@@ -444,22 +444,7 @@ class Fleet:
                 dvn = _row_norms(dv, keepdims=True)
                 dv *= np.minimum(1.0, d.max_accel * dt / np.maximum(dvn, 1e-9))
                 rate = self.vel + dv
-        on_ground = ~self.in_air & ~self.falling
-        # (Masked assignments only when the mask has a vehicle: asking is the cheaper.)
-        grounded = on_ground
-        if on_ground.any():
-            if d.response is not None:  # lifts off once the response climbs, never sinks in
-                grounded = on_ground & ~(climb < 0)
-                rate[on_ground, 2] = np.minimum(rate[on_ground, 2], 0.0)
-            else:
-                grounded = on_ground & ~(rate[:, 2] < 0)
-            rate[grounded] = 0.0
-        falling = self.falling.any()
-        if falling:
-            rate[self.falling, :2] = self.vel[self.falling, :2]
-            rate[self.falling, 2] = self.vel[self.falling, 2] + GRAVITY * dt
-        if d.response is not None and (falling or grounded.any()):
-            self.response.reset(grounded | self.falling)  # a fall ends in a disarm
+        self._ground_and_fall(rate, climb, dt)
         self.vel = rate
         self.pos = self.pos + rate * dt
         self._turn(dt)
@@ -478,6 +463,28 @@ class Fleet:
                 self.battery, self.armed, self.in_air, self.vel, dt
             )
         return np.flatnonzero(touched)
+
+    def _ground_and_fall(self, rate: np.ndarray, climb: np.ndarray, dt: float) -> None:
+        """In ``rate`` (the step's velocities): the vehicles on the ground stay there
+        until their climb lifts them off, the falling ones fall; the velocity response
+        of both starts again from rest."""
+        d = self.dyn
+        on_ground = ~self.in_air & ~self.falling
+        # (Masked assignments only when the mask has a vehicle: asking is the cheaper.)
+        grounded = on_ground
+        if on_ground.any():
+            if d.response is not None:  # lifts off once the response climbs, never sinks in
+                grounded = on_ground & ~(climb < 0)
+                rate[on_ground, 2] = np.minimum(rate[on_ground, 2], 0.0)
+            else:
+                grounded = on_ground & ~(rate[:, 2] < 0)
+            rate[grounded] = 0.0
+        falling = self.falling.any()
+        if falling:
+            rate[self.falling, :2] = self.vel[self.falling, :2]
+            rate[self.falling, 2] = self.vel[self.falling, 2] + GRAVITY * dt
+        if d.response is not None and (falling or grounded.any()):
+            self.response.reset(grounded | self.falling)  # a fall ends in a disarm
 
     def _turn(self, dt: float) -> None:
         """Yaw of the vehicles in the air: to the yaw setpoint, at the yaw rate, or to the course."""
