@@ -152,6 +152,19 @@ def test_without_ray_the_command_says_how_to_install_it(
 
 
 @pytest.mark.xdist_group("ray")
+def test_the_local_ray_s_workers_run_at_the_driver_s_priority(local_ray) -> None:
+    """Ray's default worker niceness (15) let any busy process on the machine starve a
+    sweep (a 6 s flight sweep took 347 s beside two); ``init_local`` starts them at 0."""
+    import os
+
+    @local_ray.remote
+    def niceness() -> int:
+        return os.nice(0)
+
+    assert local_ray.get(niceness.remote()) == os.nice(0) == 0
+
+
+@pytest.mark.xdist_group("ray")
 def test_sweep_is_compare_per_cell_and_resumes_without_recomputing(
     local_ray, mission_file: Path, tmp_path: Path, monkeypatch
 ) -> None:

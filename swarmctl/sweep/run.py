@@ -114,10 +114,19 @@ def loopback_only(ray) -> None:
     ray._private.ray_constants.ENABLE_RAY_CLUSTER = False
 
 
+#: Ray starts its workers at niceness 15 (``RAY_worker_niceness``) to keep the driver
+#: responsive. A sweep's driver only waits; the workers are the work, and at 15 any
+#: other busy process on the machine starves them: a two-cell flight sweep that takes
+#: 6 s took 347 s beside two busy processes. Set the variable to keep Ray's default.
+WORKER_NICENESS_ENV = "RAY_worker_niceness"
+
+
 def init_local(ray, cpus: int | None = None) -> None:
     """Start a Ray for this process only: ``cpus`` CPUs (default: every core), bound
-    to 127.0.0.1, no dashboard, the workers' output not echoed."""
+    to 127.0.0.1, no dashboard, the workers' output not echoed, the workers at the
+    driver's own priority (:data:`WORKER_NICENESS_ENV`)."""
     loopback_only(ray)
+    os.environ.setdefault(WORKER_NICENESS_ENV, "0")
     ray.init(
         num_cpus=cpus or os.cpu_count() or 1,
         include_dashboard=False,
