@@ -79,12 +79,12 @@ def test_a_lost_vehicle_heard_again_is_reclaimed_flown_to_its_old_slot_and_admit
     d = sv.decide(snap(2.1, ned=away))
     v = d.velocity[list(d.targets).index(1)]
     assert v[0] > 3.0 and abs(v[1]) < 1.0 and abs(v[2]) < 0.1
-    assert sv.approaches[1].cross_at == 12.0 and steps(d) == ["transit"]
+    assert sv.healing.approaches[1].cross_at == 12.0 and steps(d) == ["transit"]
     # At its slot, on its layer: the controller flies it again.
     d = sv.decide(snap(8.0, ned=layered()))
     assert steps(d) == ["joined"] and sv.states[1] == VehicleState.CONTROLLED
-    assert fc.admitted == [(1, 4)] and sv.commanded == [0, 2, 3, 1] and sv.rejoins == {1: 1}
-    assert not sv.approaches
+    assert fc.admitted == [(1, 4)] and sv.commanded == [0, 2, 3, 1] and sv.healing.rejoins == {1: 1}
+    assert not sv.healing.approaches
 
 
 def test_without_a_free_layer_it_climbs_above_the_others_crosses_and_descends():
@@ -92,7 +92,7 @@ def test_without_a_free_layer_it_climbs_above_the_others_crosses_and_descends():
     ned = SQUARE.copy()
     ned[1, :2] = [-10.0, 8.0]
     lose_and_hear(sv, ned)
-    ap = sv.approaches[1]
+    ap = sv.healing.approaches[1]
     assert ap.cross_at == 14.0 and ap.layer == 10.0  # 2 x the 2 m separation above them
     d = sv.decide(snap(2.1, ned=ned))
     v = d.velocity[list(d.targets).index(1)]
@@ -166,7 +166,7 @@ def test_a_low_battery_leaves_climbs_to_a_free_layer_and_lands_when_nothing_is_b
     assert sv.states[2] == VehicleState.LEAVING and 2 not in sv.commanded
     assert fc.retired == [2] and 2 not in d.retired  # still streamed
     assert [n.kind for n in d.notices] == ["battery"]
-    assert sv.departures[2].layer == 20.0  # 4 m above the highest layer (16 m)
+    assert sv.healing.departures[2].layer == 20.0  # 4 m above the highest layer (16 m)
     v = d.velocity[list(d.targets).index(2)]
     assert np.isclose(v[2], -sv.policy.max_climb)  # climbing at the limit
     up = layered()

@@ -66,7 +66,7 @@ def test_the_spare_is_not_flown_until_a_slot_is_vacated():
     sv, _ = sparing()
     assert sv.commanded == [0, 1, 2, 3] and sv.states[SPARE] == VehicleState.SPARE
     d = sv.decide(snap5(1.0))
-    assert SPARE not in d.targets and d.launch == [] and not sv.vacancies
+    assert SPARE not in d.targets and d.launch == [] and not sv.healing.vacancies
 
 
 def test_a_low_battery_brings_in_the_spare_to_its_layer_and_slot():
@@ -98,9 +98,9 @@ def test_a_low_battery_brings_in_the_spare_to_its_layer_and_slot():
     flying["armed"][2] = False
     flying["relative_altitude"][2] = 0.0
     d = sv.decide(snap5(20.0, up, battery={2: 20.0}, **flying))
-    assert spare_steps(d) == ["joined"] and sv.joined == {SPARE: 2}
+    assert spare_steps(d) == ["joined"] and sv.healing.joined == {SPARE: 2}
     assert sv.commanded == [0, 1, 3, SPARE] and fc.admitted[-1] == (2, 4)
-    assert sv.altitudes[SPARE] == 14.0 and sv.rejoins == {}
+    assert sv.altitudes[SPARE] == 14.0 and sv.healing.rejoins == {}
     assert sv.states[SPARE] == VehicleState.CONTROLLED
 
 
@@ -113,7 +113,7 @@ def test_a_takeover_calls_the_spare_only_after_together():
     assert d.launch == []
     d = sv.decide(snap5(1.0 + TOGETHER + 0.1, **left))
     # The pilot's vehicle still flies at 12 m: the spare crosses above everyone (16 m + 4).
-    assert d.launch == [(SPARE, 20.0)] and sv.approaches[SPARE].layer == 12.0
+    assert d.launch == [(SPARE, 20.0)] and sv.healing.approaches[SPARE].layer == 12.0
 
 
 def test_a_lost_vehicle_s_slot_waits_under_rejoin_and_goes_at_once_under_continue():
@@ -125,7 +125,7 @@ def test_a_lost_vehicle_s_slot_waits_under_rejoin_and_goes_at_once_under_continu
     # Its last altitude (10 m) counts as taken: where a silent vehicle is, is unknown; the
     # spare crosses 4 m above everyone (16 m) and descends onto 10 m over the slot.
     d = sv.decide(snap5(1.0 + SPARE_AFTER_LOSS + 0.1, **silent))
-    assert d.launch == [(SPARE, 20.0)] and sv.approaches[SPARE].layer == 10.0
+    assert d.launch == [(SPARE, 20.0)] and sv.healing.approaches[SPARE].layer == 10.0
     sv, _ = sparing(on_link_loss="continue")
     assert sv.decide(snap5(1.0, **silent)).launch == [(SPARE, 20.0)]
 
@@ -136,7 +136,7 @@ def test_with_no_spare_left_the_slot_stays_empty():
     d = sv.decide(snap5(2.0, battery={2: 20.0, 3: 20.0}))
     assert d.launch == [] and spare_steps(d) == ["none"]
     assert "slot 3 stays empty" in next(n for n in d.notices if n.kind == "spare").message
-    assert not sv.vacancies
+    assert not sv.healing.vacancies
 
 
 def test_a_spare_with_a_vehicle_over_it_waits_until_its_column_is_clear():
@@ -144,7 +144,7 @@ def test_a_spare_with_a_vehicle_over_it_waits_until_its_column_is_clear():
     over = WHERE.copy()
     over[3, :2] = WHERE[SPARE, :2] + [0.5, 0.5]  # vehicle 4 flies over the spare
     d = sv.decide(snap5(1.0, over, battery={2: 20.0}))
-    assert d.launch == [] and sv.states[SPARE] == VehicleState.SPARE and sv.vacancies
+    assert d.launch == [] and sv.states[SPARE] == VehicleState.SPARE and sv.healing.vacancies
     d = sv.decide(snap5(1.1, battery={2: 20.0}))
     assert d.launch == [(SPARE, 14.0)]
 
@@ -154,7 +154,7 @@ def test_a_spare_that_never_switches_is_given_up_and_its_slot_is_vacant_again():
     sv.decide(snap5(1.0, battery={2: 20.0}))
     d = sv.decide(snap5(1.0 + SPARE_LAUNCH_TIMEOUT + 0.1, battery={2: 20.0}))
     assert spare_steps(d) == ["failed"] and sv.states[SPARE] == VehicleState.SPARE
-    assert [v.slot for v in sv.vacancies] == [2] and SPARE not in sv.spare_layers
+    assert [v.slot for v in sv.healing.vacancies] == [2] and SPARE not in sv.healing.spare_layers
 
 
 def test_the_operator_s_retire_leaves_lands_and_brings_in_the_spare():
@@ -163,7 +163,7 @@ def test_the_operator_s_retire_leaves_lands_and_brings_in_the_spare():
     d = sv.decide(snap5(1.0))
     assert sv.states[1] == VehicleState.LEAVING and 1 not in sv.commanded
     assert [n.kind for n in d.notices][:1] == ["retire"] and d.launch == [(SPARE, 12.0)]
-    assert sv.departures[1].layer == 20.0 and sv.departures[1].action == "land"
+    assert sv.healing.departures[1].layer == 20.0 and sv.healing.departures[1].action == "land"
     up = WHERE.copy()
     up[1, 2] = -20.0
     d = sv.decide(snap5(3.0, up))

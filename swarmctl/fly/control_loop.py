@@ -168,7 +168,7 @@ class ControlLoop:
             c.streamer.send_many([c.vehicles[k] for k in d.targets], d.velocity)
         sent = timebase.now() if len(d.targets) else None
         c.report(d.notices)
-        for k, times in sv.rejoins.items():  # each vehicle's rejoins, for every view
+        for k, times in sv.healing.rejoins.items():  # each vehicle's rejoins, for every view
             c.status.vehicles[k].rejoins = times
         if d.phase is not None:
             c.set_phase(d.phase)

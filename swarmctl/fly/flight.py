@@ -371,7 +371,7 @@ async def until_abort(abort: asyncio.Event, awaitable: Awaitable):
 
 def _rejoins(sv: Supervisor) -> dict[str, int]:
     """Rejoins per vehicle name (issue 24), for the summary."""
-    return {str(sv.policy.sysids[k]): n for k, n in sorted(sv.rejoins.items())}
+    return {str(sv.policy.sysids[k]): n for k, n in sorted(sv.healing.rejoins.items())}
 
 
 def _vehicle_list(vehicles: list[Vehicle], most: int = 40) -> str:

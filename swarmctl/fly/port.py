@@ -231,7 +231,7 @@ class FlightPort:
         if not ks:
             return Reply(False, f"no vehicle {sysid} in this flight")
         (k,) = ks
-        if k not in f.supervisor.commanded or k in f.supervisor.retiring:
+        if k not in f.supervisor.commanded or k in f.supervisor.healing.retiring:
             state = f.supervisor.states[k]
             return Reply(False, f"vehicle {sysid} is not flown in the formation ({state})")
         f.supervisor.request_retire(k)

@@ -55,7 +55,6 @@ from swarmctl.fly.geometry import (  # noqa: F401  (re-exported)
     closest_pair,
     hold_at,
 )
-from swarmctl.fly.heal import Approach, Departure, Vacancy
 from swarmctl.fly.healing import Healing
 from swarmctl.fly.landing_order import (  # noqa: F401  (re-exported)
     BELOW_MARGIN,
@@ -494,39 +493,7 @@ class Supervisor:
             if slot is not None:
                 self.healing.vacated(k, int(slot), s, state)
 
-    # --- the healing's bookkeeping, read by the shell, the port and the tests -------------
+    # --- the healing: its bookkeeping is read as ``supervisor.healing.*`` ---------------
     def request_retire(self, k: int) -> None:
         """The operator's ``retire`` of vehicle ``k``, judged on the next tick."""
         self.healing.request_retire(k)
-
-    @property
-    def retiring(self) -> list[int]:
-        return self.healing.retiring
-
-    @property
-    def rejoins(self) -> dict[int, int]:
-        return self.healing.rejoins
-
-    @property
-    def approaches(self) -> dict[int, Approach]:
-        return self.healing.approaches
-
-    @property
-    def departures(self) -> dict[int, Departure]:
-        return self.healing.departures
-
-    @property
-    def vacancies(self) -> list[Vacancy]:
-        return self.healing.vacancies
-
-    @property
-    def spare_layers(self) -> dict[int, float]:
-        return self.healing.spare_layers
-
-    @property
-    def joined(self) -> dict[int, int]:
-        return self.healing.joined
-
-    @property
-    def left_slot(self) -> dict[int, int]:
-        return self.healing.left_slot
