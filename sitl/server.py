@@ -492,21 +492,14 @@ class Sitl:
             idx = idx[good]
         payloads = stream.payloads(idx, self.fleet, lla, self.homes, int(t * 1000))
         built = {}
-        header, crc16 = tm.HEADER_V2.pack, tm.crc16
-        crc_extra, lo, hi = stream.crc_extra, msg_id & 0xFFFF, msg_id >> 16
         vehicles, links_of = self.vehicles, self.links_of
         for i, payload in zip(idx.tolist(), payloads, strict=True):
             if faulted[i]:
                 built[i] = payload
                 continue
             sysid = vehicles[i].sysid
-            n = len(payload)
             for link in links_of[sysid]:
-                mav = link._encoders.get(sysid) or link.encoder(sysid)
-                seq = mav.seq
-                mav.seq = (seq + 1) & 0xFF
-                body = header(0xFD, n, 0, 0, seq, sysid, mav.srcComponent, lo, hi) + payload
-                frame = body + crc16(body[1:] + crc_extra).to_bytes(2, "little")
+                frame = stream.frame(payload, link.encoder(sysid))
                 if self.radios:
                     self._transmit(sysid, link, frame)
                 else:
