@@ -47,12 +47,15 @@ def worker_ports() -> range:
     return range(start + k * width, start + (k + 1) * width)
 
 
+#: This process's ports (read once: the worker and the kernel's range do not change).
+PORTS = worker_ports()
+
+
 def _cursor() -> Iterator[int]:
-    ports = worker_ports()
     # Start where this process's id says, so runs one after another use other ports
     # (a TCP port closed a moment ago may still be in TIME_WAIT).
-    first = os.getpid() % len(ports)
-    return itertools.cycle([*ports[first:], *ports[:first]])
+    first = os.getpid() % len(PORTS)
+    return itertools.cycle([*PORTS[first:], *PORTS[:first]])
 
 
 _next = _cursor()
@@ -69,24 +72,24 @@ def _free(port: int, kind: int) -> bool:
 
 def free_udp_base(n: int) -> int:
     """A port P with P .. P+n-1 all free for UDP (for clients that bind them)."""
-    for _ in range(len(worker_ports())):
+    for _ in range(len(PORTS)):
         base = next(_next)
-        if base + n > worker_ports().stop:
+        if base + n > PORTS.stop:
             continue
         if all(_free(base + k, socket.SOCK_DGRAM) for k in range(n)):
             for _ in range(n - 1):  # the cursor moves past the whole block
                 next(_next)
             return base
-    raise RuntimeError(f"no {n} consecutive free UDP ports in {worker_ports()}")
+    raise RuntimeError(f"no {n} consecutive free UDP ports in {PORTS}")
 
 
 def free_tcp_port() -> int:
     """A port free for a TCP listener (a broker, a server in another process)."""
-    for _ in range(len(worker_ports())):
+    for _ in range(len(PORTS)):
         port = next(_next)
         if _free(port, socket.SOCK_STREAM):
             return port
-    raise RuntimeError(f"no free TCP port in {worker_ports()}")
+    raise RuntimeError(f"no free TCP port in {PORTS}")
 
 
 def bind_consecutive(n: int, step: int = 1) -> list[socket.socket]:
